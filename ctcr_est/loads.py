@@ -1,0 +1,166 @@
+"""Gaussian-mixture distributed loads (the seed paper's eq. 3-4).
+
+The distributed force per unit length is ``f(s) = R(s) [fx(s), fy(s), 0]`` with
+``fx(s) = sum_k ax_k exp(-c_k (s - mu_k)^2)`` and ``fy`` likewise: a body-frame (follower) load.
+``ax, ay`` in N/m, ``mu`` in m, ``c`` in 1/m^2.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ._checks import finite_vector
+from .errors import LoadError
+
+__all__ = ["GaussianLoads"]
+
+
+@dataclass(frozen=True)
+class GaussianLoads:
+    """A mixture of ``N >= 0`` Gaussian force densities along the backbone.
+
+    Parameters
+    ----------
+    ax, ay : sequence of float, shape (N,)
+        Amplitudes along the body axes d1 and d2 (N/m).
+    mu : sequence of float, shape (N,)
+        Peak locations (m); must lie in ``(0, S)`` for the robot it is applied to.
+    c : sequence of float, shape (N,)
+        Concentrations (1/m^2), > 0; ``sigma = 1 / sqrt(2 c)`` (c = 1000 gives about 22 mm).
+    """
+
+    ax: tuple[float, ...] = ()
+    ay: tuple[float, ...] = ()
+    mu: tuple[float, ...] = ()
+    c: tuple[float, ...] = ()
+
+    def __post_init__(self) -> None:
+        arrays = {}
+        for name in ("ax", "ay", "mu", "c"):
+            arrays[name] = finite_vector(f"loads.{name}", getattr(self, name), error=LoadError)
+        n = arrays["ax"].size
+        for name, arr in arrays.items():
+            if arr.size != n:
+                raise LoadError(
+                    f"loads.{name} has {arr.size} entries but loads.ax has {n}: all four must match"
+                )
+        for k, ck in enumerate(arrays["c"]):
+            if ck <= 0:
+                raise LoadError(f"loads.c[{k}] must be > 0 1/m^2, got {ck!r}")
+        for name, arr in arrays.items():
+            object.__setattr__(self, name, tuple(float(v) for v in arr))
+
+    # ------------------------------------------------------------------ basics
+    @property
+    def n(self) -> int:
+        """Number of Gaussian components ``N``."""
+        return len(self.ax)
+
+    @classmethod
+    def none(cls) -> GaussianLoads:
+        """No distributed load (``N = 0``)."""
+        return cls()
+
+    def check_support(self, S: float) -> None:
+        """Raise :class:`LoadError` unless every ``mu_k`` lies in ``(0, S)``."""
+        for k, m in enumerate(self.mu):
+            if not 0.0 < m < S:
+                raise LoadError(f"loads.mu[{k}]={m!r} m must lie in (0, S) = (0, {S!r}) m")
+
+    def profile(self, s: Sequence[float] | np.ndarray) -> np.ndarray:
+        """Body-frame force density at arc lengths ``s``.
+
+        Parameters
+        ----------
+        s : array_like, shape (n,)
+            Arc lengths (m).
+
+        Returns
+        -------
+        ndarray, shape (n, 2)
+            ``(fx, fy)`` in N/m.
+        """
+        s_arr = np.atleast_1d(np.asarray(s, dtype=float))
+        if s_arr.ndim != 1:
+            raise LoadError(f"s must be 1-D, got shape {s_arr.shape}")
+        out = np.zeros((s_arr.size, 2))
+        if self.n == 0:
+            return out
+        w = np.exp(-np.asarray(self.c) * (s_arr[:, None] - np.asarray(self.mu)) ** 2)
+        out[:, 0] = w @ np.asarray(self.ax)
+        out[:, 1] = w @ np.asarray(self.ay)
+        return out
+
+    # ------------------------------------------------------------------ packing
+    def to_vector(self, include_c: bool = True) -> np.ndarray:
+        """Flat parameter vector ``[ax_1..ax_N, ay_1..ay_N, mu_1..mu_N(, c_1..c_N)]``."""
+        parts = [self.ax, self.ay, self.mu] + ([self.c] if include_c else [])
+        return (
+            np.concatenate([np.asarray(p, dtype=float) for p in parts]) if self.n else np.zeros(0)
+        )
+
+    @classmethod
+    def from_vector(
+        cls, vector: Sequence[float] | np.ndarray, n: int, c: float | Sequence[float] | None = None
+    ) -> GaussianLoads:
+        """Inverse of :meth:`to_vector`.
+
+        Parameters
+        ----------
+        vector : array_like, shape (4N,) or (3N,)
+            Packed parameters; with ``3N`` entries ``c`` must be given.
+        n : int
+            Number of components ``N``.
+        c : float or sequence, optional
+            Concentration(s) when the vector holds none.
+        """
+        vec = finite_vector("loads vector", vector, error=LoadError)
+        if n < 0:
+            raise LoadError(f"number of loads must be >= 0, got {n}")
+        if vec.size == 4 * n:
+            blocks = vec.reshape(4, n)
+            return cls(*(tuple(b) for b in blocks))
+        if vec.size == 3 * n:
+            if c is None:
+                raise LoadError(f"a vector of {vec.size} = 3N entries needs c")
+            c_arr = np.broadcast_to(np.asarray(c, dtype=float), (n,))
+            blocks = vec.reshape(3, n)
+            return cls(tuple(blocks[0]), tuple(blocks[1]), tuple(blocks[2]), tuple(c_arr))
+        raise LoadError(
+            f"loads vector must have 3N or 4N = {3 * n} or {4 * n} entries, got {vec.size}"
+        )
+
+    def sorted(self) -> GaussianLoads:
+        """The same loads with components ordered by ``mu`` (mixtures are permutation-invariant)."""
+        order = np.argsort(self.mu, kind="stable")
+        return GaussianLoads(
+            *(tuple(np.asarray(getattr(self, k))[order]) for k in ("ax", "ay", "mu", "c"))
+        )
+
+    def scaled(self, factor: float) -> GaussianLoads:
+        """Amplitudes multiplied by ``factor`` (used by load continuation)."""
+        return GaussianLoads(
+            tuple(factor * a for a in self.ax), tuple(factor * a for a in self.ay), self.mu, self.c
+        )
+
+    def to_dict(self) -> dict[str, list[float]]:
+        """Plain lists, for JSON."""
+        return {k: list(getattr(self, k)) for k in ("ax", "ay", "mu", "c")}
+
+    @classmethod
+    def coerce(cls, loads: Any) -> GaussianLoads:
+        """Accept ``None`` (no load), a GaussianLoads or a dict with the four keys."""
+        if loads is None:
+            return cls()
+        if isinstance(loads, GaussianLoads):
+            return loads
+        if isinstance(loads, dict):
+            unknown = set(loads) - {"ax", "ay", "mu", "c"}
+            if unknown:
+                raise LoadError(f"unknown load key(s) {sorted(unknown)}")
+            return cls(**loads)
+        raise LoadError(f"loads must be GaussianLoads, a dict or None, got {type(loads).__name__}")
