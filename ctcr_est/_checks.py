@@ -20,7 +20,7 @@ def finite_float(name: str, value: Any, error: type[CtcrError] = ConfigurationEr
     except (TypeError, ValueError) as err:
         raise error(f"{name} must be a number, got {value!r}") from err
     if not math.isfinite(out):
-        raise error(f"{name} must be finite, got {value!r}")
+        raise error(f"{name} must be finite, got {out!r}")
     return out
 
 
@@ -28,7 +28,7 @@ def positive_float(name: str, value: Any, error: type[CtcrError] = Configuration
     """Return ``value`` as a finite float > 0 or raise ``error`` naming ``name``."""
     out = finite_float(name, value, error)
     if out <= 0.0:
-        raise error(f"{name} must be > 0, got {value!r}")
+        raise error(f"{name} must be > 0, got {out!r}")
     return out
 
 
@@ -54,7 +54,7 @@ def finite_vector(
     bad = ~np.isfinite(arr)
     if bad.any():
         k = int(np.flatnonzero(bad)[0])
-        raise error(f"{name}[{k}] must be finite, got {arr[k]!r}")
+        raise error(f"{name}[{k}] must be finite, got {float(arr[k])!r}")
     return arr
 
 

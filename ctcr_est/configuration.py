@@ -41,7 +41,7 @@ class Configuration:
             raise ConfigurationError("q needs at least one tube, got alpha=()")
         for i, b in enumerate(beta):
             if b > 0.0:
-                raise ConfigurationError(f"q.beta[{i}] must be <= 0 m, got {b!r}")
+                raise ConfigurationError(f"q.beta[{i}] must be <= 0 m, got {float(b)!r}")
         object.__setattr__(self, "alpha", tuple(float(a) for a in alpha))
         object.__setattr__(self, "beta", tuple(float(b) for b in beta))
 

@@ -50,7 +50,7 @@ class GaussianLoads:
                 )
         for k, ck in enumerate(arrays["c"]):
             if ck <= 0:
-                raise LoadError(f"loads.c[{k}] must be > 0 1/m^2, got {ck!r}")
+                raise LoadError(f"loads.c[{k}] must be > 0 1/m^2, got {float(ck)!r}")
         for name, arr in arrays.items():
             object.__setattr__(self, name, tuple(float(v) for v in arr))
 
