@@ -19,9 +19,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import tomllib
 
 from ._checks import finite_float, positive_float
+from ._toml import tomllib
 from .configuration import Configuration
 from .errors import ConfigurationError, DataFileError
 

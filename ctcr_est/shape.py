@@ -113,6 +113,27 @@ class Shape:
             object.__setattr__(self, "_spline", spline)
         return np.asarray(self._spline(np.clip(q, 0.0, self.length)))
 
+    def frames(self, s_query: Any) -> np.ndarray:
+        """Backbone frames at arc lengths ``s_query`` (m), shape (k, 3, 3).
+
+        Geodesic interpolation between the neighbouring samples ``s_j <= s <= s_j+1``:
+        ``R(s) = R_j expm(t log(R_j^T R_j+1))``, ``t = (s - s_j) / (s_j+1 - s_j)`` (exactly
+        orthonormal; second-order accurate in the sample spacing).
+        """
+        q = np.atleast_1d(finite_vector("s_query", s_query, error=CtcrError))
+        tol = 1e-12 * max(1.0, self.length)
+        if q.size and (q.min() < -tol or q.max() > self.length + tol):
+            raise CtcrError(
+                f"s_query must lie in [0, S] = [0, {self.length!r}] m, got range "
+                f"[{q.min()!r}, {q.max()!r}]"
+            )
+        q = np.clip(q, 0.0, self.length)
+        j = np.clip(np.searchsorted(self.s, q, side="right") - 1, 0, self.s.size - 2)
+        h = self.s[j + 1] - self.s[j]
+        t = np.where(h > 0, (q - self.s[j]) / np.where(h > 0, h, 1.0), 0.0)
+        dR = np.einsum("kji,kjl->kil", self.R[j], self.R[j + 1])
+        return np.einsum("kij,kjl->kil", self.R[j], _rodrigues(_log_so3(dR) * t[:, None]))
+
     def distributed_force(self, loads: Any) -> np.ndarray:
         """World-frame force density ``R(s) [fx, fy, 0]`` at ``self.s`` (N/m), shape (n, 3)."""
         from .loads import GaussianLoads
@@ -151,3 +172,31 @@ class Shape:
         data = np.column_stack([self.s, self.p, self.R.reshape(-1, 9), self.n, self.m])
         lines = [",".join(cols)] + [",".join(f"{v:.12g}" for v in row) for row in data]
         return atomic_write_text(path, "\n".join(lines) + "\n")
+
+
+def _rodrigues(w: np.ndarray) -> np.ndarray:
+    """``expm([w]x)`` for rotation vectors ``w`` (k, 3) -> (k, 3, 3)."""
+    theta = np.linalg.norm(w, axis=1)
+    K = np.zeros((w.shape[0], 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -w[:, 2], w[:, 1], -w[:, 0]
+    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = w[:, 2], -w[:, 1], w[:, 0]
+    small = theta < 1e-8
+    a = np.where(small, 1.0 - theta**2 / 6.0, np.sin(theta) / np.where(small, 1.0, theta))
+    b = np.where(
+        small, 0.5 - theta**2 / 24.0, (1.0 - np.cos(theta)) / np.where(small, 1.0, theta**2)
+    )
+    return np.eye(3)[None] + a[:, None, None] * K + b[:, None, None] * (K @ K)
+
+
+def _log_so3(R: np.ndarray) -> np.ndarray:
+    """Rotation vectors of rotation matrices (k, 3, 3) -> (k, 3) (angles below pi)."""
+    cos = np.clip((np.trace(R, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
+    theta = np.arccos(cos)
+    v = np.stack(
+        [R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], axis=1
+    )
+    small = theta < 1e-6
+    scale = np.where(
+        small, 0.5 + theta**2 / 12.0, theta / (2.0 * np.sin(np.where(small, 1.0, theta)))
+    )
+    return v * scale[:, None]
