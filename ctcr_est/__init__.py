@@ -7,6 +7,7 @@ forward model ``solve_shape`` and the errors.
 from __future__ import annotations
 
 from .configuration import Configuration
+from .dataset import Dataset, generate_dataset, load_dataset
 from .errors import (
     CheckpointMismatchError,
     ConfigurationError,
@@ -17,8 +18,11 @@ from .errors import (
     SolverError,
 )
 from .forward import solve_shape
+from .estimate import ForceEstimate
 from .loads import GaussianLoads
+from .mocap import MarkerSource, MarkerTrajectory, RigidTransform, read_markers
 from .robot import Robot, Segment, Tube, available_robots, load_robot
+from .scenario import MarkerLayout, Scenario, available_scenarios, load_scenario
 from .shape import Shape, SolveInfo
 
 __version__ = "0.1.0"
@@ -26,13 +30,20 @@ __version__ = "0.1.0"
 __all__ = [
     "CheckpointMismatchError",
     "Configuration",
+    "Dataset",
     "ConfigurationError",
     "CtcrError",
     "DataFileError",
+    "ForceEstimate",
     "GaussianLoads",
     "LoadError",
+    "MarkerLayout",
+    "MarkerSource",
+    "MarkerTrajectory",
     "MeasurementError",
+    "RigidTransform",
     "Robot",
+    "Scenario",
     "Segment",
     "Shape",
     "SolveInfo",
@@ -40,6 +51,11 @@ __all__ = [
     "Tube",
     "__version__",
     "available_robots",
+    "available_scenarios",
+    "generate_dataset",
+    "load_dataset",
     "load_robot",
+    "load_scenario",
+    "read_markers",
     "solve_shape",
 ]

@@ -46,7 +46,9 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:
         description="Solve the forward model for one configuration and load; print the tip "
         "position (mm) and the boundary residual; write the shape (.npz or .csv).",
     )
-    p.add_argument("--robot", default="paper_2tube", help="robot name in configs/robots or a .toml path")
+    p.add_argument(
+        "--robot", default="paper_2tube", help="robot name in configs/robots or a .toml path"
+    )
     p.add_argument("--alpha", help="tube rotations A1,A2,... (rad); default all 0")
     p.add_argument("--beta", help="tube translations B1,B2,... (m, <= 0); default all 0")
     p.add_argument(
@@ -60,7 +62,9 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--tip-moment", metavar="MX,MY,MZ", help="world-frame tip moment (N m)")
     p.add_argument("--method", default=None, help="forward model (default: the library default)")
     p.add_argument("--n-points", type=int, default=None, help="output samples (shooting only)")
-    p.add_argument("--out", default="shape.csv", help="output file, .npz or .csv (default shape.csv)")
+    p.add_argument(
+        "--out", default="shape.csv", help="output file, .npz or .csv (default shape.csv)"
+    )
     p.set_defaults(func=_run_simulate)
 
 
@@ -101,7 +105,10 @@ def _run_simulate(args: argparse.Namespace) -> int:
                 ("robot", f"{robot.name} ({m} tubes, S = {shape.length * 1e3:.2f} mm)"),
                 ("method", shape.info.method),
                 ("tip x, y, z (mm)", ", ".join(f"{v:.4f}" for v in tip_mm)),
-                ("boundary residual", f"{shape.info.residual:.3e} (scaled, converged: {shape.info.converged})"),
+                (
+                    "boundary residual",
+                    f"{shape.info.residual:.3e} (scaled, converged: {shape.info.converged})",
+                ),
                 ("solve time (ms)", f"{shape.info.elapsed_s * 1e3:.1f}"),
                 ("shape written to", str(written)),
             ]
@@ -110,8 +117,77 @@ def _run_simulate(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+# ---------------------------------------------------------------------------- generate
+def _add_generate(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "generate",
+        help="generate a synthetic dataset for a scenario",
+        description="Sample configurations and Gaussian loads from a scenario, solve the forward "
+        "model for each and write .npz shards plus manifest.json to --out. Rerunning the same "
+        "command after an interruption reuses the finished shards.",
+    )
+    p.add_argument("scenario", help="scenario name in configs/scenarios or a .toml path")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--robot", default=None, help="robot name or .toml (default: the scenario's)")
+    p.add_argument("-n", "--n-samples", type=int, default=None, help="override n_samples")
+    p.add_argument("--seed", type=int, default=None, help="override the seed")
+    p.add_argument("--peaks", type=int, default=None, help="override n_peaks (1..7)")
+    p.add_argument("--noise", type=float, default=None, help="override marker_noise (m)")
+    p.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
+    p.add_argument("--shard-size", type=int, default=100, help="samples per shard file")
+    p.add_argument("--method", default=None, help="forward model (default: the library default)")
+    p.add_argument(
+        "--scheduler",
+        default=None,
+        help="Dask scheduler address, or 'local' for a local Dask cluster of --workers processes",
+    )
+    p.set_defaults(func=_run_generate)
+
+
+def _run_generate(args: argparse.Namespace) -> int:
+    from .dataset import generate_dataset
+    from .forward import DEFAULT_METHOD
+    from .scenario import load_scenario
+
+    scenario = load_scenario(args.scenario)
+    ds = generate_dataset(
+        args.robot or scenario.robot,
+        scenario,
+        n=args.n_samples,
+        seed=args.seed,
+        out=args.out,
+        workers=args.workers,
+        n_peaks=args.peaks,
+        marker_noise=args.noise,
+        method=args.method or DEFAULT_METHOD,
+        shard_size=args.shard_size,
+        scheduler=args.scheduler,
+        progress=args.progress,
+    )
+    meta = ds.meta
+    print(
+        _table(
+            [
+                (
+                    "scenario",
+                    f"{meta['scenario']['name']} (N = {meta['scenario']['n_peaks']} peaks)",
+                ),
+                ("robot", f"{meta['robot']['name']} ({meta['robot_hash']})"),
+                (
+                    "samples",
+                    f"{meta['n_samples']} ok, {meta['n_failed']} failed (listed in the manifest)",
+                ),
+                ("markers", f"{ds.markers.shape[1]} per sample"),
+                ("time (s)", f"{meta['elapsed_s']:.2f} ({args.workers} worker(s), this run)"),
+                ("written to", str(Path(args.out) / "manifest.json")),
+            ]
+        )
+    )
+    return EXIT_FAILURE if meta["n_samples"] == 0 else EXIT_OK
+
+
 # ---------------------------------------------------------------------------- main
-_COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [_add_simulate]
+_COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [_add_simulate, _add_generate]
 
 
 def build_parser() -> argparse.ArgumentParser:

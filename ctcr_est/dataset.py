@@ -297,7 +297,7 @@ def generate_dataset(
     *,
     n_peaks: int | None = None,
     marker_noise: float | None = None,
-    method: str = "shooting",
+    method: str | None = None,
     shard_size: int = 100,
     scheduler: str | None = None,
     progress: bool = True,
@@ -319,8 +319,8 @@ def generate_dataset(
     workers : int
         Processes (1 = this process). With ``scheduler`` unset and the extra ``cluster``
         installed, ``workers > 1`` may also be served by Dask (see ``scheduler``).
-    method : str
-        Forward model (``ce.solve_shape`` method).
+    method : str, optional
+        Forward model (a ``ce.solve_shape`` method; default ``DEFAULT_METHOD``).
     shard_size : int
         Samples per shard file (does not change the data).
     scheduler : str, optional
@@ -350,8 +350,9 @@ def generate_dataset(
         raise ConfigurationError(f"workers must be an integer >= 1, got {workers!r}")
     if not isinstance(shard_size, int) or shard_size < 1:
         raise ConfigurationError(f"shard_size must be an integer >= 1, got {shard_size!r}")
-    from .forward import METHODS
+    from .forward import DEFAULT_METHOD, METHODS
 
+    method = method or DEFAULT_METHOD
     if method not in METHODS:
         raise ConfigurationError(f"method must be one of {METHODS}, got {method!r}")
     # validate the scenario against the robot once, with sample 0

@@ -1,0 +1,106 @@
+"""``ForceEstimate``: what every estimator (learned, optimisation, hybrid) returns."""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ._io import atomic_savez
+from .loads import GaussianLoads
+from .metrics import force_centroid, resultant_force
+
+__all__ = ["ForceEstimate"]
+
+
+@dataclass(frozen=True)
+class ForceEstimate:
+    """A force profile estimated from markers.
+
+    Attributes
+    ----------
+    s : ndarray, shape (50,)
+        Profile arc lengths ``linspace(0, S, 50)`` (m).
+    f_body : ndarray, shape (50, 2)
+        Body-frame force density (N/m).
+    f_world : ndarray, shape (50, 3)
+        World-frame force density ``R(s) [fx, fy, 0]`` (N/m).
+    loads : GaussianLoads or None
+        The Gaussian mixture, when the estimator produced one (optimisation, hybrid).
+    mode : str
+        ``"ddca"``, ``"mlp"``, ``"ipopt"``, ``"hybrid"`` or ``"baseline"``.
+    converged : bool
+        The optimisation converged (always True for a purely learned estimate); for hybrid,
+        False means the learned estimate was returned instead (see ``status``).
+    residual : float
+        RMS marker residual (m): root mean square over the used markers of the distance between
+        measured and model-predicted positions. NaN only when no forward model was evaluated.
+    elapsed_s : float
+        Wall time of the estimate (s).
+    status : str
+        Solver status (Ipopt's return status, or ``"learned"``, ``"fallback: ..."``).
+    iterations : int
+        Solver iterations (0 for learned estimates).
+    f_body_std : ndarray, shape (50, 2), optional
+        One-sigma band of ``f_body`` (N/m) from the Laplace covariance, when available.
+    covariance : ndarray, shape (P, P), optional
+        Covariance of the packed load parameters ``loads.to_vector(include_c=False)``.
+    markers_model : ndarray, shape (K, 3), optional
+        Model-predicted marker positions (m).
+    extra : dict
+        Method-specific diagnostics.
+    """
+
+    s: np.ndarray
+    f_body: np.ndarray
+    f_world: np.ndarray
+    loads: GaussianLoads | None
+    mode: str
+    converged: bool
+    residual: float
+    elapsed_s: float
+    status: str = ""
+    iterations: int = 0
+    f_body_std: np.ndarray | None = None
+    covariance: np.ndarray | None = None
+    markers_model: np.ndarray | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def resultant(self) -> np.ndarray:
+        """World-frame resultant of the distributed force (N), shape (3,)."""
+        return resultant_force(self.s, self.f_world)
+
+    @property
+    def centroid(self) -> float:
+        """Arc length of the force centroid (m); NaN for a zero profile."""
+        return float(force_centroid(self.s, self.f_world))
+
+    def save(self, path: str | os.PathLike[str]) -> Path:
+        """Write every array (and the loads, status, mode as JSON) to ``path`` (.npz), atomically."""
+        arrays: dict[str, Any] = {
+            "s": self.s,
+            "f_body": self.f_body,
+            "f_world": self.f_world,
+            "residual": np.array(self.residual),
+            "elapsed_s": np.array(self.elapsed_s),
+            "converged": np.array(self.converged),
+            "resultant": self.resultant,
+            "centroid": np.array(self.centroid),
+        }
+        for name in ("f_body_std", "covariance", "markers_model"):
+            value = getattr(self, name)
+            if value is not None:
+                arrays[name] = value
+        info = {
+            "mode": self.mode,
+            "status": self.status,
+            "iterations": self.iterations,
+            "loads": self.loads.to_dict() if self.loads is not None else None,
+        }
+        arrays["info_json"] = np.array(json.dumps(info))
+        return atomic_savez(path, **arrays)

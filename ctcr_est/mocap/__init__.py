@@ -1,0 +1,49 @@
+"""Marker data from motion capture: files, live streams and the geometry of registration.
+
+``read_markers`` reads OptiTrack Motive CSV exports, C3D files (``pip install ctcr-est[mocap]``)
+and our own ``.npz``; every reader returns a :class:`MarkerTrajectory` with positions in metres.
+Live data comes from a :class:`MarkerSource` (:class:`TrajectorySource` replays a recording,
+:class:`NatNetSource` listens to Motive). :class:`RigidTransform` registers the tracker frame to
+the robot base frame and :func:`assign_trajectory` turns unlabeled points into backbone slots.
+"""
+
+from __future__ import annotations
+
+from .c3d import read_c3d
+from .geometry import (
+    Assignment,
+    Registration,
+    RigidTransform,
+    assign_markers,
+    assign_trajectory,
+    order_along_backbone,
+    register_from_trajectory,
+)
+from .motive import read_motive_csv
+from .natnet import NatNetFrame, NatNetSource, StreamTimeoutError, parse_frame_packet
+from .readers import MARKER_SUFFIXES, read_markers
+from .sources import MarkerFrame, MarkerSource, TrajectorySource, record
+from .trajectory import MarkerTrajectory
+
+__all__ = [
+    "Assignment",
+    "MARKER_SUFFIXES",
+    "MarkerFrame",
+    "MarkerSource",
+    "MarkerTrajectory",
+    "NatNetFrame",
+    "NatNetSource",
+    "Registration",
+    "RigidTransform",
+    "StreamTimeoutError",
+    "TrajectorySource",
+    "assign_markers",
+    "assign_trajectory",
+    "order_along_backbone",
+    "parse_frame_packet",
+    "read_c3d",
+    "read_markers",
+    "read_motive_csv",
+    "record",
+    "register_from_trajectory",
+]

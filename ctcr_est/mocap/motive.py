@@ -1,0 +1,444 @@
+"""Reader for OptiTrack Motive CSV exports (format versions 1.21 to 1.25).
+
+A Motive export looks like this (``[...]`` marks optional parts)::
+
+    Format Version,1.23,Take Name,T1,Capture Frame Rate,120.000000,Export Frame Rate,120.000000,
+        ...,Total Exported Frames,500,Rotation Type,Quaternion,Length Units,Millimeters,...
+    <empty line>
+    ,Type,Rigid Body,Rigid Body,...,Marker,Marker,Marker,...
+    ,Name,RB,RB,...,Robot:Marker1,Robot:Marker1,Robot:Marker1,...
+    ,ID,1,1,...,1:5,1:5,1:5,...
+    [,Parent,...]                                   (format 1.25)
+    ,,Rotation,Rotation,...,Position,Position,Position,...
+    Frame,Time (Seconds),[TimeCode,]X,Y,Z,W,X,Y,Z,...,X,Y,Z,...
+    0,0.000000,[00:00:00:00,]...
+
+Header rows are found by their label (the first non-empty cell before the data columns), never
+by line offsets. Only ``Position`` columns of type ``Marker`` (and, on request,
+``Rigid Body Marker``) become markers; rotations, rigid-body positions, marker errors and quality
+columns are skipped and counted. Empty cells are missing markers (NaN rows). Lengths are
+converted from the file's ``Length Units`` to metres.
+
+Handling of damaged files (all counted in ``MarkerTrajectory.source``):
+
+- a last data row with fewer cells than the column header (the file was cut mid-write) is
+  dropped with a logged warning (``dropped_partial_rows``); pass ``partial_last_row="error"`` to
+  raise instead. A short row anywhere else raises :class:`DataFileError` naming the line.
+- a row with more non-empty cells than the header (the marker count changed) raises.
+- time that does not increase strictly raises, naming the frame and line.
+- a marker with only some of X, Y, Z present is made missing (``partial_triplets``).
+- frames where every selected marker is missing are kept as NaN rows (``empty_frames``).
+"""
+
+from __future__ import annotations
+
+import csv
+import logging
+import math
+import os
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import ConfigurationError, DataFileError
+from .trajectory import MarkerTrajectory
+
+__all__ = ["read_motive_csv", "MOTIVE_FORMAT_VERSIONS", "LENGTH_UNITS"]
+
+log = logging.getLogger(__name__)
+
+MOTIVE_FORMAT_VERSIONS = ("1.21", "1.22", "1.23", "1.24", "1.25")
+
+#: Motive's ``Length Units`` values (lower case) and their size in metres.
+LENGTH_UNITS: dict[str, float] = {
+    "meters": 1.0,
+    "meter": 1.0,
+    "m": 1.0,
+    "centimeters": 1e-2,
+    "centimeter": 1e-2,
+    "cm": 1e-2,
+    "millimeters": 1e-3,
+    "millimeter": 1e-3,
+    "mm": 1e-3,
+}
+
+_LEAD_NAMES = {"frame", "time (seconds)", "time", "timecode"}
+_HEADER_LABELS = {"type", "name", "id", "parent"}
+_RIGID_BODY_MARKER_SUFFIX = " [rigid body]"
+_MAX_HEADER_ROWS = 40
+
+
+def _lead_label(row: list[str], n_lead: int) -> str:
+    for cell in row[:n_lead]:
+        if cell.strip():
+            return cell.strip()
+    return ""
+
+
+def _cell(row: list[str], j: int) -> str:
+    return row[j].strip() if j < len(row) else ""
+
+
+def _float_meta(meta: dict[str, str], key: str, path: Path) -> float | None:
+    if key not in meta or meta[key].strip() == "":
+        return None
+    try:
+        value = float(meta[key])
+    except ValueError as err:
+        raise DataFileError(f"{path}: line 1: {key!r} must be a number, got {meta[key]!r}") from err
+    return value
+
+
+def _int_meta(meta: dict[str, str], key: str, path: Path) -> int | None:
+    value = _float_meta(meta, key, path)
+    return None if value is None else int(value)
+
+
+def read_motive_csv(
+    path: str | os.PathLike[str],
+    *,
+    marker_sets: Sequence[str] | None = None,
+    unlabeled: bool = True,
+    rigid_body_markers: bool = False,
+    label_prefix: str | Sequence[str] | None = None,
+    length_units: str | None = None,
+    partial_last_row: str = "drop",
+) -> MarkerTrajectory:
+    """Read the marker positions of a Motive CSV export.
+
+    Parameters
+    ----------
+    path : path-like
+        The ``.csv`` file, exported with Motive's "Header information" option on.
+    marker_sets : sequence of str, optional
+        Keep labeled markers of these marker sets / assets only (the part of the name before
+        ``:``, e.g. ``"Robot"`` for ``Robot:Marker1``). Default: every labeled marker. An empty
+        sequence keeps no labeled markers (use with ``unlabeled=True``).
+    unlabeled : bool
+        Keep ``Unlabeled NNNN`` columns (default True).
+    rigid_body_markers : bool
+        Also keep ``Rigid Body Marker`` positions (the solved, expected marker positions of a
+        rigid body); their labels get the suffix ``" [rigid body]"``. Default False.
+    label_prefix : str or sequence of str, optional
+        After the selection above, keep only labels starting with one of these prefixes.
+    length_units : str, optional
+        Units of the positions when the file has no ``Length Units`` entry (``"Millimeters"``,
+        ``"mm"``, ...). When the file has one, it must agree.
+    partial_last_row : {"drop", "error"}
+        What to do with a last row having fewer cells than the header (a truncated file).
+
+    Returns
+    -------
+    MarkerTrajectory
+        ``times (T,)`` s as in the file (need not start at 0), ``positions (T, K, 3)`` m in
+        Motive's coordinate space (usually global, y up), labels as in the ``Name`` row.
+        ``source`` holds the header entries (``format_version``, ``export_frame_rate`` Hz,
+        ``capture_frame_rate`` Hz, ``original_units``...), ``first_frame``, ``last_frame``,
+        ``frame_gaps``, ``has_timecode``, the marker ``ids``, and the counts ``missing_cells``,
+        ``empty_frames``, ``partial_triplets``, ``dropped_partial_rows``, ``skipped_columns``.
+
+    Raises
+    ------
+    DataFileError
+        No header information, missing ``Type``/``Name``/column-header rows, an unknown length
+        unit, a malformed or truncated row, time not strictly increasing.
+    ConfigurationError
+        A bad option, an unknown marker set, or a selection that keeps no marker.
+    """
+    p = Path(path)
+    if partial_last_row not in ("drop", "error"):
+        raise ConfigurationError(
+            f"partial_last_row must be 'drop' or 'error', got {partial_last_row!r}"
+        )
+    if isinstance(marker_sets, str):
+        marker_sets = [marker_sets]
+    prefixes: tuple[str, ...] | None
+    if label_prefix is None:
+        prefixes = None
+    elif isinstance(label_prefix, str):
+        prefixes = (label_prefix,)
+    else:
+        prefixes = tuple(label_prefix)
+    try:
+        with open(p, newline="", encoding="utf-8-sig") as fh:
+            rows = list(csv.reader(fh))
+    except FileNotFoundError as err:
+        raise DataFileError(f"marker file {str(p)!r} does not exist") from err
+    except (OSError, UnicodeDecodeError, csv.Error) as err:
+        raise DataFileError(f"{p}: cannot read as CSV text ({err})") from err
+
+    # ---- line 1: the header information --------------------------------------------------
+    if not rows or not rows[0] or rows[0][0].strip() != "Format Version":
+        first = rows[0][:4] if rows else []
+        raise DataFileError(
+            f"{p}: line 1 must start with 'Format Version' (the Motive header information), got "
+            f"{first!r}. Re-export the take from Motive with the 'Header information' export "
+            "option turned on (and 'Markers' included)."
+        )
+    head = [c.strip() for c in rows[0]]
+    meta = {head[i]: head[i + 1] for i in range(0, len(head) - 1, 2) if head[i]}
+    version = meta.get("Format Version", "")
+    try:
+        float(version)
+    except ValueError as err:
+        raise DataFileError(
+            f"{p}: line 1: Format Version must be a number, got {version!r}"
+        ) from err
+    if version not in MOTIVE_FORMAT_VERSIONS:
+        log.warning(
+            "%s: Motive CSV format version %s is outside the tested %s..%s; reading it anyway",
+            p,
+            version,
+            MOTIVE_FORMAT_VERSIONS[0],
+            MOTIVE_FORMAT_VERSIONS[-1],
+        )
+    file_units = meta.get("Length Units")
+    units = file_units if file_units else length_units
+    if units is None:
+        raise DataFileError(
+            f"{p}: line 1 has no 'Length Units' entry; pass length_units= (e.g. 'Millimeters')"
+        )
+    if units.lower() not in LENGTH_UNITS:
+        raise DataFileError(
+            f"{p}: line 1: Length Units {units!r} is not known; expected one of Meters, "
+            "Centimeters, Millimeters"
+        )
+    if (
+        file_units
+        and length_units
+        and LENGTH_UNITS.get(length_units.lower()) != LENGTH_UNITS[file_units.lower()]
+    ):
+        raise ConfigurationError(
+            f"length_units={length_units!r} disagrees with the file's Length Units {file_units!r}"
+        )
+    scale = LENGTH_UNITS[units.lower()]
+
+    # ---- the column header row ("Frame,Time (Seconds),...") and the labelled rows ---------
+    hdr_index = None
+    for i in range(1, min(len(rows), _MAX_HEADER_ROWS)):
+        if rows[i] and rows[i][0].strip().lower() == "frame":
+            hdr_index = i
+            break
+    if hdr_index is None:
+        raise DataFileError(
+            f"{p}: no column header row starting with 'Frame' in the first {_MAX_HEADER_ROWS} "
+            "lines; re-export with the 'Header information' export option on"
+        )
+    hdr = [c.strip() for c in rows[hdr_index]]
+    n_lead = 0
+    while n_lead < len(hdr) and hdr[n_lead].lower() in _LEAD_NAMES:
+        n_lead += 1
+    if n_lead < 2 or not hdr[1].lower().startswith("time"):
+        raise DataFileError(
+            f"{p}: line {hdr_index + 1}: column header must start with 'Frame,Time (Seconds)', "
+            f"got {hdr[:3]!r}"
+        )
+    has_timecode = any(c.lower() == "timecode" for c in hdr[:n_lead])
+    labelled: dict[str, list[str]] = {}
+    for i in range(1, hdr_index - 1):
+        lab = _lead_label(rows[i], n_lead).lower()
+        if lab in _HEADER_LABELS and lab not in labelled:
+            labelled[lab] = rows[i]
+    for need in ("type", "name"):
+        if need not in labelled:
+            raise DataFileError(
+                f"{p}: no '{need.capitalize()}' header row above line {hdr_index + 1}; "
+                "re-export with the 'Header information' export option on"
+            )
+    kind_row = rows[hdr_index - 1]
+    if _lead_label(kind_row, n_lead).lower() in _HEADER_LABELS:
+        raise DataFileError(
+            f"{p}: line {hdr_index}: expected the data-kind row (Position/Rotation/...) just "
+            "above the column header"
+        )
+    ncols = len(hdr)
+    while ncols > n_lead and hdr[ncols - 1] == "" and _cell(kind_row, ncols - 1) == "":
+        ncols -= 1  # a trailing comma on the header row
+
+    # ---- columns -> markers ---------------------------------------------------------------
+    types, names = labelled["type"], labelled["name"]
+    ids, parents = labelled.get("id", []), labelled.get("parent", [])
+    candidates: list[tuple[str, str, int, str, str]] = []  # label, type, column, id, parent
+    skipped: dict[str, int] = {}
+    j = n_lead
+    while j < ncols:
+        kind = _cell(kind_row, j)
+        typ = _cell(types, j)
+        if kind == "Position" and hdr[j] == "X":
+            name = _cell(names, j)
+            ok = (
+                j + 2 < ncols
+                and [hdr[j + 1], hdr[j + 2]] == ["Y", "Z"]
+                and all(_cell(kind_row, j + d) == "Position" for d in (1, 2))
+                and all(_cell(names, j + d) == name for d in (1, 2))
+            )
+            if not ok:
+                raise DataFileError(
+                    f"{p}: line {hdr_index + 1}: Position column {j + 1} ({name!r}) is not "
+                    "followed by its Y and Z columns"
+                )
+            if typ in ("Marker", "Rigid Body Marker"):
+                candidates.append((name, typ, j, _cell(ids, j), _cell(parents, j)))
+            else:
+                skipped[f"{typ} Position"] = skipped.get(f"{typ} Position", 0) + 3
+            j += 3
+            continue
+        key = f"{typ} {kind}".strip() or "unnamed"
+        skipped[key] = skipped.get(key, 0) + 1
+        j += 1
+
+    available_sets = sorted({c[0].split(":", 1)[0] for c in candidates if ":" in c[0]})
+    if marker_sets is not None:
+        unknown = [s for s in marker_sets if s not in available_sets]
+        if unknown:
+            raise ConfigurationError(
+                f"marker_sets {unknown!r} not found in {p}; marker sets there: {available_sets}"
+            )
+    chosen: list[tuple[str, str, int, str, str]] = []
+    for name, typ, col, mid, parent in candidates:
+        is_unlabeled = name.startswith("Unlabeled")
+        if typ == "Rigid Body Marker":
+            if not rigid_body_markers:
+                continue
+            label = name + _RIGID_BODY_MARKER_SUFFIX
+        else:
+            label = name
+        if is_unlabeled:
+            if not unlabeled:
+                continue
+        elif marker_sets is not None and name.split(":", 1)[0] not in marker_sets:
+            continue
+        if prefixes is not None and not label.startswith(prefixes):
+            continue
+        chosen.append((label, typ, col, mid, parent))
+    if not chosen:
+        raise ConfigurationError(
+            f"the marker selection (marker_sets={marker_sets!r}, unlabeled={unlabeled}, "
+            f"rigid_body_markers={rigid_body_markers}, label_prefix={label_prefix!r}) keeps no "
+            f"marker of {p}; markers there: {[c[0] for c in candidates][:20]}"
+        )
+    labels = [c[0] for c in chosen]
+    if len(set(labels)) != len(labels):
+        dup = next(lab for lab in labels if labels.count(lab) > 1)
+        raise DataFileError(f"{p}: marker {dup!r} appears in more than one column group")
+
+    # ---- data rows ------------------------------------------------------------------------
+    data_rows = rows[hdr_index + 1 :]
+    last_nonempty = len(data_rows) - 1
+    while last_nonempty >= 0 and not any(c.strip() for c in data_rows[last_nonempty]):
+        last_nonempty -= 1
+    times: list[float] = []
+    frames: list[int] = []
+    values: list[list[float]] = []
+    dropped_partial = 0
+    blank_rows = 0
+    nan = math.nan
+    for r, row in enumerate(data_rows[: last_nonempty + 1]):
+        line = hdr_index + 2 + r
+        if not any(c.strip() for c in row):
+            blank_rows += 1
+            continue
+        if len(row) < ncols:
+            if r == last_nonempty and partial_last_row == "drop":
+                dropped_partial += 1
+                log.warning(
+                    "%s: line %d has %d of %d cells (file truncated?); dropping that last row",
+                    p,
+                    line,
+                    len(row),
+                    ncols,
+                )
+                continue
+            raise DataFileError(
+                f"{p}: line {line} has {len(row)} cells but the column header has {ncols} "
+                "(truncated row)"
+            )
+        if len(row) > ncols and any(c.strip() for c in row[ncols:]):
+            raise DataFileError(
+                f"{p}: line {line} has {len(row)} cells but the column header has {ncols}; "
+                "the number of markers changed mid-file (re-export the take in one piece)"
+            )
+        try:
+            frame = int(float(row[0]))
+            t = float(row[1])
+        except ValueError as err:
+            raise DataFileError(
+                f"{p}: line {line}: frame and time must be numbers, got {row[:2]!r}"
+            ) from err
+        if not math.isfinite(t):
+            raise DataFileError(f"{p}: line {line} (frame {frame}): time must be finite, got {t!r}")
+        if times and t <= times[-1]:
+            raise DataFileError(
+                f"{p}: line {line}: time goes backwards or repeats at frame {frame}: {t!r} s "
+                f"after {times[-1]!r} s (frame {frames[-1]})"
+            )
+        vals: list[float] = []
+        for label, _typ, col, _mid, _par in chosen:
+            for d in range(3):
+                c = row[col + d].strip()
+                if c == "":
+                    vals.append(nan)
+                    continue
+                try:
+                    v = float(c)
+                except ValueError as err:
+                    raise DataFileError(
+                        f"{p}: line {line}, column {col + d + 1} ({label!r} {'XYZ'[d]}): "
+                        f"not a number: {c!r}"
+                    ) from err
+                if math.isinf(v):
+                    raise DataFileError(
+                        f"{p}: line {line}, column {col + d + 1} ({label!r}): infinite value {c!r}"
+                    )
+                vals.append(v)
+        times.append(t)
+        frames.append(frame)
+        values.append(vals)
+
+    k = len(chosen)
+    positions = np.array(values, dtype=float).reshape(len(times), k, 3) * scale
+    nan_mask = np.isnan(positions)
+    partial = nan_mask.any(axis=2) & ~nan_mask.all(axis=2)
+    n_partial = int(partial.sum())
+    if n_partial:
+        positions[partial] = np.nan
+        log.warning("%s: %d markers had only some of X, Y, Z; made missing", p, n_partial)
+    missing = np.isnan(positions[:, :, 0])
+    frame_arr = np.array(frames, dtype=np.int64)
+    source: dict[str, Any] = {
+        "file": str(p),
+        "format": "motive-csv",
+        "format_version": version,
+        "take_name": meta.get("Take Name", ""),
+        "capture_frame_rate": _float_meta(meta, "Capture Frame Rate", p),
+        "export_frame_rate": _float_meta(meta, "Export Frame Rate", p),
+        "capture_start_time": meta.get("Capture Start Time", ""),
+        "total_frames_in_take": _int_meta(meta, "Total Frames in Take", p),
+        "total_exported_frames": _int_meta(meta, "Total Exported Frames", p),
+        "rotation_type": meta.get("Rotation Type", ""),
+        "coordinate_space": meta.get("Coordinate Space", ""),
+        "original_units": units,
+        "length_scale_to_m": scale,
+        "has_timecode": has_timecode,
+        "first_frame": int(frame_arr[0]) if frames else None,
+        "last_frame": int(frame_arr[-1]) if frames else None,
+        "frame_gaps": int((np.diff(frame_arr) > 1).sum()) if len(frames) > 1 else 0,
+        "ids": {c[0]: c[3] for c in chosen},
+        "marker_types": {c[0]: c[1] for c in chosen},
+        "missing_cells": int(missing.sum()),
+        "empty_frames": int(missing.all(axis=1).sum()) if k else 0,
+        "partial_triplets": n_partial,
+        "dropped_partial_rows": dropped_partial,
+        "blank_rows": blank_rows,
+        "skipped_columns": skipped,
+    }
+    if parents:
+        source["parents"] = {c[0]: c[4] for c in chosen}
+    declared = source["total_exported_frames"]
+    if declared is not None and declared != len(times):
+        log.warning(
+            "%s: header declares %d exported frames but %d were read", p, declared, len(times)
+        )
+    return MarkerTrajectory(np.array(times), positions, labels, source)
