@@ -1,6 +1,73 @@
 """Learned inverse models (torch): the DDCA cascade and the MLP baseline.
 
-Depends only on the domain types of :mod:`ctcr_est`; filled in by the learning work (issue #5).
+Depends only on the domain types of :mod:`ctcr_est` (errors, robot, configuration).
+
+>>> from learn import TrainingData, train_ddca, save_checkpoint, load_checkpoint
+>>> model = train_ddca([ds1, ds2], robot=robot, mode="transfer_opt")   # doctest: +SKIP
+>>> model.predict(markers, q)            # (50, 2) N/m, last cascade   # doctest: +SKIP
+>>> fast = model.predictor(); fast(markers, q)                          # doctest: +SKIP
 """
 
-__all__: list[str] = []
+from __future__ import annotations
+
+from .adapt import adapt
+from .checkpoint import (
+    FORMAT,
+    FORMAT_VERSION,
+    load_checkpoint,
+    read_checkpoint_metadata,
+    save_checkpoint,
+)
+from .features import (
+    ENCODINGS,
+    check_inputs,
+    encode,
+    encode_q,
+    encoding_width,
+    invariant_features,
+    raw_features,
+)
+from .models import DDCA, MLP, Cascade, ForceModel, NetworkOptions, Normalization, Predictor
+from .train import (
+    TrainingData,
+    TrainingDivergedError,
+    TrainingOptions,
+    extend_ddca,
+    marker_layout_dict,
+    profile_error,
+    profile_rms,
+    train_ddca,
+    train_mlp,
+)
+
+__all__ = [
+    "DDCA",
+    "ENCODINGS",
+    "FORMAT",
+    "FORMAT_VERSION",
+    "MLP",
+    "Cascade",
+    "ForceModel",
+    "NetworkOptions",
+    "Normalization",
+    "Predictor",
+    "TrainingData",
+    "TrainingDivergedError",
+    "TrainingOptions",
+    "adapt",
+    "check_inputs",
+    "encode",
+    "encode_q",
+    "encoding_width",
+    "extend_ddca",
+    "invariant_features",
+    "load_checkpoint",
+    "marker_layout_dict",
+    "profile_error",
+    "profile_rms",
+    "raw_features",
+    "read_checkpoint_metadata",
+    "save_checkpoint",
+    "train_ddca",
+    "train_mlp",
+]

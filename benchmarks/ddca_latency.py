@@ -1,0 +1,111 @@
+"""DDCA inference latency: single-sample median/p95 and batched throughput, one CPU thread.
+
+A 3-cascade DDCA (480 hidden units per cascade, K = 12 markers, the paper_2tube robot, raw
+encoding; weights from a 2-epoch fit to synthetic data -- latency does not depend on the values)
+is timed
+
+* batch 1, input validation included (shape and finiteness of markers (K, 3) and q (2m,)):
+  ``ForceModel.predict`` (torch eager, ``inference_mode``) and ``Predictor.__call__`` (the frozen
+  weights as numpy matrix products); also the invariant encoding through the numpy path;
+* batched throughput (samples/s) of ``ForceModel.predict_all`` at batch 256 and 4096.
+
+Prints figures, never pass/fail. Run: ``python benchmarks/ddca_latency.py [--repeats 3000]``.
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")  # one BLAS thread for numpy, before numpy is imported
+
+import argparse  # noqa: E402
+import platform  # noqa: E402
+import time  # noqa: E402
+from collections.abc import Callable  # noqa: E402
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+import ctcr_est as ce  # noqa: E402
+from learn import ForceModel, NetworkOptions, TrainingData, TrainingOptions, train_ddca  # noqa: E402
+
+K = 12
+
+
+def synthetic(n: int, seed: int) -> TrainingData:
+    rng = np.random.default_rng(seed)
+    q = np.concatenate([rng.uniform(0, 1.5, (n, 2)), np.zeros((n, 2))], 1)
+    t = np.linspace(0, 0.18, K + 1)[1:]
+    bend = rng.normal(size=(n, 2, 1))  # a curved, slightly non-planar backbone (1/m)
+    markers = np.stack(
+        [0.5 * bend[:, 0] * t**2, 0.5 * bend[:, 1] * t**3, np.broadcast_to(t, (n, K))], -1
+    )
+    f = rng.normal(size=(n, 50, 2)) * 0.1
+    return TrainingData(markers, q, f)
+
+
+def build(encoding: str) -> ForceModel:
+    robot = ce.load_robot("paper_2tube")
+    sets = [synthetic(64, k) for k in range(3)]
+    return train_ddca(
+        sets,
+        robot=robot,
+        mode="transfer",
+        network=NetworkOptions(hidden=480, encoding=encoding),
+        training=TrainingOptions(max_epochs=2, progress=False, num_threads=1),
+    )
+
+
+def timed(fn: Callable[[], object], repeats: int) -> np.ndarray:
+    for _ in range(min(200, repeats)):
+        fn()
+    out = np.empty(repeats)
+    clock = time.perf_counter_ns
+    for i in range(repeats):
+        t0 = clock()
+        fn()
+        out[i] = clock() - t0
+    return out * 1e-3  # microseconds
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--repeats", type=int, default=3000)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    print(f"# DDCA latency, 3 cascades x 480 units, K = {K}, m = 2, one thread")
+    print(
+        f"# machine: {platform.processor() or platform.machine()}, python "
+        f"{platform.python_version()}, torch {torch.__version__}, numpy {np.__version__}"
+    )
+    model = build("raw")
+    inv = build("invariant")
+    data = synthetic(4096, 99)
+    mk, q = data.markers[0], data.q[0]
+    fast, fast_inv = model.predictor(), inv.predictor()
+    np.testing.assert_allclose(fast(mk, q), model.predict(mk, q), atol=1e-4)
+
+    rows = [
+        ("torch eager, ForceModel.predict", timed(lambda: model.predict(mk, q), args.repeats)),
+        ("numpy, Predictor (raw)", timed(lambda: fast(mk, q), args.repeats)),
+        ("numpy, Predictor (invariant)", timed(lambda: fast_inv(mk, q), args.repeats)),
+    ]
+    base = float(np.median(rows[0][1]))
+    print("\n| batch 1, checks included | median (ms) | p95 (ms) | speed-up vs torch |")
+    print("|---|---:|---:|---:|")
+    for name, us in rows:
+        med, p95 = np.median(us), np.percentile(us, 95)
+        print(f"| {name} | {med / 1e3:.4f} | {p95 / 1e3:.4f} | {base / med:.1f}x |")
+
+    print("\n| batched, torch eager | batch | samples/s |")
+    print("|---|---:|---:|")
+    for batch in (256, 4096):
+        x_mk, x_q = data.markers[:batch], data.q[:batch]
+        reps = max(5, 20000 // batch)
+        us = timed(lambda m=x_mk, c=x_q, b=batch: model.predict_all(m, c, batch_size=b), reps)
+        print(f"| predict_all (all cascades) | {batch} | {batch / (np.median(us) * 1e-6):,.0f} |")
+
+
+if __name__ == "__main__":
+    main()

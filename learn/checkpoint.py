@@ -1,0 +1,373 @@
+"""Checkpoints: one safetensors file holding the weights, the statistics and the metadata.
+
+Layout of ``NAME.safetensors`` (written atomically, never pickled):
+
+tensors
+    ``net.<state-dict key>`` -- the network weights (``net.cascades.<n>.hidden.weight``, ...,
+    or ``net.layers.<k>.weight``, ``net.out.weight`` for an MLP), in the model dtype;
+    ``norm.x_mean``, ``norm.x_std`` (d,) and ``norm.y_mean`` (P,) -- float64 normalisation
+    statistics; ``residual.mean`` (n_outputs, P) and ``residual.cov`` (n_outputs, P, P) --
+    float64 validation residual statistics of every output (every cascade), flat in the
+    row-major order of the ``(n_s, c)`` profile, ``[f_1(s_0), f_2(s_0), f_1(s_1), ...]``, in N/m
+    and (N/m)^2; the full ``P x P`` covariance (100 x 100 for the body profile), ``ddof = 1``.
+header metadata
+    one key, ``"ctcr_est"``, a JSON document: ``format`` (``"ctcr-est/learned-model"``),
+    ``format_version``, ``architecture`` (kind, n_cascades, hidden sizes, input/output widths,
+    cascade input widths, encoding, target frame, n_s, components, dtype), ``normalization``
+    (``y_scale``), ``robot`` (``robot.to_dict()`` and ``robot.hash``), ``marker_layout``,
+    ``scenario``, ``network`` options, ``training`` (options, mode, dataset names and sizes),
+    ``history`` (per trained network/cascade: losses per epoch, validation errors), ``residual``
+    (description of the residual tensors) and ``versions`` (ctcr-est, torch, numpy,
+    safetensors, python).
+
+:func:`read_checkpoint_metadata` reads only the JSON.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import platform
+import struct
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import safetensors
+import safetensors.torch
+import torch
+
+from ctcr_est._io import atomic_write_bytes
+from ctcr_est.errors import CheckpointMismatchError, ConfigurationError, CtcrError, DataFileError
+from ctcr_est.robot import Robot
+
+from .models import DDCA, MLP, Cascade, ForceModel, NetworkOptions, Normalization
+
+__all__ = [
+    "FORMAT",
+    "FORMAT_VERSION",
+    "load_checkpoint",
+    "read_checkpoint_metadata",
+    "save_checkpoint",
+]
+
+FORMAT = "ctcr-est/learned-model"
+FORMAT_VERSION = 1
+_META_KEY = "ctcr_est"
+_MAX_HEADER = 100_000_000
+
+
+def _versions() -> dict[str, str]:
+    try:
+        from importlib.metadata import version
+
+        pkg = version("ctcr-est")
+    except Exception:  # noqa: BLE001 - not installed as a distribution
+        pkg = "unknown"
+    return {
+        "ctcr_est": pkg,
+        "torch": torch.__version__,
+        "numpy": np.__version__,
+        "safetensors": safetensors.__version__,
+        "python": platform.python_version(),
+    }
+
+
+def _architecture(model: ForceModel) -> dict[str, Any]:
+    net = model.net
+    arch: dict[str, Any] = {
+        "kind": model.kind,
+        "n_inputs": net.n_inputs,
+        "n_outputs": net.n_outputs,
+        "n_s": model.n_s,
+        "n_components": model.n_components,
+        "n_markers": model.n_markers,
+        "n_tubes": model.n_tubes,
+        "encoding": model.network.encoding,
+        "target_frame": model.network.target_frame,
+        "dtype": model.network.dtype,
+    }
+    if isinstance(net, DDCA):
+        arch["n_cascades"] = net.n_cascades
+        layers = [c.hidden for c in net.cascades if isinstance(c, Cascade)]
+        arch["hidden_sizes"] = [lin.out_features for lin in layers]
+        arch["cascade_inputs"] = [lin.in_features for lin in layers]
+    else:
+        arch["n_cascades"] = 0
+        arch["depth"] = net.depth
+        arch["hidden_sizes"] = [lin.out_features for lin in net.layers]
+    return arch
+
+
+def _json_safe(obj: Any) -> Any:
+    """Replace non-finite floats (JSON has none) by None, recursively."""
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, dict):
+        return {k: _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_json_safe(v) for v in obj]
+    return obj
+
+
+def save_checkpoint(model: ForceModel, path: str | os.PathLike[str]) -> Path:
+    """Write ``model`` to ``path`` (``.safetensors`` appended if missing), atomically.
+
+    Parameters
+    ----------
+    model : ForceModel
+    path : str or path-like
+
+    Returns
+    -------
+    Path
+        The file written.
+    """
+    if not isinstance(model, ForceModel):
+        raise ConfigurationError(f"save_checkpoint needs a ForceModel, got {type(model).__name__}")
+    target = Path(path)
+    if target.suffix != ".safetensors":
+        target = target.with_name(target.name + ".safetensors")
+    tensors: dict[str, torch.Tensor] = {
+        f"net.{k}": v.detach().cpu().contiguous() for k, v in model.net.state_dict().items()
+    }
+
+    def f64(a: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(np.ascontiguousarray(a, dtype=np.float64))
+
+    tensors["norm.x_mean"] = f64(model.norm.x_mean)
+    tensors["norm.x_std"] = f64(model.norm.x_std)
+    tensors["norm.y_mean"] = f64(model.norm.y_mean)
+    tensors["residual.mean"] = f64(model.residual_mean)
+    tensors["residual.cov"] = f64(model.residual_cov)
+    meta = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "architecture": _architecture(model),
+        "normalization": {"y_scale": model.norm.y_scale},
+        "robot": {"config": model.robot.to_dict(), "hash": model.robot.hash},
+        "marker_layout": model.marker_layout,
+        "scenario": model.scenario,
+        "network": model.network.to_dict(),
+        "training": model.training,
+        "history": model.history,
+        "residual": {
+            "mean": "residual.mean, (n_outputs, P), N/m",
+            "cov": "residual.cov, (n_outputs, P, P), (N/m)^2, ddof=1",
+            "order": "row-major (n_s, c): [f_1(s_0), f_2(s_0), f_1(s_1), ...]",
+            "outputs": "one row per cascade (DDCA) or one row (MLP)",
+            "split": "validation split of the last training dataset",
+        },
+        "versions": _versions(),
+    }
+    try:
+        text = json.dumps(_json_safe(meta), allow_nan=False)
+    except (TypeError, ValueError) as err:
+        raise ConfigurationError(f"checkpoint metadata is not JSON-serialisable: {err}") from err
+    data = safetensors.torch.save(tensors, metadata={_META_KEY: text})
+    return atomic_write_bytes(target, data)
+
+
+def _read(path: str | os.PathLike[str]) -> tuple[bytes, dict[str, Any]]:
+    p = Path(path)
+    try:
+        data = p.read_bytes()
+    except FileNotFoundError as err:
+        raise DataFileError(f"checkpoint {str(p)!r} does not exist") from err
+    except OSError as err:
+        raise DataFileError(f"checkpoint {str(p)!r} cannot be read: {err}") from err
+    if len(data) < 8:
+        raise DataFileError(f"checkpoint {str(p)!r} is truncated ({len(data)} bytes)")
+    (n,) = struct.unpack("<Q", data[:8])
+    if n > min(_MAX_HEADER, len(data) - 8):
+        raise DataFileError(
+            f"checkpoint {str(p)!r} is truncated or not a safetensors file "
+            f"(header of {n} bytes, file of {len(data)})"
+        )
+    try:
+        header = json.loads(data[8 : 8 + n])
+        text = header["__metadata__"][_META_KEY]
+        meta = json.loads(text)
+    except (ValueError, KeyError, TypeError) as err:
+        raise DataFileError(
+            f"checkpoint {str(p)!r} has no readable ctcr-est metadata: {err}"
+        ) from err
+    if not isinstance(meta, dict):
+        raise DataFileError(f"checkpoint {str(p)!r}: metadata is not a JSON object")
+    return data, meta
+
+
+def read_checkpoint_metadata(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """The JSON metadata of a checkpoint, without building the model.
+
+    Raises
+    ------
+    DataFileError
+        Missing, truncated or malformed file.
+    """
+    return _read(path)[1]
+
+
+def _values_match(a: Any, b: Any) -> bool:
+    if isinstance(a, bool) or isinstance(b, bool):
+        return a == b
+    if isinstance(a, (int, float)) and isinstance(b, (int, float)):
+        return math.isclose(a, b, rel_tol=1e-9, abs_tol=1e-12)
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
+        return len(a) == len(b) and all(_values_match(x, y) for x, y in zip(a, b))
+    if isinstance(a, Mapping) and isinstance(b, Mapping):
+        return set(a) == set(b) and all(_values_match(a[k], b[k]) for k in a)
+    return a == b
+
+
+def _check_layout(stored: dict[str, Any], wanted: Mapping[str, Any] | int) -> None:
+    if isinstance(wanted, int) and not isinstance(wanted, bool):
+        if wanted != stored.get("K"):
+            raise CheckpointMismatchError(
+                f"trained for K={stored.get('K')!r} markers, asked for K={wanted}"
+            )
+        return
+    if not isinstance(wanted, Mapping):
+        raise ConfigurationError(f"marker_layout must be a dict or an int, got {wanted!r}")
+    want = json.loads(json.dumps(dict(wanted)))
+    for key in sorted(set(stored) | set(want)):
+        if key not in stored or key not in want or not _values_match(stored[key], want[key]):
+            raise CheckpointMismatchError(
+                f"marker layout mismatch on {key!r}: checkpoint has "
+                f"{stored.get(key, '<missing>')!r}, asked for {want.get(key, '<missing>')!r}"
+            )
+
+
+def load_checkpoint(
+    path: str | os.PathLike[str],
+    robot: Robot | None = None,
+    marker_layout: Mapping[str, Any] | int | None = None,
+) -> ForceModel:
+    """Rebuild a :class:`~learn.models.ForceModel` from a checkpoint (weights only, no pickle).
+
+    Parameters
+    ----------
+    path : str or path-like
+        A file written by :func:`save_checkpoint`.
+    robot : Robot, optional
+        When given, its hash must equal the checkpoint's (the name does not matter).
+    marker_layout : dict or int, optional
+        When given, must equal the stored layout (an int compares only ``K``).
+
+    Returns
+    -------
+    ForceModel
+        On the CPU, in eval mode; ``model.robot`` is the stored robot.
+
+    Raises
+    ------
+    DataFileError
+        Missing, truncated or corrupt file, or weights that do not fit the stored architecture.
+    CheckpointMismatchError
+        Another format or version, another robot, another marker layout.
+    """
+    data, meta = _read(path)
+    where = f"checkpoint {str(path)!r}"
+    if meta.get("format") != FORMAT:
+        raise CheckpointMismatchError(f"{where}: format {meta.get('format')!r} is not {FORMAT!r}")
+    if meta.get("format_version") != FORMAT_VERSION:
+        raise CheckpointMismatchError(
+            f"{where}: format_version {meta.get('format_version')!r} is not supported "
+            f"(this ctcr-est reads {FORMAT_VERSION})"
+        )
+    try:
+        stored_robot = Robot.from_dict(meta["robot"]["config"], origin=f"{where} robot")
+        stored_hash = meta["robot"]["hash"]
+        arch = meta["architecture"]
+        layout = dict(meta["marker_layout"])
+        network = NetworkOptions.from_dict(meta["network"], origin=f"{where} network")
+        y_scale = float(meta["normalization"]["y_scale"])
+    except (KeyError, TypeError, ValueError) as err:
+        raise DataFileError(f"{where}: incomplete metadata ({err!r})") from err
+    if stored_robot.hash != stored_hash:
+        raise DataFileError(
+            f"{where}: stored robot parameters hash to {stored_robot.hash}, header says "
+            f"{stored_hash} (corrupt metadata)"
+        )
+    if robot is not None:
+        if not isinstance(robot, Robot):
+            raise ConfigurationError(f"robot must be a Robot, got {type(robot).__name__}")
+        if robot.hash != stored_hash:
+            raise CheckpointMismatchError(
+                f"{where} was trained for robot {stored_robot.name!r} (hash {stored_hash}), "
+                f"not for robot {robot.name!r} (hash {robot.hash})"
+            )
+    if marker_layout is not None:
+        try:
+            _check_layout(layout, marker_layout)
+        except CheckpointMismatchError as err:
+            raise CheckpointMismatchError(f"{where}: {err}") from err
+    try:
+        tensors = safetensors.torch.load(data)
+    except Exception as err:  # noqa: BLE001 - SafetensorError is not exported portably
+        raise DataFileError(f"{where} is truncated or corrupt: {err}") from err
+    try:
+        net = _build(arch, network)
+        state = {k[4:]: v for k, v in tensors.items() if k.startswith("net.")}
+        net.load_state_dict(state, strict=True)
+        norm = Normalization(
+            x_mean=tensors["norm.x_mean"].numpy().copy(),
+            x_std=tensors["norm.x_std"].numpy().copy(),
+            y_mean=tensors["norm.y_mean"].numpy().copy(),
+            y_scale=y_scale,
+        )
+        residual_mean = tensors["residual.mean"].numpy().copy()
+        residual_cov = tensors["residual.cov"].numpy().copy()
+        model = ForceModel(
+            kind=arch["kind"],
+            net=net,
+            norm=norm,
+            network=network,
+            robot=stored_robot,
+            n_markers=int(arch["n_markers"]),
+            n_tubes=int(arch["n_tubes"]),
+            n_s=int(arch["n_s"]),
+            marker_layout=layout,
+            scenario=meta.get("scenario") or {},
+            history=meta.get("history") or [],
+            residual_mean=residual_mean,
+            residual_cov=residual_cov,
+            training=meta.get("training") or {},
+        )
+    except (KeyError, RuntimeError, TypeError, ValueError) as err:
+        if isinstance(err, CtcrError) and not isinstance(err, ConfigurationError):
+            raise
+        raise DataFileError(f"{where}: weights do not fit the stored architecture: {err}") from err
+    if model.norm.x_mean.shape != (net.n_inputs,) or model.residual_cov.shape != (
+        model.n_outputs,
+        model.n_profile,
+        model.n_profile,
+    ):
+        raise DataFileError(f"{where}: statistics have the wrong shapes")
+    for name, arr in (
+        ("norm.x_mean", norm.x_mean),
+        ("norm.x_std", norm.x_std),
+        ("norm.y_mean", norm.y_mean),
+    ):
+        if not np.isfinite(arr).all():
+            raise DataFileError(f"{where}: {name} holds non-finite values")
+    return model
+
+
+def _build(arch: Mapping[str, Any], network: NetworkOptions) -> DDCA | MLP:
+    dtype = network.torch_dtype
+    d, P = int(arch["n_inputs"]), int(arch["n_outputs"])
+    hidden = [int(h) for h in arch["hidden_sizes"]]
+    if arch["kind"] == "ddca":
+        net = DDCA(d, P, network.hidden)
+        for k, h in enumerate(hidden):
+            c = Cascade(net.cascade_input_width(k), h, P).to(dtype)
+            net.append(c)
+        return net.to(dtype)
+    if arch["kind"] == "mlp":
+        if len(set(hidden)) != 1:
+            raise ValueError(f"MLP hidden sizes must be equal, got {hidden}")
+        return MLP(d, P, len(hidden), hidden[0]).to(dtype)
+    raise ValueError(f"unknown architecture kind {arch['kind']!r}")

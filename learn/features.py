@@ -1,0 +1,253 @@
+"""Input encodings of (markers, q) for the learned models.
+
+Two encodings, both vectorised over a leading batch dimension and written once for numpy and
+torch (the array type in is the array type out):
+
+``"raw"`` (the seed paper's)
+    The flattened marker positions ``(x_1, y_1, z_1, ..., x_K, y_K, z_K)`` in the robot base
+    frame (m) followed by the configuration encoding. Width ``3 K + 3 m``.
+
+``"invariant"``
+    Features of the marker polyline that do not change when every marker is moved by one rigid
+    motion (rotation and translation), followed by the configuration encoding. With the segment
+    vectors ``e_k = p_{k+1} - p_k`` (``k = 1..K-1``):
+
+    * segment lengths ``|e_k|`` (m), ``K - 1`` values;
+    * discrete curvatures ``kappa_k = theta_k / (0.5 (|e_k| + |e_{k+1}|))`` (1/m), with the
+      turning angle ``theta_k = atan2(|e_k x e_{k+1}|, e_k . e_{k+1})``, ``K - 2`` values;
+    * torsion pairs ``(kappa_k kappa_{k+1} cos phi_k, kappa_k kappa_{k+1} sin phi_k)`` (1/m^2),
+      where ``phi_k`` is the signed dihedral angle between the osculating planes of
+      ``(e_k, e_{k+1})`` and ``(e_{k+1}, e_{k+2})``, ``2 (K - 3)`` values. Weighting by the
+      curvatures keeps them smooth and defined (zero) where the polyline is locally straight and
+      the dihedral angle is not.
+
+    Width ``(K - 1) + (K - 2) + 2 max(K - 3, 0) + 3 m``; needs ``K >= 3``. The torsion sign flips
+    under a reflection, so the encoding is invariant to proper rigid motions only.
+
+The configuration ``q = (alpha_1..alpha_m, beta_1..beta_m)`` is encoded as
+``(sin alpha_1..sin alpha_m, cos alpha_1..cos alpha_m, beta_1..beta_m)`` (beta in m), which is
+continuous across the 2 pi wrap of the rotations.
+
+Missing markers (NaN rows) are not handled here: any non-finite marker raises
+:class:`~ctcr_est.errors.MeasurementError`. Deciding what to do with missing markers (reject the
+frame, impute from the previous one, fall back to the optimisation estimator) is the estimator's
+job.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+import numpy as np
+import torch
+
+from ctcr_est.errors import ConfigurationError, MeasurementError
+
+__all__ = [
+    "ENCODINGS",
+    "Encoding",
+    "check_inputs",
+    "encode",
+    "encode_q",
+    "encoding_width",
+    "invariant_features",
+    "raw_features",
+]
+
+Encoding = Literal["raw", "invariant"]
+ENCODINGS: tuple[str, ...] = ("raw", "invariant")
+
+
+def _is_torch(x: Any) -> bool:
+    return isinstance(x, torch.Tensor)
+
+
+def check_inputs(
+    markers: Any, q: Any, n_markers: int | None = None, n_tubes: int | None = None
+) -> tuple[Any, Any]:
+    """Validate and batch marker positions and configurations.
+
+    Parameters
+    ----------
+    markers : array_like or torch.Tensor, shape (K, 3) or (n, K, 3)
+        Marker positions in the robot base frame (m). Must be finite.
+    q : array_like or torch.Tensor, shape (2m,) or (n, 2m)
+        Configurations, alpha (rad) then beta (m). Must be finite.
+    n_markers, n_tubes : int, optional
+        Expected ``K`` and ``m``; checked when given.
+
+    Returns
+    -------
+    markers : shape (n, K, 3)
+    q : shape (n, 2m)
+        Float arrays (numpy ``float64`` unless a torch tensor was passed, which is kept).
+
+    Raises
+    ------
+    MeasurementError
+        Wrong shapes, a batch size mismatch, or a non-finite marker or configuration entry.
+    """
+    if not _is_torch(markers):
+        try:
+            markers = np.asarray(markers, dtype=float)
+        except (TypeError, ValueError) as err:
+            raise MeasurementError(
+                f"markers must be a numeric array (K, 3), got {markers!r}"
+            ) from err
+    if not _is_torch(q):
+        try:
+            q = np.asarray(q, dtype=float)
+        except (TypeError, ValueError) as err:
+            raise MeasurementError(f"q must be a numeric array (2m,), got {q!r}") from err
+    if markers.ndim == 2:
+        markers = markers[None]
+    if q.ndim == 1:
+        q = q[None]
+    if markers.ndim != 3 or markers.shape[-1] != 3:
+        raise MeasurementError(
+            f"markers must have shape (K, 3) or (n, K, 3), got {tuple(markers.shape)}"
+        )
+    if q.ndim != 2 or q.shape[-1] % 2 or q.shape[-1] == 0:
+        raise MeasurementError(f"q must have shape (2m,) or (n, 2m), got {tuple(q.shape)}")
+    if markers.shape[0] != q.shape[0]:
+        raise MeasurementError(f"markers hold {markers.shape[0]} samples but q holds {q.shape[0]}")
+    if n_markers is not None and markers.shape[1] != n_markers:
+        raise MeasurementError(f"markers must hold K={n_markers} markers, got {markers.shape[1]}")
+    if n_tubes is not None and q.shape[1] != 2 * n_tubes:
+        raise MeasurementError(f"q must have 2m={2 * n_tubes} entries, got {q.shape[1]}")
+    _check_finite("markers", markers)
+    _check_finite("q", q)
+    return markers, q
+
+
+def _check_finite(name: str, x: Any) -> None:
+    ok = torch.isfinite(x) if _is_torch(x) else np.isfinite(x)
+    if not bool(ok.all()):
+        bad = (~ok).nonzero()
+        idx = tuple(int(v) for v in (bad[0] if _is_torch(x) else np.transpose(bad)[0]))
+        raise MeasurementError(
+            f"{name}{list(idx)} is not finite ({float(x[idx])!r}); missing markers (NaN rows) "
+            "must be handled before the learned model"
+        )
+
+
+def encode_q(q: Any) -> Any:
+    """Configuration encoding ``(sin alpha, cos alpha, beta)``.
+
+    Parameters
+    ----------
+    q : np.ndarray or torch.Tensor, shape (n, 2m)
+        alpha (rad) then beta (m).
+
+    Returns
+    -------
+    shape (n, 3m), same array type as ``q``.
+    """
+    m = q.shape[-1] // 2
+    alpha, beta = q[..., :m], q[..., m:]
+    if _is_torch(q):
+        return torch.cat([torch.sin(alpha), torch.cos(alpha), beta], dim=-1)
+    return np.concatenate([np.sin(alpha), np.cos(alpha), beta], axis=-1)
+
+
+def raw_features(markers: Any) -> Any:
+    """Flattened marker positions, shape (n, K, 3) -> (n, 3K), in m."""
+    return markers.reshape(markers.shape[0], -1)
+
+
+def invariant_features(markers: Any) -> Any:
+    """Rigid-motion-invariant polyline features (see the module docstring).
+
+    Parameters
+    ----------
+    markers : np.ndarray or torch.Tensor, shape (n, K, 3), K >= 3
+        Marker positions (m), ordered from base to tip.
+
+    Returns
+    -------
+    shape (n, (K-1) + (K-2) + 2 max(K-3, 0)): segment lengths (m), discrete curvatures (1/m),
+    curvature-weighted torsion pairs (1/m^2).
+
+    Raises
+    ------
+    MeasurementError
+        Fewer than 3 markers, or two consecutive markers at the same place.
+    """
+    t = _is_torch(markers)
+    K = markers.shape[1]
+    if K < 3:
+        raise MeasurementError(f"the invariant encoding needs K >= 3 markers, got K={K}")
+    e = markers[:, 1:, :] - markers[:, :-1, :]  # (n, K-1, 3)
+    length = _norm(e, t)  # (n, K-1)
+    if bool((length <= 1e-12).any()):
+        raise MeasurementError("two consecutive markers coincide: segment length 0 m")
+    c = _cross(e[:, :-1, :], e[:, 1:, :], t)  # (n, K-2, 3) binormal * |e_k||e_k+1| sin theta
+    dot = (e[:, :-1, :] * e[:, 1:, :]).sum(-1)
+    theta = (torch.atan2 if t else np.arctan2)(_norm(c, t), dot)
+    kappa = theta / (0.5 * (length[:, :-1] + length[:, 1:]))  # (n, K-2)
+    parts = [length, kappa]
+    if K >= 4:
+        c1, c2 = c[:, :-1, :], c[:, 1:, :]
+        # signed dihedral: atan2(|e_k+1| e_k . (c2), c1 . c2) up to positive factors
+        y = length[:, 1:-1] * (e[:, :-2, :] * c2).sum(-1)
+        x = (c1 * c2).sum(-1)
+        phi = (torch.atan2 if t else np.arctan2)(y, x)
+        w = kappa[:, :-1] * kappa[:, 1:]
+        cos, sin = (torch.cos, torch.sin) if t else (np.cos, np.sin)
+        parts += [w * cos(phi), w * sin(phi)]
+    return torch.cat(parts, dim=-1) if t else np.concatenate(parts, axis=-1)
+
+
+def _cross(a: Any, b: Any, t: bool) -> Any:
+    """Cross product over the last axis (np.cross is slow for small arrays)."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    parts = [a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0]
+    return torch.stack(parts, dim=-1) if t else np.stack(parts, axis=-1)
+
+
+def _norm(x: Any, t: bool) -> Any:
+    return torch.linalg.vector_norm(x, dim=-1) if t else np.sqrt((x * x).sum(-1))
+
+
+def encoding_width(encoding: str, n_markers: int, n_tubes: int) -> int:
+    """Number of features of ``encoding`` for ``K = n_markers`` and ``m = n_tubes``."""
+    _check_encoding(encoding)
+    K = n_markers
+    if encoding == "raw":
+        return 3 * K + 3 * n_tubes
+    return (K - 1) + (K - 2) + 2 * max(K - 3, 0) + 3 * n_tubes
+
+
+def _check_encoding(encoding: str) -> None:
+    if encoding not in ENCODINGS:
+        raise ConfigurationError(f"encoding must be one of {list(ENCODINGS)}, got {encoding!r}")
+
+
+def encode(markers: Any, q: Any, encoding: str = "raw", check: bool = True) -> Any:
+    """Encode markers and configurations as network inputs (not yet standardised).
+
+    Parameters
+    ----------
+    markers : array_like or torch.Tensor, shape (K, 3) or (n, K, 3)
+        Marker positions in the base frame (m), finite.
+    q : array_like or torch.Tensor, shape (2m,) or (n, 2m)
+        Configurations, alpha (rad) then beta (m).
+    encoding : {"raw", "invariant"}
+        See the module docstring.
+    check : bool
+        Validate shapes and finiteness (:func:`check_inputs`); pass False only for inputs that
+        were already checked.
+
+    Returns
+    -------
+    np.ndarray or torch.Tensor, shape (n, encoding_width(encoding, K, m))
+    """
+    _check_encoding(encoding)
+    if check:
+        markers, q = check_inputs(markers, q)
+    geo = raw_features(markers) if encoding == "raw" else invariant_features(markers)
+    qe = encode_q(q)
+    if _is_torch(geo):
+        return torch.cat([geo, qe.to(geo.dtype)], dim=-1)
+    return np.concatenate([geo, qe], axis=-1)
