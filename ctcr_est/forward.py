@@ -13,16 +13,18 @@ from .loads import GaussianLoads
 from .robot import Robot
 from .shape import Shape
 
-__all__ = ["solve_shape", "METHODS"]
+__all__ = ["solve_shape", "METHODS", "DEFAULT_METHOD"]
 
-METHODS = ("shooting",)
+METHODS = ("collocation", "shooting")
+DEFAULT_METHOD = "collocation"
+"""The method ``solve_shape`` and the dataset generator use when none is named."""
 
 
 def solve_shape(
     robot: Robot,
     q: Configuration | Any,
     loads: GaussianLoads | dict[str, Any] | None = None,
-    method: str = "shooting",
+    method: str = DEFAULT_METHOD,
     tip_force: Any = None,
     tip_moment: Any = None,
     **options: Any,
@@ -36,13 +38,15 @@ def solve_shape(
         ``(alpha_1..alpha_m, beta_1..beta_m)`` in rad and m; must keep the tubes nested.
     loads : GaussianLoads, optional
         Body-frame Gaussian-mixture force density (N/m); every ``mu`` in ``(0, S)``.
-    method : {"shooting"}
-        The forward model.
+    method : {"collocation", "shooting"}
+        The forward model: CasADi direct collocation (default, about 1 ms) or the scipy
+        shooting reference (about 0.1-0.5 s).
     tip_force, tip_moment : array_like, shape (3,), optional
         World-frame (dead) tip force (N) and moment (N m).
     **options
-        Fields of the method's option class (``solvers.shooting.ShootingOptions``); unknown
-        names raise :class:`ConfigurationError`.
+        Fields of the method's option class (``solvers.collocation.CollocationOptions`` or
+        ``solvers.shooting.ShootingOptions``); unknown names raise :class:`ConfigurationError`.
+        Collocation also takes ``warm=`` (a previous Shape, raw solution or ``w`` vector).
 
     Returns
     -------
@@ -67,6 +71,12 @@ def solve_shape(
     tm = (
         np.zeros(3) if tip_moment is None else finite_vector("tip_moment", tip_moment, 3, LoadError)
     )
+    if method == "collocation":
+        from solvers.collocation import CollocationOptions, solve_collocation
+
+        warm = options.pop("warm", None)
+        opts = _make_options(CollocationOptions, options)
+        return solve_collocation(robot, q, loads, tf, tm, opts, warm=warm)
     if method == "shooting":
         from solvers.shooting import ShootingOptions, solve_shooting
 

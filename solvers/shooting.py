@@ -80,13 +80,23 @@ class ShootingOptions:
     def __post_init__(self) -> None:
         for name in ("rtol", "atol", "tol", "fd_step", "max_rotation_step", "min_step"):
             value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+            if not (
+                isinstance(value, (int, float))
+                and not isinstance(value, bool)
+                and math.isfinite(value)
+                and value > 0
+            ):
                 raise ConfigurationError(f"ShootingOptions.{name} must be > 0, got {value!r}")
-        if int(self.max_newton) < 1 or int(self.n_points) < 2:
-            raise ConfigurationError(
-                f"ShootingOptions needs max_newton >= 1 and n_points >= 2, got "
-                f"{self.max_newton!r}, {self.n_points!r}"
-            )
+        for name, least in (("max_newton", 1), ("n_points", 2)):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, np.integer)) and not isinstance(value, bool)):
+                raise ConfigurationError(
+                    f"ShootingOptions.{name} must be an integer, got {value!r}"
+                )
+            if value < least:
+                raise ConfigurationError(
+                    f"ShootingOptions.{name} must be >= {least}, got {value!r}"
+                )
 
 
 class _Problem:
@@ -429,8 +439,11 @@ def solve_shooting(
 
 def _output_grid(prob: _Problem, n_points: int) -> np.ndarray:
     grid = np.linspace(0.0, 1.0, n_points)
-    bounds = [d[0] for d in prob.seg_data] + [prob.seg_data[-1][1]]
-    return np.unique(np.concatenate([grid, bounds]))
+    bounds = np.array([d[0] for d in prob.seg_data] + [prob.seg_data[-1][1]])
+    # a grid point that only round-off separates from a segment boundary would leave an
+    # interval of ~1e-17 (a duplicated sample); the boundary replaces it
+    near = np.min(np.abs(grid[:, None] - bounds[None, :]), axis=1) < 1e-9
+    return np.unique(np.concatenate([grid[~near], bounds]))
 
 
 def _assemble(
