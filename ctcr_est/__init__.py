@@ -17,13 +17,14 @@ from .errors import (
     MeasurementError,
     SolverError,
 )
-from .forward import solve_shape
 from .estimate import ForceEstimate
+from .forward import solve_shape
 from .loads import GaussianLoads
 from .mocap import MarkerSource, MarkerTrajectory, RigidTransform, read_markers
 from .robot import Robot, Segment, Tube, available_robots, load_robot
 from .scenario import MarkerLayout, Scenario, available_scenarios, load_scenario
 from .shape import Shape, SolveInfo
+from .tracker import ForceTracker, ProfileEstimator, TrackedProfile, TrackerOptions
 
 __version__ = "0.1.0"
 
@@ -35,12 +36,14 @@ __all__ = [
     "CtcrError",
     "DataFileError",
     "ForceEstimate",
+    "ForceTracker",
     "GaussianLoads",
     "LoadError",
     "MarkerLayout",
     "MarkerSource",
     "MarkerTrajectory",
     "MeasurementError",
+    "ProfileEstimator",
     "RigidTransform",
     "Robot",
     "Scenario",
@@ -48,6 +51,8 @@ __all__ = [
     "Shape",
     "SolveInfo",
     "SolverError",
+    "TrackedProfile",
+    "TrackerOptions",
     "Tube",
     "__version__",
     "available_robots",

@@ -22,6 +22,13 @@ from .geometry import (
 from .motive import read_motive_csv
 from .natnet import NatNetFrame, NatNetSource, StreamTimeoutError, parse_frame_packet
 from .readers import MARKER_SUFFIXES, read_markers
+from .simulate import (
+    RotationSweep,
+    SimulatedSource,
+    SimulationTruth,
+    SlidingContact,
+    simulate_recording,
+)
 from .sources import MarkerFrame, MarkerSource, TrajectorySource, record
 from .trajectory import MarkerTrajectory
 
@@ -34,6 +41,10 @@ __all__ = [
     "NatNetFrame",
     "NatNetSource",
     "Registration",
+    "RotationSweep",
+    "SimulatedSource",
+    "SimulationTruth",
+    "SlidingContact",
     "RigidTransform",
     "StreamTimeoutError",
     "TrajectorySource",
@@ -46,4 +57,5 @@ __all__ = [
     "read_motive_csv",
     "record",
     "register_from_trajectory",
+    "simulate_recording",
 ]
