@@ -1,0 +1,931 @@
+"""Gaussian-mixture force estimation from markers: one sparse NLP solved by Ipopt.
+
+Decision variables: the collocation unknowns ``w`` of :mod:`solvers.collocation`, the positions
+of every collocation point ``P`` (dimensionless, length scale ``L_1``), and the load parameters
+``theta = (ax_1..ax_N, ay_1..ay_N, mu_1..mu_N)`` (N/m, N/m, and ``mu`` as a fraction of ``S``);
+optionally ``c_1..c_N`` too. Constraints: the collocation equations and boundary conditions
+``g(w, params) = 0`` and the collocation quadrature of the positions, interval by interval
+(``P_j = P_start + h sum_r A_jr R(q_r) e3``), which keeps the KKT matrix sparse and banded.
+Objective (all terms dimensionless)::
+
+    J = 1/2 sum_k m_k |p(s_k) - y_k|^2 / sigma^2                         marker misfit
+      + 1/2 lambda sum_k (ax_k^2 + ay_k^2) / a_ref^2                     Tikhonov (a_ref = 1 N/m)
+      + 1/2 (theta - theta_0)^T Sigma_0^-1 (theta - theta_0)             optional prior (SI units)
+
+with ``m_k = 0`` for a missing (NaN) marker. Bounds: ``mu_lo <= mu_k / S <= mu_hi`` (inside
+(0, 1)), ``|ax_k|, |ay_k| <= a_max``. The NLP is built once per (robot, segment topology, mesh,
+N, marker-interval assignment, options) and cached; ``q``, the marker data and weights, the
+interpolation weights, the prior and the Tikhonov weight are parameters.
+
+After the solve, the Gauss-Newton (Laplace) covariance of the load parameters is computed from the
+implicit-function sensitivities of the marker positions, ``Cov = (J^T J / sigma^2 + lambda I / a^2
++ Sigma_0^-1)^-1``, and turned into a +/- 1 sigma band on the body-frame profile.
+
+Cold start (no guess given): the linear response of the unloaded robot to a dictionary of
+Gaussians on a grid of ``mu`` (one factorisation of the collocation Jacobian) gives a regularised
+least-squares profile; its ``N`` largest peaks are the initial guess. If that solve fails or fits
+poorly, a multi-start over a grid of ``mu`` follows. See :func:`estimate_loads`.
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import casadi as ca
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from ctcr_est.configuration import Configuration
+from ctcr_est.errors import ConfigurationError, MeasurementError, SolverError
+from ctcr_est.estimate import ForceEstimate
+from ctcr_est.loads import GaussianLoads
+from ctcr_est.robot import Robot
+
+from .collocation import CollocationModel, CollocationOptions, _lagrange_weights, get_model
+
+__all__ = [
+    "InverseOptions",
+    "InverseProblem",
+    "estimate_loads",
+    "get_problem",
+    "linear_response_guess",
+    "profile_grid",
+]
+
+log = logging.getLogger(__name__)
+
+N_PROFILE = 50
+
+
+@dataclass(frozen=True)
+class InverseOptions:
+    """Options of the Ipopt inverse problem.
+
+    Attributes
+    ----------
+    marker_noise : float
+        Marker noise standard deviation ``sigma`` (m) weighting the misfit (relative to the
+        Tikhonov and prior terms).
+    fit_tolerance : float, optional
+        RMS marker residual (m) below which a solution "fits" (default ``fit_factor * sigma``);
+        a start that does not fit triggers the multi-start. Give e.g. 1e-6 m for noise-free data.
+    tikhonov : float
+        Weight ``lambda`` of the amplitude penalty (dimensionless, ``a_ref = 1 N/m``). Larger
+        values bias multi-peak estimates (0.1 biased N = 2 by ~0.09 N/m in a prototype).
+    amplitude_max : float
+        Bound on every amplitude component (N/m).
+    mu_bounds : (float, float)
+        Bounds on ``mu / S``.
+    c : float
+        Concentration of every component (1/m^2) when not estimated.
+    estimate_c : bool
+        Make ``c`` a decision variable within ``c_bounds``.
+    c_bounds : (float, float)
+        Bounds on ``c`` (1/m^2) when estimated.
+    directions : {"d1d2", "d1"}
+        Estimate both body components, or ``ax`` only (``ay = 0``).
+    ipopt_tol : float
+        Ipopt's ``tol``.
+    max_iter : int
+        Ipopt's ``max_iter``.
+    covariance : bool
+        Compute the Laplace covariance and the profile band.
+    hessian : {"gauss-newton", "exact"}
+        Ipopt's Hessian: the objective's own (Gauss-Newton: positive semidefinite, exact at a
+        zero-residual fit) or the exact Hessian of the Lagrangian.
+    fit_factor : float
+        Default ``fit_tolerance = fit_factor * sigma``.
+    collocation : CollocationOptions
+        The mesh (shared with the forward model).
+    """
+
+    marker_noise: float = 1e-4
+    fit_tolerance: float | None = None
+    tikhonov: float = 1e-3
+    amplitude_max: float = 3.0
+    mu_bounds: tuple[float, float] = (0.01, 0.99)
+    c: float = 1000.0
+    estimate_c: bool = False
+    c_bounds: tuple[float, float] = (100.0, 1e5)
+    directions: str = "d1d2"
+    ipopt_tol: float = 1e-8
+    max_iter: int = 200
+    covariance: bool = True
+    hessian: str = "gauss-newton"
+    fit_factor: float = 3.0
+    collocation: CollocationOptions = field(default_factory=CollocationOptions)
+
+    def __post_init__(self) -> None:
+        def positive(name: str) -> None:
+            value = getattr(self, name)
+            if (
+                isinstance(value, bool)
+                or not isinstance(value, (int, float))
+                or not (math.isfinite(value) and value > 0)
+            ):
+                raise ConfigurationError(f"InverseOptions.{name} must be > 0, got {value!r}")
+
+        for name in ("marker_noise", "amplitude_max", "c", "ipopt_tol", "fit_factor"):
+            positive(name)
+        if not (math.isfinite(self.tikhonov) and self.tikhonov >= 0):
+            raise ConfigurationError(f"InverseOptions.tikhonov must be >= 0, got {self.tikhonov!r}")
+        lo, hi = self.mu_bounds
+        if not 0.0 < lo < hi < 1.0:
+            raise ConfigurationError(
+                f"InverseOptions.mu_bounds must satisfy 0 < lo < hi < 1, got {self.mu_bounds!r}"
+            )
+        clo, chi = self.c_bounds
+        if not 0.0 < clo < chi:
+            raise ConfigurationError(f"InverseOptions.c_bounds invalid: {self.c_bounds!r}")
+        if self.directions not in ("d1d2", "d1"):
+            raise ConfigurationError(
+                f"InverseOptions.directions must be 'd1d2' or 'd1', got {self.directions!r}"
+            )
+        if self.hessian not in ("gauss-newton", "exact"):
+            raise ConfigurationError(
+                f"InverseOptions.hessian must be 'gauss-newton' or 'exact', got {self.hessian!r}"
+            )
+        if not isinstance(self.max_iter, int) or self.max_iter < 1:
+            raise ConfigurationError(f"InverseOptions.max_iter must be >= 1, got {self.max_iter!r}")
+        if not isinstance(self.collocation, CollocationOptions):
+            raise ConfigurationError("InverseOptions.collocation must be CollocationOptions")
+        if self.collocation.scheme != "radau":
+            raise ConfigurationError("the inverse problem supports the 'radau' scheme only")
+
+    @property
+    def build_key(self) -> tuple[Any, ...]:
+        """The fields fixed in a built NLP."""
+        return (
+            self.amplitude_max,
+            self.mu_bounds,
+            self.estimate_c,
+            self.c_bounds,
+            self.directions,
+            self.ipopt_tol,
+            self.max_iter,
+            self.hessian,
+        )
+
+
+def profile_grid(S: float) -> np.ndarray:
+    """The 50 profile arc lengths ``linspace(0, S, 50)`` (m)."""
+    return np.linspace(0.0, S, N_PROFILE)
+
+
+# ---------------------------------------------------------------------------------------------
+# the NLP
+# ---------------------------------------------------------------------------------------------
+@dataclass
+class _Solved:
+    loads: GaussianLoads
+    x: np.ndarray
+    objective: float
+    rms: float
+    status: str
+    success: bool
+    iterations: int
+    markers_model: np.ndarray
+    params: np.ndarray
+
+
+class InverseProblem:
+    """One built NLP for a robot, segment topology, mesh, N and marker-interval assignment.
+
+    Use :func:`get_problem` (cached) rather than the constructor.
+    """
+
+    def __init__(
+        self,
+        model: CollocationModel,
+        marker_intervals: tuple[int, ...],
+        options: InverseOptions,
+    ) -> None:
+        t0 = time.perf_counter()
+        self.model = model
+        self.options = options
+        self.marker_intervals = marker_intervals
+        eqs = model.equations
+        lay = eqs.layout
+        pl = eqs.param_layout
+        self.n = n = model.n_loads
+        K = len(marker_intervals)
+        self.K = K
+        d = lay.degree
+        Ls = eqs.scales["length"]
+        self.Ls = Ls
+        g_fn = ca.Function("g", [eqs.w, eqs.params], [eqs.g])
+
+        # ---- decision variables
+        w = ca.SX.sym("w", lay.nw)
+        P = ca.SX.sym("P", 3, lay.n_points - 1)  # positions of points 1.. (units of Ls)
+        ax = ca.SX.sym("ax", n)
+        ay = ca.SX.sym("ay", n) if options.directions == "d1d2" else ca.SX.zeros(n)
+        mub = ca.SX.sym("mub", n)
+        cv = ca.SX.sym("c", n) if options.estimate_c else None
+        theta_parts = [ax] + ([ay] if options.directions == "d1d2" else []) + [mub]
+        if cv is not None:
+            theta_parts.append(cv)
+        theta = ca.vertcat(*theta_parts)
+        self.n_theta = int(theta.numel())
+        x = ca.vertcat(w, ca.reshape(P, -1, 1), theta)
+        self.nw, self.nP = lay.nw, 3 * (lay.n_points - 1)
+
+        # ---- parameters
+        m = lay.n_tubes
+        alpha = ca.SX.sym("alpha", m)
+        beta = ca.SX.sym("beta", m)
+        seg_len = ca.SX.sym("seg_len", lay.n_seg)
+        c_fixed = ca.SX.sym("cfix", n)
+        tipF = ca.SX.sym("tipF", 3)
+        tipM = ca.SX.sym("tipM", 3)
+        Y = ca.SX.sym("Y", 3, K)  # markers (m)
+        mask = ca.SX.sym("mask", K)
+        Wm = ca.SX.sym("Wm", d + 1, K)  # Lagrange weights of each marker in its interval
+        theta0 = ca.SX.sym("theta0", self.n_theta)
+        prec0 = ca.SX.sym("prec0", self.n_theta, self.n_theta)
+        lam = ca.SX.sym("lam")
+        p = ca.vertcat(
+            alpha, beta, seg_len, c_fixed, tipF, tipM, ca.reshape(Y, -1, 1), mask,
+            ca.reshape(Wm, -1, 1), theta0, ca.reshape(prec0, -1, 1), lam,
+        )  # fmt: skip
+        self._p_sizes = [m, m, lay.n_seg, n, 3, 3, 3 * K, K, (d + 1) * K, self.n_theta,
+                         self.n_theta**2, 1]  # fmt: skip
+
+        S = ca.sum1(seg_len)
+        mu = mub * S
+        c_used = cv if cv is not None else c_fixed
+        colloc_params = ca.SX.zeros(pl.size)
+        colloc_params[pl.alpha] = alpha
+        colloc_params[pl.beta] = beta
+        colloc_params[pl.seg_len] = seg_len
+        if n:
+            colloc_params[pl.ax] = ax
+            colloc_params[pl.ay] = ay
+            colloc_params[pl.mu] = mu
+            colloc_params[pl.c] = c_used
+        if model.tip_load:
+            colloc_params[pl.tip_force] = tipF
+            colloc_params[pl.tip_moment] = tipM
+        g_colloc = g_fn(w, colloc_params)
+
+        # ---- position quadrature, interval by interval (radau: last stage = interval end)
+        quat_idx = lay.state_index[:, lay.slices["quat"]]
+
+        def tangent(j: int) -> Any:
+            if j == 0:
+                return ca.DM([0.0, 0.0, 1.0])
+            qw, qx, qy, qz = (w[int(k)] for k in quat_idx[j])
+            nn = qw * qw + qx * qx + qy * qy + qz * qz
+            return (
+                ca.vertcat(
+                    2 * (qx * qz + qw * qy),
+                    2 * (qy * qz - qw * qx),
+                    qw * qw - qx * qx - qy * qy + qz * qz,
+                )
+                / nn
+            )
+
+        def pos(j: int) -> Any:
+            return ca.DM.zeros(3) if j == 0 else P[:, j - 1]
+
+        A_quad = lay.quadrature
+        h_int = seg_len[lay.interval_segment] / ca.DM(lay.seg_intervals[lay.interval_segment]) / Ls
+        g_pos = []
+        for k in range(lay.n_int):
+            pts = lay.interval_points[k]
+            tangents = [tangent(int(j)) for j in pts[1:]]
+            for jj in range(d):
+                rhs = pos(int(pts[0])) + h_int[k] * sum(
+                    A_quad[jj, r] * tangents[r] for r in range(d)
+                )
+                g_pos.append(pos(int(pts[jj + 1])) - rhs)
+        g = ca.vertcat(g_colloc, *g_pos)
+
+        # ---- objective
+        sigma = options.marker_noise
+        misfit = 0
+        marker_pos = []
+        for k, iv in enumerate(marker_intervals):
+            pts = lay.interval_points[iv]
+            pk = sum(Wm[r, k] * pos(int(pts[r])) for r in range(d + 1)) * Ls
+            marker_pos.append(pk)
+            misfit += mask[k] * ca.sumsqr((pk - Y[:, k]) / sigma)
+        amps = ca.sumsqr(ax) + ca.sumsqr(ay)
+        theta_si = ca.vertcat(*([ax] + ([ay] if options.directions == "d1d2" else []) + [mu]
+                                + ([cv] if cv is not None else [])))  # fmt: skip
+        dtheta = theta_si - theta0
+        prior = ca.dot(dtheta, prec0 @ dtheta)
+        f = 0.5 * misfit + 0.5 * lam * amps + 0.5 * prior
+
+        nlp = {"x": x, "p": p, "f": f, "g": g}
+        ipopt_opts = {
+            "print_level": 0,
+            "sb": "yes",
+            "tol": options.ipopt_tol,
+            "max_iter": options.max_iter,
+            "mu_strategy": "adaptive",
+            "mumps_pivtol": 0.0,
+            "linear_solver": "mumps",
+        }
+        nlp_opts: dict[str, Any] = {"ipopt": ipopt_opts, "print_time": False}
+        if options.hessian == "gauss-newton":
+            # the objective's Hessian only (PSD): exact at a zero-residual fit, where the
+            # constraint multipliers vanish; avoids Ipopt's inertia corrections
+            lam_f = ca.SX.sym("lam_f")
+            lam_g = ca.SX.sym("lam_g", g.numel())
+            H = lam_f * ca.hessian(f, x)[0]
+            nlp_opts["hess_lag"] = ca.Function(
+                "nlp_hess_l", [x, p, lam_f, lam_g], [ca.triu(H)],
+                ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"],
+            )  # fmt: skip
+        self.solver = ca.nlpsol("ctcr_inverse", "ipopt", nlp, nlp_opts)
+        self._markers_fn = ca.Function("markers", [x, p], [ca.horzcat(*marker_pos)]) if K else None
+        self._theta_si_fn = ca.Function("theta_si", [x, p], [theta_si])
+        # sensitivities for the Laplace covariance: states (w, P) are implicit functions of theta
+        xs = ca.vertcat(w, ca.reshape(P, -1, 1))
+        res_markers = ca.vertcat(*[ca.sqrt(mask[k]) * (marker_pos[k] - Y[:, k]) / sigma
+                                   for k in range(K)])  # fmt: skip
+        self._sens_fn = ca.Function(
+            "sens",
+            [x, p],
+            [ca.jacobian(g, xs), ca.jacobian(g, theta), ca.jacobian(res_markers, xs),
+             ca.jacobian(res_markers, theta), ca.jacobian(theta_si, theta)],
+        )  # fmt: skip
+        # bounds
+        lbx = -np.inf * np.ones(int(x.numel()))
+        ubx = np.inf * np.ones(int(x.numel()))
+        off = self.nw + self.nP
+        a_max = options.amplitude_max
+        n_amp = n * (2 if options.directions == "d1d2" else 1)
+        lbx[off : off + n_amp] = -a_max
+        ubx[off : off + n_amp] = a_max
+        lbx[off + n_amp : off + n_amp + n] = options.mu_bounds[0]
+        ubx[off + n_amp : off + n_amp + n] = options.mu_bounds[1]
+        if cv is not None:
+            lbx[off + n_amp + n :] = options.c_bounds[0]
+            ubx[off + n_amp + n :] = options.c_bounds[1]
+        self.lbx, self.ubx = lbx, ubx
+        self.n_g = int(g.numel())
+        self.theta_offset = off
+        self.build_s = time.perf_counter() - t0
+        log.debug("inverse: built NLP (%d variables, %d constraints) in %.2f s", x.numel(),
+                  self.n_g, self.build_s)  # fmt: skip
+
+    # ------------------------------------------------------------------ packing
+    def theta_from_loads(self, loads: GaussianLoads, S: float) -> np.ndarray:
+        """Decision-variable block for ``loads`` (``mu`` as a fraction of ``S``)."""
+        parts = [np.asarray(loads.ax)]
+        if self.options.directions == "d1d2":
+            parts.append(np.asarray(loads.ay))
+        parts.append(np.asarray(loads.mu) / S)
+        if self.options.estimate_c:
+            parts.append(np.asarray(loads.c))
+        return np.concatenate(parts)
+
+    def loads_from_theta(self, theta: np.ndarray, S: float, c: float) -> GaussianLoads:
+        """Loads from the decision-variable block."""
+        n = self.n
+        k = 0
+        ax = theta[k : k + n]
+        k += n
+        if self.options.directions == "d1d2":
+            ay = theta[k : k + n]
+            k += n
+        else:
+            ay = np.zeros(n)
+        mu = theta[k : k + n] * S
+        k += n
+        cc = theta[k : k + n] if self.options.estimate_c else np.full(n, c)
+        return GaussianLoads(tuple(ax), tuple(ay), tuple(mu), tuple(cc))
+
+    def theta_si_from_loads(self, loads: GaussianLoads) -> np.ndarray:
+        """Load parameters in SI in the prior's ordering (ax, [ay], mu, [c])."""
+        parts = [np.asarray(loads.ax)]
+        if self.options.directions == "d1d2":
+            parts.append(np.asarray(loads.ay))
+        parts.append(np.asarray(loads.mu))
+        if self.options.estimate_c:
+            parts.append(np.asarray(loads.c))
+        return np.concatenate(parts)
+
+    def pack(
+        self,
+        colloc_params: np.ndarray,
+        markers: np.ndarray,
+        mask: np.ndarray,
+        weights: np.ndarray,
+        prior: tuple[np.ndarray, np.ndarray] | None,
+        c: float,
+        tikhonov: float,
+    ) -> np.ndarray:
+        """The NLP parameter vector."""
+        pl = self.model.param_layout
+        tf = colloc_params[pl.tip_force] if self.model.tip_load else np.zeros(3)
+        tm = colloc_params[pl.tip_moment] if self.model.tip_load else np.zeros(3)
+        if prior is None:
+            theta0 = np.zeros(self.n_theta)
+            prec0 = np.zeros((self.n_theta, self.n_theta))
+        else:
+            theta0, prec0 = prior
+        parts = [
+            colloc_params[pl.alpha], colloc_params[pl.beta], colloc_params[pl.seg_len],
+            np.full(self.n, c), tf, tm, np.nan_to_num(markers).T.reshape(-1, order="F"),
+            mask, weights.reshape(-1, order="F"), theta0, prec0.reshape(-1, order="F"),
+            [tikhonov],
+        ]  # fmt: skip
+        return np.concatenate([np.asarray(v, dtype=float).ravel() for v in parts])
+
+    def initial_x(self, w: np.ndarray, params_colloc: np.ndarray, theta: np.ndarray) -> np.ndarray:
+        """Decision vector from collocation unknowns ``w`` and a theta block."""
+        from .collocation import CollocationSolution
+
+        sol = CollocationSolution(
+            w, params_colloc, self.model.s_points(params_colloc), 0.0, 0, 0, "", 0.0
+        )
+        P = self.model.point_positions(sol)[1:] / self.Ls  # (n_points-1, 3)
+        return np.concatenate([w, P.T.reshape(-1, order="F"), theta])
+
+    # ------------------------------------------------------------------ solving
+    def solve(self, x0: np.ndarray, p: np.ndarray, S: float, c: float, markers: np.ndarray,
+              mask: np.ndarray) -> _Solved:  # fmt: skip
+        """Run Ipopt from ``x0``; always returns (check ``success``)."""
+        sol = self.solver(x0=x0, p=p, lbx=self.lbx, ubx=self.ubx, lbg=0.0, ubg=0.0)
+        stats = self.solver.stats()
+        x = np.asarray(sol["x"]).ravel()
+        theta = x[self.theta_offset :]
+        loads = self.loads_from_theta(theta, S, c)
+        mk = (
+            np.asarray(self._markers_fn(x, p)).T
+            if self._markers_fn is not None
+            else np.zeros((0, 3))
+        )
+        used = mask > 0
+        rms = (
+            float(np.sqrt(np.mean(np.sum((mk[used] - markers[used]) ** 2, axis=1))))
+            if used.any()
+            else float("nan")
+        )
+        ok = bool(stats.get("success", False)) and np.all(np.isfinite(x))
+        return _Solved(
+            loads=loads,
+            x=x,
+            objective=float(sol["f"]),
+            rms=rms,
+            status=str(stats.get("return_status", "unknown")),
+            success=ok,
+            iterations=int(stats.get("iter_count", 0)),
+            markers_model=mk,
+            params=p,
+        )
+
+    def laplace(self, solved: _Solved) -> np.ndarray:
+        """Gauss-Newton covariance of the SI load parameters (ax, [ay], mu, [c])."""
+        Gx, Gt, Rx, Rt, Tt = self._sens_fn(solved.x, solved.params)
+        lu = spla.splu(_to_sparse(Gx))
+        dxs = -lu.solve(_to_dense(Gt))  # (n_states, n_theta)
+        J = _to_sparse(Rx) @ dxs + _to_dense(Rt)
+        J_si = J / np.diag(_to_dense(Tt))[None, :]  # d theta_si / d theta is diagonal (1 or S)
+        p = solved.params
+        sizes = np.cumsum([0] + self._p_sizes)
+        prec0 = p[sizes[10] : sizes[11]].reshape(self.n_theta, self.n_theta, order="F")
+        lam = float(p[sizes[11]])
+        n_amp = self.n * (2 if self.options.directions == "d1d2" else 1)
+        H = J_si.T @ J_si + prec0
+        H[np.arange(n_amp), np.arange(n_amp)] += lam
+        try:
+            return np.linalg.inv(H)
+        except np.linalg.LinAlgError:
+            return np.linalg.pinv(H)
+
+
+def _to_sparse(M: Any) -> sp.csc_matrix:
+    if sp.issparse(M):
+        return sp.csc_matrix(M)
+    if isinstance(M, ca.DM):
+        rows, cols = M.sparsity().get_triplet()
+        return sp.csc_matrix((np.asarray(M.nonzeros()), (rows, cols)), shape=M.shape)
+    return sp.csc_matrix(np.asarray(M))
+
+
+def _to_dense(M: Any) -> np.ndarray:
+    if isinstance(M, ca.DM):
+        out = np.zeros(M.shape)
+        rows, cols = M.sparsity().get_triplet()
+        out[rows, cols] = M.nonzeros()
+        return out
+    return np.asarray(M)
+
+
+_PROBLEMS: dict[tuple[Any, ...], InverseProblem] = {}
+
+
+def get_problem(
+    robot: Robot, q: Configuration, n_loads: int, s_markers: np.ndarray, options: InverseOptions
+) -> tuple[InverseProblem, np.ndarray, np.ndarray]:
+    """The cached NLP for ``q``'s topology and the marker layout; also the Lagrange weights
+    (d+1, K) and the collocation parameter vector of ``q`` (zero loads)."""
+    model = get_model(robot, q, n_loads, options.collocation, tip_load=True)
+    params = model.pack_params(q, GaussianLoads(*(((0.0,) * n_loads, (0.0,) * n_loads,
+                               (0.5 * robot.length(q),) * n_loads, (options.c,) * n_loads))))  # fmt: skip
+    lay = model.layout
+    seg_len = params[model.param_layout.seg_len]
+    h = lay.interval_lengths(seg_len)
+    bounds = np.concatenate([[0.0], np.cumsum(h)])
+    k = np.clip(np.searchsorted(bounds, s_markers, side="right") - 1, 0, lay.n_int - 1)
+    xloc = np.clip((s_markers - bounds[k]) / h[k], 0.0, 1.0)
+    weights = _lagrange_weights(lay.tau, xloc).T  # (d+1, K)
+    key = (model.key, tuple(int(v) for v in k), options.build_key)
+    prob = _PROBLEMS.get(key)
+    if prob is None:
+        prob = InverseProblem(model, tuple(int(v) for v in k), options)
+        _PROBLEMS[key] = prob
+    return prob, weights, params
+
+
+# ---------------------------------------------------------------------------------------------
+# public entry point
+# ---------------------------------------------------------------------------------------------
+def _check_markers(markers: Any, s_markers: Any, S: float) -> tuple[np.ndarray, np.ndarray]:
+    try:
+        y = np.asarray(markers, dtype=float)
+    except (TypeError, ValueError) as err:
+        raise MeasurementError(f"markers must be a (K, 3) array of numbers: {err}") from err
+    if y.ndim != 2 or y.shape[1] != 3:
+        raise MeasurementError(f"markers must have shape (K, 3), got {y.shape}")
+    K = y.shape[0]
+    if s_markers is None:
+        s = S * np.arange(1, K + 1) / K
+    else:
+        s = np.asarray(s_markers, dtype=float)
+        if s.shape != (K,):
+            raise MeasurementError(f"s_markers must have shape ({K},) like markers, got {s.shape}")
+        bad = ~np.isfinite(s) | (s <= 0) | (s > S * (1 + 1e-12))
+        if bad.any():
+            k = int(np.flatnonzero(bad)[0])
+            raise MeasurementError(f"s_markers[{k}] = {s[k]!r} m must lie in (0, S] = (0, {S!r}]")
+    rows_nan = np.isnan(y).any(axis=1)
+    partial = rows_nan & ~np.isnan(y).all(axis=1)
+    if partial.any():
+        k = int(np.flatnonzero(partial)[0])
+        raise MeasurementError(
+            f"markers[{k}] = {y[k].tolist()} is partly NaN: a row is all NaN or none"
+        )
+    if np.isinf(y).any():
+        k = int(np.flatnonzero(np.isinf(y).any(axis=1))[0])
+        raise MeasurementError(f"markers[{k}] = {y[k].tolist()} is not finite")
+    return y, s
+
+
+def linear_response_guess(
+    robot: Robot, q: Configuration, y: np.ndarray, s: np.ndarray, mask: np.ndarray,
+    n_loads: int, options: InverseOptions, n_grid: int = 24,
+) -> tuple[GaussianLoads, np.ndarray]:  # fmt: skip
+    """Peaks of the regularised linear-response profile: the cold-start guess.
+
+    Returns the N-component guess and the unloaded collocation unknowns ``w`` of the N = 1 model.
+    """
+    model = get_model(robot, q, 1, options.collocation, tip_load=True)
+    S = robot.length(q)
+    zero = GaussianLoads((0.0,), (0.0,), (0.5 * S,), (options.c,))
+    sol0 = model.solve(q, zero)
+    p0 = model.positions(sol0, s)
+    lay = model.layout
+    pl = model.param_layout
+    state_fn, load_fn = _response_fns(model, n_grid)
+    mus = np.linspace(options.mu_bounds[0], options.mu_bounds[1], n_grid) * S
+    A = model.interpolation_matrix(s, sol0.params)  # (K, n_points)
+    Gw, Pw = state_fn(sol0.w, sol0.params)
+    params = np.repeat(sol0.params[:, None], n_grid, axis=1)
+    params[pl.mu, :] = mus
+    Ga = _to_dense(load_fn(sol0.w, params))  # (nw, 2 n_grid): [ax_j, ay_j] per grid point
+    dw = -spla.splu(_to_sparse(Gw)).solve(Ga)
+    dP = (_to_sparse(Pw) @ dw).reshape(lay.n_points, 3, n_grid, 2)
+    D = np.einsum("kp,pcjd->kcdj", A, dP) * model.equations.scales["length"]  # (K, 3, 2, grid)
+    used = mask > 0
+    Dm = D[used].reshape(-1, 2 * n_grid)
+    r = (y[used] - p0[used]).reshape(-1)
+    if options.directions == "d1":
+        Dm = D[used][:, :, 0, :].reshape(-1, n_grid)
+    # regularisation: noise-level ridge relative to the dictionary's scale
+    scale = np.linalg.norm(Dm, ord=2)
+    lam = (1e-3 * scale) ** 2
+    coef = np.linalg.solve(Dm.T @ Dm + lam * np.eye(Dm.shape[1]), Dm.T @ r)
+    if options.directions == "d1":
+        amp = np.stack([coef, np.zeros(n_grid)], axis=1)
+    else:
+        amp = coef.reshape(2, n_grid).T
+    # profile on a fine grid, then the N largest local maxima of |f|
+    s_f = np.linspace(0.0, S, 400)
+    G = np.exp(-options.c * (s_f[:, None] - mus[None, :]) ** 2)
+    prof = G @ amp  # (400, 2)
+    mag = np.linalg.norm(prof, axis=1)
+    peaks = [i for i in range(1, len(mag) - 1) if mag[i] >= mag[i - 1] and mag[i] > mag[i + 1]]
+    peaks.sort(key=lambda i: -mag[i])
+    lo, hi = options.mu_bounds[0] * S, options.mu_bounds[1] * S
+    chosen = [i for i in peaks if lo <= s_f[i] <= hi][:n_loads]
+    centres = [float(s_f[i]) for i in chosen]
+    while len(centres) < n_loads:  # fill with the largest gaps
+        grid = np.sort(np.array(centres + [lo, hi]))
+        gap = int(np.argmax(np.diff(grid)))
+        centres.append(float(0.5 * (grid[gap] + grid[gap + 1])))
+    centres_arr = np.sort(np.array(centres))
+    # amplitudes: least-squares fit of the N-Gaussian mixture to the linear profile
+    B = np.exp(-options.c * (s_f[:, None] - centres_arr[None, :]) ** 2)
+    amps = np.linalg.lstsq(B, prof, rcond=None)[0]
+    amps = np.clip(amps, -0.9 * options.amplitude_max, 0.9 * options.amplitude_max)
+    guess = GaussianLoads(tuple(amps[:, 0]), tuple(amps[:, 1]), tuple(centres_arr),
+                          (options.c,) * n_loads)  # fmt: skip
+    return guess, sol0.w
+
+
+_RESPONSE: dict[tuple[Any, ...], Any] = {}
+
+
+def _response_fns(model: CollocationModel, n_grid: int) -> tuple[Any, Any]:
+    """Functions of an N = 1 model for the linear response of the unloaded robot.
+
+    ``state(w, params) -> (dg/dw, dP/dw)`` with ``P`` the dimensionless position of every point
+    flattened point by point (3 j + coord); ``load(w, params (P, n_grid)) -> dg/d(ax, ay)`` for
+    ``n_grid`` parameter columns at once, as an (nw, 2 n_grid) block.
+    """
+    key = (model.key, n_grid)
+    fns = _RESPONSE.get(key)
+    if fns is None:
+        eqs = model.equations
+        pl = eqs.param_layout
+        P_expr = ca.reshape(eqs.states[0:3, :], -1, 1)  # column-major: index 3 j + coord
+        amps = ca.vertcat(eqs.params[pl.ax], eqs.params[pl.ay])
+        state = ca.Function(
+            "response_state",
+            [eqs.w, eqs.params],
+            [ca.jacobian(eqs.g, eqs.w), ca.jacobian(P_expr, eqs.w)],
+        )
+        load1 = ca.Function("response_load", [eqs.w, eqs.params], [ca.jacobian(eqs.g, amps)])
+        load = load1.map(n_grid)
+        fns = (state, load)
+        _RESPONSE[key] = fns
+    return fns
+
+
+def estimate_loads(
+    robot: Robot,
+    q: Configuration,
+    markers: Any,
+    n_loads: int | None = None,
+    *,
+    s_markers: Any = None,
+    guess: GaussianLoads | None = None,
+    warm_w: np.ndarray | None = None,
+    prior: tuple[np.ndarray, np.ndarray] | None = None,
+    options: InverseOptions | None = None,
+    max_loads: int = 3,
+) -> ForceEstimate:
+    """Estimate a Gaussian-mixture load from marker positions with Ipopt.
+
+    Parameters
+    ----------
+    robot : Robot
+    q : Configuration
+        Valid, nested configuration of ``robot``.
+    markers : array_like, shape (K, 3)
+        Measured marker positions in the base frame (m); NaN rows are missing markers.
+    n_loads : int, optional
+        Number of Gaussians N. Without it, N = 1..max_loads are fitted and the one with the
+        smallest BIC (``chi^2 + k ln(3 K)``, k = free load parameters) is returned.
+    s_markers : array_like, shape (K,), optional
+        Marker arc lengths (m); default K evenly spaced on (0, S].
+    guess : GaussianLoads, optional
+        Warm start (N components). Without it, the cold-start strategy (linear-response peaks,
+        then a multi-start over a mu grid if that fails).
+    warm_w : ndarray, optional
+        Collocation unknowns of a forward solve at ``guess`` (skips that solve).
+    prior : (mean, covariance), optional
+        Gaussian prior on the SI load parameters ``(ax_1..N, [ay_1..N], mu_1..N, [c_1..N])``.
+    options : InverseOptions, optional
+
+    Returns
+    -------
+    ForceEstimate
+        ``mode="ipopt"``; ``converged`` is Ipopt's success and a fit at the noise level.
+
+    Raises
+    ------
+    MeasurementError
+        Wrong shapes, fewer usable markers than the problem needs, markers far from any shape.
+    ConfigurationError
+        Invalid configuration or options.
+    """
+    opts = options or InverseOptions()
+    start = time.perf_counter()
+    robot.check_configuration(q)
+    S = robot.length(q)
+    y, s = _check_markers(markers, s_markers, S)
+    mask = (~np.isnan(y).any(axis=1)).astype(float)
+    n_used = int(mask.sum())
+    if n_loads is None:
+        candidates = []
+        for n in range(1, max_loads + 1):
+            try:
+                est = estimate_loads(robot, q, markers, n, s_markers=s_markers, options=opts)
+            except MeasurementError:
+                break
+            k = est.extra["n_free"]
+            bic = est.extra["chi2"] + k * math.log(3 * n_used)
+            candidates.append((bic, n, est))
+        if not candidates:
+            raise MeasurementError(f"only {n_used} usable markers: too few for any number of loads")
+        bic, n, best = min(candidates, key=lambda t: t[0])
+        best.extra["bic"] = {c[1]: c[0] for c in candidates}
+        return _replace_elapsed(best, time.perf_counter() - start)
+    if not isinstance(n_loads, int) or isinstance(n_loads, bool) or n_loads < 1:
+        raise ConfigurationError(f"n_loads must be an integer >= 1, got {n_loads!r}")
+    per_load = 3 if opts.directions == "d1d2" else 2
+    if 3 * n_used < per_load * n_loads + 1 or n_used < 2:
+        raise MeasurementError(
+            f"only {n_used} usable markers (of {len(y)}): {n_loads} Gaussian load(s) need at least "
+            f"{max(2, (per_load * n_loads + 1 + 2) // 3)}"
+        )
+    reach = np.linalg.norm(np.nan_to_num(y), axis=1)
+    slack = 5 * opts.marker_noise + 1e-3
+    far = (mask > 0) & (reach > s + slack)
+    if far.any():
+        k = int(np.flatnonzero(far)[0])
+        raise MeasurementError(
+            f"markers[{k}] = {y[k].tolist()} m is {reach[k]:.4f} m from the base but sits at arc "
+            f"length {s[k]:.4f} m: no shape of the robot reaches it (check units and registration)"
+        )
+    prob, weights, params0 = get_problem(robot, q, n_loads, s, opts)
+    if prior is not None:
+        mean, cov = prior
+        mean = np.asarray(mean, dtype=float)
+        cov = np.asarray(cov, dtype=float)
+        if mean.shape != (prob.n_theta,) or cov.shape != (prob.n_theta, prob.n_theta):
+            raise ConfigurationError(
+                f"prior must be (mean ({prob.n_theta},), covariance ({prob.n_theta}, "
+                f"{prob.n_theta})), got {mean.shape}, {cov.shape}"
+            )
+        prior_p = (mean, np.linalg.inv(cov))
+    else:
+        prior_p = None
+    p = prob.pack(params0, y, mask, weights, prior_p, opts.c, opts.tikhonov)
+    fit_tol = (
+        opts.fit_tolerance
+        if opts.fit_tolerance is not None
+        else opts.fit_factor * opts.marker_noise
+    )
+
+    starts: list[tuple[GaussianLoads, np.ndarray | None]] = []
+    if guess is not None:
+        if guess.n != n_loads:
+            raise ConfigurationError(f"guess has {guess.n} components, n_loads = {n_loads}")
+        starts.append((_clip_guess(guess, S, opts), warm_w))
+    else:
+        g0, _ = linear_response_guess(robot, q, y, s, mask, n_loads, opts)
+        starts.append((g0, None))
+    best: _Solved | None = None
+    tried = 0
+    for attempt in range(2):
+        for g, w in starts:
+            tried += 1
+            res = _solve_from(prob, robot, q, g, w, p, S, opts, y, mask)
+            if res is not None and (best is None or _better(res, best)):
+                best = res
+            if best is not None and best.success and best.rms <= fit_tol:
+                break
+        if best is not None and best.success and best.rms <= fit_tol:
+            break
+        if attempt == 0:
+            starts = [(g, None) for g in _multistart(n_loads, S, opts)]
+    if best is None:
+        raise SolverError(
+            f"Ipopt failed from every start ({tried}) for N = {n_loads}", status="all_starts_failed"
+        )
+    converged = best.success and best.rms <= fit_tol
+    loads = best.loads.sorted()
+    out = _make_estimate(prob, robot, q, best, loads, opts, start, converged, tried)
+    return out
+
+
+def _better(a: _Solved, b: _Solved) -> bool:
+    if a.success != b.success:
+        return a.success
+    return a.objective < b.objective
+
+
+def _clip_guess(g: GaussianLoads, S: float, opts: InverseOptions) -> GaussianLoads:
+    lo, hi = opts.mu_bounds[0] * S, opts.mu_bounds[1] * S
+    a = 0.999 * opts.amplitude_max
+    return GaussianLoads(
+        tuple(np.clip(g.ax, -a, a)),
+        tuple(np.clip(g.ay, -a, a)) if opts.directions == "d1d2" else (0.0,) * g.n,
+        tuple(np.clip(g.mu, lo, hi)),
+        tuple(g.c) if opts.estimate_c else (opts.c,) * g.n,
+    )
+
+
+def _multistart(n: int, S: float, opts: InverseOptions) -> list[GaussianLoads]:
+    grid = np.linspace(0.2, 0.8, 4) * S
+    out = []
+    for combo in itertools.combinations(grid, n):
+        out.append(GaussianLoads((0.1,) * n, (0.0,) * n, tuple(combo), (opts.c,) * n))
+    return out[:6]
+
+
+def _solve_from(prob: InverseProblem, robot: Robot, q: Configuration, g: GaussianLoads,
+                w: np.ndarray | None, p: np.ndarray, S: float, opts: InverseOptions,
+                y: np.ndarray, mask: np.ndarray) -> _Solved | None:  # fmt: skip
+    model = prob.model
+    if w is None:
+        try:
+            sol = model.solve(q, g)
+        except SolverError:
+            sol = model.solve(q, g.scaled(0.0))
+        w = sol.w
+        params = sol.params
+    else:
+        params = model.pack_params(q, g)
+    x0 = prob.initial_x(w, params, prob.theta_from_loads(g, S))
+    res = prob.solve(x0, p, S, opts.c, y, mask)
+    return res
+
+
+def _make_estimate(prob: InverseProblem, robot: Robot, q: Configuration, best: _Solved,
+                   loads: GaussianLoads, opts: InverseOptions, start: float, converged: bool,
+                   tried: int) -> ForceEstimate:  # fmt: skip
+    S = robot.length(q)
+    s_grid = profile_grid(S)
+    f_body = loads.profile(s_grid)
+    model = prob.model
+    from .collocation import CollocationSolution
+
+    w = best.x[: prob.nw]
+    params = model.pack_params(q, best.loads)
+    shape = model.to_shape(
+        CollocationSolution(w, params, model.s_points(params), 0.0, 0, 0, "", 0.0)
+    )
+    R = shape.frames(s_grid)
+    f_world = np.einsum("kij,kj->ki", R[:, :, :2], f_body)
+    cov = band = None
+    if opts.covariance and best.success:
+        try:
+            cov_unsorted = prob.laplace(best)
+            order = np.argsort(best.loads.mu, kind="stable")
+            n_blocks = prob.n_theta // prob.n
+            perm = np.concatenate([b * prob.n + order for b in range(n_blocks)])
+            cov = cov_unsorted[np.ix_(perm, perm)]
+            band = _profile_band(loads, cov, s_grid, opts)
+        except (RuntimeError, ValueError, np.linalg.LinAlgError) as err:  # pragma: no cover
+            log.warning("inverse: Laplace covariance failed: %s", err)
+    used = int(np.sum(best.params[0:0].size == 0))  # placeholder keeps mypy quiet
+    del used
+    chi2 = 2.0 * (best.objective)  # includes the (small) penalty terms
+    return ForceEstimate(
+        s=s_grid,
+        f_body=f_body,
+        f_world=f_world,
+        loads=loads,
+        mode="ipopt",
+        converged=converged,
+        residual=best.rms,
+        elapsed_s=time.perf_counter() - start,
+        status=best.status if converged or not best.success else "poor_fit",
+        iterations=best.iterations,
+        f_body_std=band,
+        covariance=cov,
+        markers_model=best.markers_model,
+        extra={"starts": tried, "chi2": chi2, "n_free": prob.n_theta, "nlp_build_s": prob.build_s},
+    )
+
+
+def _profile_band(loads: GaussianLoads, cov: np.ndarray, s: np.ndarray,
+                  opts: InverseOptions) -> np.ndarray:  # fmt: skip
+    """One-sigma band of the body-frame profile from the parameter covariance (linearised)."""
+    n = loads.n
+    ax, ay, mu, c = (np.asarray(v) for v in (loads.ax, loads.ay, loads.mu, loads.c))
+    G = np.exp(-c[None, :] * (s[:, None] - mu[None, :]) ** 2)  # (S, n)
+    dG_dmu = G * 2 * c[None, :] * (s[:, None] - mu[None, :])
+    d1d2 = opts.directions == "d1d2"
+    blocks_x = [G, np.zeros_like(G)] if d1d2 else [G]
+    blocks_y = [np.zeros_like(G), G] if d1d2 else [np.zeros_like(G)]
+    Jx = np.hstack(blocks_x + [dG_dmu * ax[None, :]])
+    Jy = np.hstack(blocks_y + [dG_dmu * ay[None, :]])
+    if opts.estimate_c:
+        dG_dc = -G * (s[:, None] - mu[None, :]) ** 2
+        Jx = np.hstack([Jx, dG_dc * ax[None, :]])
+        Jy = np.hstack([Jy, dG_dc * ay[None, :]])
+    del n
+    vx = np.einsum("ij,jk,ik->i", Jx, cov, Jx)
+    vy = np.einsum("ij,jk,ik->i", Jy, cov, Jy)
+    return np.sqrt(np.maximum(np.column_stack([vx, vy]), 0.0))
+
+
+def _replace_elapsed(est: ForceEstimate, elapsed: float) -> ForceEstimate:
+    import dataclasses
+
+    return dataclasses.replace(est, elapsed_s=elapsed)

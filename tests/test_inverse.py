@@ -1,0 +1,138 @@
+"""Ipopt inverse problem: markers from the *shooting* reference, loads recovered.
+
+Goals (issue #4): noise-free, N = 1 profile error <= 1 % of the amplitude; marker residual
+<= 1 um, resultant force within 2 % and force centroid within 2 mm. Failure rates over larger
+samples are measured by benchmarks/inverse_speed.py, not here.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import ctcr_est as ce
+from ctcr_est.errors import ConfigurationError, MeasurementError
+from ctcr_est.metrics import force_centroid, profile_error, resultant_force
+from solvers.inverse import InverseOptions, estimate_loads
+
+ROBOT = ce.load_robot("paper_2tube")
+NOISE_FREE = InverseOptions(fit_tolerance=1e-6)
+
+
+def _case(n_peaks: int, index: int):
+    sc = ce.load_scenario("scenario2").replace(n_peaks=n_peaks)
+    q, loads, _ = sc.sample(ROBOT, 100 + index)
+    S = ROBOT.length(q)
+    s_m = S * np.arange(1, 13) / 12
+    shape = ce.solve_shape(ROBOT, q, loads, method="shooting")
+    return q, loads, shape, shape.position(s_m)
+
+
+def _truth_world(shape, loads, s):
+    return np.einsum("kij,kj->ki", shape.frames(s)[:, :, :2], loads.profile(s))
+
+
+@pytest.mark.parametrize("index", range(4))
+def test_single_load_recovered_noise_free(index):
+    q, loads, shape, y = _case(1, index)
+    est = estimate_loads(ROBOT, q, y, 1, options=NOISE_FREE)
+    assert est.converged and est.mode == "ipopt"
+    assert est.residual <= 1e-6
+    amp = float(np.hypot(loads.ax[0], loads.ay[0]))
+    assert profile_error(est.f_body, loads.profile(est.s)) <= 0.01 * amp
+    fw = _truth_world(shape, loads, est.s)
+    F = resultant_force(est.s, fw)
+    assert np.linalg.norm(est.resultant - F) <= 0.02 * np.linalg.norm(F)
+    assert abs(est.centroid - float(force_centroid(est.s, fw))) <= 2e-3
+    # the Laplace band exists, is finite and positive
+    assert est.f_body_std is not None and np.all(np.isfinite(est.f_body_std))
+    assert est.covariance.shape == (3, 3)
+
+
+@pytest.mark.parametrize("n_peaks, index", [(2, 0), (2, 2), (3, 2)])
+def test_multi_load_fits_markers_and_resultant(n_peaks, index):
+    q, loads, shape, y = _case(n_peaks, index)
+    est = estimate_loads(ROBOT, q, y, n_peaks, options=NOISE_FREE)
+    assert est.converged
+    assert est.residual <= 1e-6
+    fw = _truth_world(shape, loads, est.s)
+    F = resultant_force(est.s, fw)
+    assert np.linalg.norm(est.resultant - F) <= 0.02 * np.linalg.norm(F)
+    assert abs(est.centroid - float(force_centroid(est.s, fw))) <= 2e-3
+    assert list(est.loads.mu) == sorted(est.loads.mu)
+
+
+def test_noisy_markers_fit_at_noise_level():
+    q, loads, shape, y = _case(1, 1)
+    sigma = 1e-4
+    rng = np.random.default_rng(3)
+    noisy = y + rng.normal(0.0, sigma, y.shape)
+    est = estimate_loads(ROBOT, q, noisy, 1, options=InverseOptions(marker_noise=sigma))
+    assert est.converged
+    # RMS distance of 3-D noise is sigma * sqrt(3); 3 fitted parameters barely lower it
+    assert 0.5 * sigma < est.residual < 2.5 * sigma
+    assert np.all(est.f_body_std > 0)
+
+
+def test_missing_markers_leave_the_objective():
+    q, loads, shape, y = _case(1, 0)
+    y = y.copy()
+    y[[2, 7]] = np.nan
+    y_bad = y.copy()
+    y_bad[2] = [1.0, 1.0, 1.0]  # would be absurd if it were used...
+    y_bad[2] = np.nan  # ...but a NaN row is not
+    est = estimate_loads(ROBOT, q, y_bad, 1, options=NOISE_FREE)
+    assert est.converged and est.residual <= 1e-6
+    assert np.isnan(y_bad[2]).all()
+
+
+def test_prior_pulls_the_estimate():
+    q, loads, shape, y = _case(1, 0)
+    rng = np.random.default_rng(0)
+    noisy = y + rng.normal(0.0, 1e-4, y.shape)
+    free = estimate_loads(ROBOT, q, noisy, 1)
+    target = np.array([loads.ax[0] + 0.3, 0.0, loads.mu[0] + 0.01])
+    tight = estimate_loads(ROBOT, q, noisy, 1, prior=(target, np.diag([1e-6, 1e-6, 1e-8])))
+    assert abs(tight.loads.ax[0] - target[0]) < abs(free.loads.ax[0] - target[0])
+    assert abs(tight.loads.mu[0] - target[2]) < 1e-3
+
+
+def test_number_of_loads_selected_by_bic():
+    q, loads, shape, y = _case(1, 3)
+    est = estimate_loads(ROBOT, q, y, None, max_loads=2)
+    assert est.loads.n == 1
+    assert set(est.extra["bic"]) == {1, 2}
+
+
+def test_warm_start_from_a_perturbed_truth():
+    q, loads, shape, y = _case(1, 2)
+    guess = ce.GaussianLoads(
+        ax=(1.2 * loads.ax[0],), ay=(0.0,), mu=(loads.mu[0] + 0.01,), c=loads.c
+    )
+    est = estimate_loads(ROBOT, q, y, 1, guess=guess, options=NOISE_FREE)
+    assert est.converged and est.extra["starts"] == 1
+    assert profile_error(est.f_body, loads.profile(est.s)) <= 0.01 * abs(loads.ax[0])
+
+
+def test_bad_input():
+    q, loads, shape, y = _case(1, 0)
+    with pytest.raises(MeasurementError, match=r"shape \(K, 3\)"):
+        estimate_loads(ROBOT, q, y[:, :2], 1)
+    few = np.full_like(y, np.nan)
+    few[5] = y[5]
+    with pytest.raises(MeasurementError, match="usable markers"):
+        estimate_loads(ROBOT, q, few, 1)
+    far = y.copy()
+    far[4] = [0.5, 0.5, 0.5]
+    with pytest.raises(MeasurementError, match=r"markers\[4\]"):
+        estimate_loads(ROBOT, q, far, 1)
+    partial = y.copy()
+    partial[3, 1] = np.nan
+    with pytest.raises(MeasurementError, match="partly NaN"):
+        estimate_loads(ROBOT, q, partial, 1)
+    with pytest.raises(ConfigurationError, match="non-nested"):
+        estimate_loads(ROBOT, ce.Configuration(alpha=(0, 0), beta=(0.0, -0.01)), y, 1)
+    with pytest.raises(ConfigurationError, match="n_loads"):
+        estimate_loads(ROBOT, q, y, 0)
+    with pytest.raises(ConfigurationError, match="mu_bounds"):
+        InverseOptions(mu_bounds=(0.5, 0.2))
