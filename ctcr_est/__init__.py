@@ -18,6 +18,7 @@ from .errors import (
     SolverError,
 )
 from .estimate import ForceEstimate
+from .estimator import Estimator, EstimatorOptions, fit_mixture
 from .forward import solve_shape
 from .loads import GaussianLoads
 from .mocap import MarkerSource, MarkerTrajectory, RigidTransform, read_markers
@@ -35,6 +36,8 @@ __all__ = [
     "ConfigurationError",
     "CtcrError",
     "DataFileError",
+    "Estimator",
+    "EstimatorOptions",
     "ForceEstimate",
     "ForceTracker",
     "GaussianLoads",
@@ -57,6 +60,7 @@ __all__ = [
     "__version__",
     "available_robots",
     "available_scenarios",
+    "fit_mixture",
     "generate_dataset",
     "load_dataset",
     "load_robot",

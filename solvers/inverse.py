@@ -841,6 +841,9 @@ def _solve_from(prob: InverseProblem, robot: Robot, q: Configuration, g: Gaussia
                 w: np.ndarray | None, p: np.ndarray, S: float, opts: InverseOptions,
                 y: np.ndarray, mask: np.ndarray) -> _Solved | None:  # fmt: skip
     model = prob.model
+    if w is not None and np.shape(w) != (prob.nw,):
+        log.debug("inverse: ignoring a warm w of shape %s (model has %d unknowns)", np.shape(w), prob.nw)
+        w = None
     if w is None:
         try:
             sol = model.solve(q, g)

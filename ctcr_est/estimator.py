@@ -1,0 +1,688 @@
+"""``Estimator``: one object for real-time (DDCA), hybrid (DDCA -> Ipopt) and optimisation modes.
+
+* ``mode="ddca"`` — the learned network alone (sub-millisecond). Which cascade is reported is
+  selectable: the deepest (default), a given index, or ``"best_fit"``: the cascade whose profile,
+  fitted by a Gaussian mixture and put through the forward model, reproduces the markers best
+  (the seed paper's "choose the correct layer").
+* ``mode="hybrid"`` — the DDCA profile gives the initial Gaussian parameters (peak picking and a
+  least-squares fit of the mixture to the profile; N from the number of significant peaks unless
+  given), one forward collocation solve gives the initial state trajectory, and Ipopt refines it
+  with the DDCA estimate as a Gaussian **prior** (its covariance mapped from the checkpoint's
+  validation residual covariance): a MAP estimate. If Ipopt fails or ends with a larger marker
+  residual than the DDCA estimate, the DDCA estimate is returned with ``converged=False`` and the
+  status says why.
+* ``mode="ipopt"`` — the optimisation alone with its cold-start strategy (no checkpoint).
+
+Missing markers (NaN rows): Ipopt simply leaves them out. The network needs every marker, so up to
+``max_missing`` missing markers are filled by interpolating the measured ones along the arc
+length (a cubic through the base point); more raise :class:`MeasurementError`.
+
+A configuration outside the range the network was trained on is an extrapolation: the estimate
+is still returned, a warning is logged once per range violation and ``extra["extrapolation"]``
+names the offending entry. Configurations that are invalid for the robot raise.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy.interpolate import CubicSpline
+
+from .configuration import Configuration
+from .errors import CheckpointMismatchError, ConfigurationError, CtcrError, MeasurementError
+from .estimate import ForceEstimate
+from .loads import GaussianLoads
+from .robot import Robot
+
+__all__ = ["Estimator", "EstimatorOptions", "fit_mixture", "MODES", "PRETRAINED"]
+
+log = logging.getLogger(__name__)
+
+MODES = ("ddca", "hybrid", "ipopt")
+PRETRAINED = {"paper_2tube": "paper_2tube_ddca.safetensors"}
+N_PROFILE = 50
+
+
+@dataclass(frozen=True)
+class EstimatorOptions:
+    """Options of the :class:`Estimator`.
+
+    Attributes
+    ----------
+    n_loads : int, optional
+        Number of Gaussians for the optimisation; None: from the DDCA peaks (hybrid) or by BIC
+        over 1..max_loads (ipopt).
+    max_loads : int
+        Largest N considered.
+    cascade : int or {"deepest", "best_fit"}
+        Which DDCA output is reported (and seeds the hybrid mode).
+    marker_noise : float
+        Marker noise sigma (m) for the optimisation's misfit weighting.
+    peak_threshold : float
+        A DDCA profile peak is significant when its magnitude is at least this fraction of the
+        largest one.
+    max_missing : int
+        Most missing markers the network tolerates (filled by interpolation).
+    prior_scale : float
+        Multiplies the prior covariance of the hybrid mode (1 = as learned; larger = weaker).
+    c : float
+        Concentration (1/m^2) of the fitted Gaussians.
+    ddca_frames : {"unloaded", "fit"}
+        How a DDCA estimate gets its world-frame profile and marker residual: the frames of the
+        unloaded robot at ``q`` (fast, cached per ``q``; residual NaN) or a forward solve of the
+        fitted mixture (a few ms; gives the marker residual).
+    """
+
+    n_loads: int | None = None
+    max_loads: int = 3
+    cascade: int | str = "deepest"
+    marker_noise: float = 1e-4
+    peak_threshold: float = 0.2
+    max_missing: int = 2
+    prior_scale: float = 1.0
+    c: float = 1000.0
+    ddca_frames: str = "unloaded"
+
+    def __post_init__(self) -> None:
+        if self.n_loads is not None and (not isinstance(self.n_loads, int) or self.n_loads < 1):
+            raise ConfigurationError(
+                f"n_loads must be None or an integer >= 1, got {self.n_loads!r}"
+            )
+        if not isinstance(self.max_loads, int) or not 1 <= self.max_loads <= 7:
+            raise ConfigurationError(
+                f"max_loads must be an integer in 1..7, got {self.max_loads!r}"
+            )
+        if not (isinstance(self.cascade, int) or self.cascade in ("deepest", "best_fit")):
+            raise ConfigurationError(
+                f"cascade must be an index, 'deepest' or 'best_fit', got {self.cascade!r}"
+            )
+        for name in ("marker_noise", "prior_scale", "c"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ConfigurationError(f"{name} must be > 0, got {v!r}")
+        if not 0 < self.peak_threshold < 1:
+            raise ConfigurationError(
+                f"peak_threshold must be in (0, 1), got {self.peak_threshold!r}"
+            )
+        if not isinstance(self.max_missing, int) or self.max_missing < 0:
+            raise ConfigurationError(
+                f"max_missing must be an integer >= 0, got {self.max_missing!r}"
+            )
+        if self.ddca_frames not in ("unloaded", "fit"):
+            raise ConfigurationError(
+                f"ddca_frames must be 'unloaded' or 'fit', got {self.ddca_frames!r}"
+            )
+
+
+def fit_mixture(
+    s: np.ndarray,
+    profile: np.ndarray,
+    n_loads: int | None = None,
+    *,
+    c: float = 1000.0,
+    max_loads: int = 3,
+    threshold: float = 0.2,
+    S: float | None = None,
+    noise_var: np.ndarray | None = None,
+) -> GaussianLoads:
+    """Gaussian mixture fitted to a sampled body-frame profile.
+
+    Peaks of ``|f|`` (local maxima, strongest first) give the initial locations, then amplitudes
+    and locations are refined by a few Gauss-Newton steps on the profile misfit. The number of
+    components is ``n_loads`` if given; else, with ``noise_var`` (the variance of the profile
+    samples), the N in 1..max_loads with the smallest BIC ``chi^2 + 3 N ln(2 n)``; else the number
+    of peaks at least ``threshold`` of the largest.
+
+    Parameters
+    ----------
+    s : ndarray, shape (n,)
+        Arc lengths (m).
+    profile : ndarray, shape (n, 2)
+        Body-frame force density (N/m).
+    n_loads : int, optional
+    c : float
+        Concentration of every component (1/m^2).
+    S : float, optional
+        Robot length (m); locations are kept inside ``(0.01 S, 0.99 S)``.
+    noise_var : ndarray, shape (n, 2), optional
+        Variance of the profile samples ((N/m)^2), e.g. a learned model's validation residual.
+
+    Returns
+    -------
+    GaussianLoads
+    """
+    s = np.asarray(s, dtype=float)
+    f = np.asarray(profile, dtype=float)
+    S = float(S if S is not None else s[-1])
+    lo, hi = 0.01 * S, 0.99 * S
+    s_f = np.linspace(s[0], s[-1], 8 * len(s))
+    f_f = np.column_stack([np.interp(s_f, s, f[:, k]) for k in range(2)])
+    mag_f = np.linalg.norm(f_f, axis=1)
+    peaks = [
+        i for i in range(1, len(mag_f) - 1) if mag_f[i] >= mag_f[i - 1] and mag_f[i] > mag_f[i + 1]
+    ]
+    peaks.sort(key=lambda i: -mag_f[i])
+    top = float(mag_f.max()) if mag_f.size else 0.0
+
+    def fit(n: int) -> tuple[GaussianLoads, float]:
+        mu = [float(np.clip(s_f[i], lo, hi)) for i in peaks[:n]]
+        while len(mu) < n:
+            grid = np.sort(np.array(mu + [lo, hi]))
+            gap = int(np.argmax(np.diff(grid)))
+            mu.append(float(0.5 * (grid[gap] + grid[gap + 1])))
+        mu_arr = np.array(mu)
+        for _ in range(8):  # Gauss-Newton on (amplitudes, mu)
+            G = np.exp(-c * (s[:, None] - mu_arr[None, :]) ** 2)
+            amps = np.linalg.lstsq(G, f, rcond=None)[0]
+            r = (G @ amps - f).reshape(-1)
+            dG = G * 2 * c * (s[:, None] - mu_arr[None, :])
+            Jmu = (dG[:, :, None] * amps[None, :, :]).transpose(0, 2, 1).reshape(-1, n)
+            J = np.concatenate([np.kron(G, np.eye(2)), Jmu], axis=1)
+            step = np.linalg.lstsq(J, -r, rcond=None)[0]
+            mu_arr = np.clip(mu_arr + np.clip(step[2 * n :], -0.02, 0.02), lo, hi)
+        G = np.exp(-c * (s[:, None] - mu_arr[None, :]) ** 2)
+        amps = np.linalg.lstsq(G, f, rcond=None)[0]
+        resid = G @ amps - f
+        chi2 = (
+            float(np.sum(resid**2 / noise_var))
+            if noise_var is not None
+            else float(np.sum(resid**2))
+        )
+        order = np.argsort(mu_arr)
+        loads = GaussianLoads(
+            tuple(amps[order, 0]), tuple(amps[order, 1]), tuple(mu_arr[order]), (float(c),) * n
+        )
+        return loads, chi2
+
+    if n_loads is not None:
+        return fit(n_loads)[0]
+    if noise_var is not None:
+        best = None
+        for n in range(1, max_loads + 1):
+            loads, chi2 = fit(n)
+            bic = chi2 + 3 * n * math.log(f.size)
+            if best is None or bic < best[0]:
+                best = (bic, loads)
+        return best[1] if best is not None else fit(1)[0]
+    significant = [i for i in peaks if mag_f[i] >= threshold * top] if top > 0 else []
+    return fit(max(1, min(len(significant), max_loads)))[0]
+
+
+class Estimator:
+    """Force profiles from markers: ``mode`` = ``"ddca"``, ``"hybrid"`` or ``"ipopt"``.
+
+    Parameters
+    ----------
+    robot : Robot
+    mode : {"ddca", "hybrid", "ipopt"}
+    n_loads : int, optional
+        Shortcut for ``options.n_loads``.
+    model : learn.ForceModel, optional
+        The learned model (required for ``"ddca"`` and ``"hybrid"``); normally given through
+        :meth:`load` or :meth:`pretrained`.
+    options : EstimatorOptions, optional
+    inverse_options : solvers.inverse.InverseOptions, optional
+    """
+
+    def __init__(
+        self,
+        robot: Robot,
+        mode: str = "ipopt",
+        n_loads: int | None = None,
+        *,
+        model: Any = None,
+        options: EstimatorOptions | None = None,
+        inverse_options: Any = None,
+    ) -> None:
+        if not isinstance(robot, Robot):
+            raise ConfigurationError(f"robot must be a Robot, got {type(robot).__name__}")
+        if mode not in MODES:
+            raise ConfigurationError(f"mode must be one of {MODES}, got {mode!r}")
+        opts = options or EstimatorOptions()
+        if n_loads is not None:
+            opts = dataclasses.replace(opts, n_loads=n_loads)
+        if mode in ("ddca", "hybrid") and model is None:
+            raise ConfigurationError(
+                f"mode {mode!r} needs a learned model: use Estimator.load(checkpoint) or "
+                "Estimator.pretrained(name)"
+            )
+        if model is not None and model.robot.hash != robot.hash:
+            raise CheckpointMismatchError(
+                f"the checkpoint was trained for robot {model.robot.name!r} "
+                f"(hash {model.robot.hash}) but the estimator's robot {robot.name!r} has hash "
+                f"{robot.hash}"
+            )
+        from solvers.inverse import InverseOptions
+
+        self.robot = robot
+        self.mode = mode
+        self.options = opts
+        self.model = model
+        self.inverse_options = inverse_options or InverseOptions(
+            marker_noise=opts.marker_noise, c=opts.c
+        )
+        self._predictor = model.predictor() if model is not None else None
+        self._frames_cache: dict[tuple[float, ...], np.ndarray] = {}
+        self._warned: set[str] = set()
+        self._prior_cov: np.ndarray | None = None
+        if model is not None:
+            k = self._cascade_index()
+            cov = np.asarray(model.residual_cov[k], dtype=float)
+            mean = np.asarray(model.residual_mean[k], dtype=float)
+            second = cov + np.outer(mean, mean)
+            self._profile_cov = second + 1e-6 * np.trace(second) / second.shape[0] * np.eye(
+                second.shape[0]
+            )
+        else:
+            self._profile_cov = None
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def load(
+        cls,
+        checkpoint: str | os.PathLike[str],
+        robot: Robot | None = None,
+        mode: str = "hybrid",
+        **kwargs: Any,
+    ) -> Estimator:
+        """An estimator from a checkpoint; ``robot`` defaults to the checkpoint's (checked if given)."""
+        from learn import load_checkpoint
+
+        model = load_checkpoint(checkpoint, robot=robot)
+        return cls(robot or model.robot, mode=mode, model=model, **kwargs)
+
+    @classmethod
+    def pretrained(cls, name: str = "paper_2tube", mode: str = "ddca", **kwargs: Any) -> Estimator:
+        """The checkpoint shipped with the package for robot ``name`` (see ``PRETRAINED``)."""
+        if name not in PRETRAINED:
+            raise ConfigurationError(
+                f"no pretrained model for {name!r}; shipped: {sorted(PRETRAINED)}"
+            )
+        path = Path(__file__).resolve().parent / "data" / PRETRAINED[name]
+        from .robot import load_robot
+
+        return cls.load(path, robot=load_robot(name), mode=mode, **kwargs)
+
+    def with_mode(self, mode: str) -> Estimator:
+        """The same estimator (same model and caches) in another mode."""
+        other = Estimator(
+            self.robot,
+            mode,
+            model=self.model,
+            options=self.options,
+            inverse_options=self.inverse_options,
+        )
+        other._frames_cache = self._frames_cache
+        return other
+
+    # ------------------------------------------------------------------ tracker protocol
+    @property
+    def measurement_covariance(self) -> Any:
+        """Measurement noise of the flattened body profile for the Kalman tracker, (100, 100).
+
+        DDCA: the checkpoint's validation residual second moment (a constant array). Hybrid and
+        ipopt: a function of the estimate (its Laplace band, or the DDCA one after a fallback).
+        """
+        if self.mode == "ddca":
+            return self._profile_cov
+        return self._estimate_covariance
+
+    def _estimate_covariance(self, est: ForceEstimate) -> np.ndarray:
+        if est.f_body_std is not None and est.converged:
+            var = est.f_body_std.reshape(-1) ** 2
+            floor = 1e-8 + 1e-3 * float(var.max())
+            return np.diag(var + floor)
+        if self._profile_cov is not None:
+            return self._profile_cov
+        return np.eye(2 * N_PROFILE) * 1.0
+
+    # ------------------------------------------------------------------ checks
+    def _check(
+        self, markers: Any, q: Any, s_markers: Any
+    ) -> tuple[np.ndarray, Configuration, np.ndarray]:
+        q = Configuration.coerce(q) if not isinstance(q, Configuration) else q
+        if q.n_tubes != self.robot.n_tubes:
+            raise ConfigurationError(
+                f"q has {q.n_tubes} tubes, robot {self.robot.name!r} has {self.robot.n_tubes}"
+            )
+        self.robot.check_configuration(q)
+        S = self.robot.length(q)
+        try:
+            y = np.asarray(markers, dtype=float)
+        except (TypeError, ValueError) as err:
+            raise MeasurementError(f"markers must be a (K, 3) array of numbers: {err}") from err
+        if y.ndim != 2 or y.shape[1] != 3:
+            raise MeasurementError(f"markers must have shape (K, 3), got {y.shape}")
+        K = y.shape[0]
+        if self.model is not None and self.mode != "ipopt" and K != self.model.n_markers:
+            raise MeasurementError(
+                f"markers has {K} rows but the checkpoint was trained with K = {self.model.n_markers}"
+            )
+        if np.isinf(y).any():
+            k = int(np.flatnonzero(np.isinf(y).any(axis=1))[0])
+            raise MeasurementError(f"markers[{k}] = {y[k].tolist()} is not finite")
+        nan_rows = np.isnan(y).any(axis=1)
+        if (nan_rows & ~np.isnan(y).all(axis=1)).any():
+            k = int(np.flatnonzero(nan_rows & ~np.isnan(y).all(axis=1))[0])
+            raise MeasurementError(f"markers[{k}] = {y[k].tolist()} is partly NaN")
+        if s_markers is None:
+            s = S * np.arange(1, K + 1) / K
+        else:
+            s = np.asarray(s_markers, dtype=float)
+            if s.shape != (K,) or not np.all(np.isfinite(s)):
+                raise MeasurementError(f"s_markers must be a finite ({K},) array, got {s!r}")
+        if self.model is not None:
+            self._check_range(q)
+        return y, q, s
+
+    def _training_ranges(self) -> dict[str, Any]:
+        """alpha_range and retraction_max of the training data (from the checkpoint's scenario)."""
+        if hasattr(self, "_ranges"):
+            return self._ranges
+        sc = dict(self.model.scenario) if self.model is not None else {}
+        ranges: dict[str, Any] = {k: sc[k] for k in ("alpha_range", "retraction_max") if k in sc}
+        if "alpha_range" not in ranges:
+            names = [d.get("scenario") for d in sc.get("datasets", []) if isinstance(d, dict)]
+            if names and names[0]:
+                from .scenario import load_scenario
+
+                try:
+                    resolved = load_scenario(names[0])
+                    ranges = {
+                        "alpha_range": list(resolved.alpha_range),
+                        "retraction_max": resolved.retraction_max,
+                    }
+                except CtcrError as err:
+                    log.debug("training scenario %r not found: %s", names[0], err)
+        self._ranges = ranges
+        return ranges
+
+    def _check_range(self, q: Configuration) -> None:
+        sc = self._training_ranges()
+        if not sc:
+            return
+        msgs = []
+        a_range = sc.get("alpha_range")
+        if a_range is not None:
+            lo, hi = float(a_range[0]), float(a_range[1])
+            for i, a in enumerate(q.alpha):
+                if not lo - 1e-9 <= a <= hi + 1e-9:
+                    msgs.append(
+                        f"q.alpha[{i}] = {a:.4g} outside the trained range [{lo:.4g}, {hi:.4g}]"
+                    )
+        r_max = sc.get("retraction_max")
+        if r_max is not None:
+            for i, (b, tube) in enumerate(zip(q.beta, self.robot.tubes, strict=True)):
+                if -b > float(r_max) * tube.L + 1e-9:
+                    msgs.append(f"q.beta[{i}] = {b:.4g} m retracts more than the trained {r_max} L")
+        for msg in msgs:
+            if msg not in self._warned:
+                self._warned.add(msg)
+                log.warning("extrapolation: %s; the learned estimate may be unreliable", msg)
+        self._last_extrapolation = msgs
+
+    def _fill_missing(self, y: np.ndarray, s: np.ndarray) -> np.ndarray:
+        missing = np.isnan(y).any(axis=1)
+        n_missing = int(missing.sum())
+        if n_missing == 0:
+            return y
+        if n_missing > self.options.max_missing:
+            raise MeasurementError(
+                f"{n_missing} of {len(y)} markers are missing (rows {np.flatnonzero(missing).tolist()}); "
+                f"the learned model tolerates at most max_missing = {self.options.max_missing}"
+            )
+        seen = ~missing
+        ss = np.concatenate([[0.0], s[seen]])
+        pts = np.vstack([np.zeros((1, 3)), y[seen]])
+        spline = CubicSpline(
+            ss, pts, axis=0, bc_type=((1, np.array([0.0, 0.0, 1.0])), (2, np.zeros(3)))
+        )
+        out = y.copy()
+        out[missing] = spline(s[missing])
+        return out
+
+    # ------------------------------------------------------------------ estimation
+    def estimate(self, markers: Any, q: Any, s_markers: Any = None) -> ForceEstimate:
+        """Estimate the force profile from one frame of markers.
+
+        Parameters
+        ----------
+        markers : array_like, shape (K, 3)
+            Marker positions in the robot base frame (m); NaN rows are missing markers.
+        q : Configuration or array_like, shape (2m,)
+        s_markers : array_like, shape (K,), optional
+            Marker arc lengths (m); default K evenly spaced on (0, S] (the training layout).
+
+        Returns
+        -------
+        ForceEstimate
+        """
+        start = time.perf_counter()
+        self._last_extrapolation: list[str] = []
+        y, q, s = self._check(markers, q, s_markers)
+        if self.mode == "ipopt":
+            from solvers.inverse import estimate_loads
+
+            est = estimate_loads(
+                self.robot, q, y, self.options.n_loads, s_markers=s, options=self.inverse_options,
+                max_loads=self.options.max_loads,
+            )  # fmt: skip
+            return dataclasses.replace(est, elapsed_s=time.perf_counter() - start)
+        ddca = self._ddca(y, q, s, start, need_fit=self.mode == "hybrid")
+        if self.mode == "ddca":
+            return ddca
+        return self._hybrid(ddca, y, q, s, start)
+
+    def estimate_batch(self, markers: Any, q: Any, s_markers: Any = None) -> list[ForceEstimate]:
+        """:meth:`estimate` for ``markers (n, K, 3)`` and ``q (n, 2m)`` (or one q for all)."""
+        mk = np.asarray(markers, dtype=float)
+        if mk.ndim != 3 or mk.shape[2] != 3:
+            raise MeasurementError(f"markers must have shape (n, K, 3), got {mk.shape}")
+        qq = q
+        if not isinstance(q, Configuration):
+            qa = np.asarray(q, dtype=float)
+            if qa.ndim == 1:
+                qq = Configuration.from_vector(qa)
+            elif qa.shape != (mk.shape[0], 2 * self.robot.n_tubes):
+                raise ConfigurationError(
+                    f"q must have shape ({mk.shape[0]}, {2 * self.robot.n_tubes}), got {qa.shape}"
+                )
+        out = []
+        for i in range(mk.shape[0]):
+            qi = (
+                qq if isinstance(qq, Configuration) else Configuration.from_vector(np.asarray(q)[i])
+            )
+            out.append(self.estimate(mk[i], qi, s_markers))
+        return out
+
+    # ------------------------------------------------------------------ internals
+    def _cascade_index(self) -> int:
+        c = self.options.cascade
+        n_out = self.model.n_outputs if self.model is not None else 1
+        if isinstance(c, int):
+            if not -n_out <= c < n_out:
+                raise ConfigurationError(f"cascade index {c} out of range for {n_out} outputs")
+            return c % n_out
+        return n_out - 1
+
+    def _unloaded_frames(self, q: Configuration, s_grid: np.ndarray) -> np.ndarray:
+        key = q.alpha + q.beta
+        R = self._frames_cache.get(key)
+        if R is None:
+            from .forward import solve_shape
+
+            shape = solve_shape(self.robot, q, None)
+            R = shape.frames(s_grid)
+            if len(self._frames_cache) > 256:
+                self._frames_cache.clear()
+            self._frames_cache[key] = R
+        return R
+
+    def _ddca(self, y: np.ndarray, q: Configuration, s: np.ndarray, start: float,
+              need_fit: bool) -> ForceEstimate:  # fmt: skip
+        if self._predictor is None or self.model is None:  # pragma: no cover - guarded in __init__
+            raise ConfigurationError("no learned model")
+        filled = self._fill_missing(y, s)
+        S = self.robot.length(q)
+        s_grid = np.linspace(0.0, S, N_PROFILE)
+        qv = q.as_vector()
+        sel = self.options.cascade
+        extra: dict[str, Any] = {"n_missing": int(np.isnan(y).any(axis=1).sum())}
+        if self._last_extrapolation:
+            extra["extrapolation"] = list(self._last_extrapolation)
+        if sel == "best_fit":
+            profiles = np.asarray(self._predictor.predict_all(filled, qv), dtype=float)
+            best = None
+            for k, prof in enumerate(profiles):
+                fit = self._forward_fit(prof, q, s_grid, y, s)
+                if fit is not None and (best is None or fit[1] < best[2]):
+                    best = (k, fit[0], fit[1], fit[2])
+            if best is None:
+                k = len(profiles) - 1
+                f_body = profiles[k]
+                residual, R, mix = float("nan"), self._unloaded_frames(q, s_grid), None
+            else:
+                k, mix, residual, R = best
+                f_body = profiles[k]
+            extra["cascade"] = int(k)
+        else:
+            k = self._cascade_index()
+            if k == self.model.n_outputs - 1:
+                f_body = np.asarray(self._predictor(filled, qv), dtype=float)
+            else:
+                f_body = np.asarray(self._predictor.predict_all(filled, qv)[k], dtype=float)
+            extra["cascade"] = int(k)
+            mix = None
+            if need_fit or self.options.ddca_frames == "fit":
+                fit = self._forward_fit(f_body, q, s_grid, y, s)
+                if fit is not None:
+                    mix, residual, R = fit
+                else:
+                    residual, R = float("nan"), self._unloaded_frames(q, s_grid)
+            else:
+                residual, R = float("nan"), self._unloaded_frames(q, s_grid)
+        f_world = np.einsum("kij,kj->ki", R[:, :, :2], f_body)
+        std = (
+            np.sqrt(np.clip(np.diag(self._profile_cov), 0, None)).reshape(N_PROFILE, 2)
+            if self._profile_cov is not None
+            else None
+        )
+        if mix is not None:
+            extra["mixture"] = mix
+        extra["frames"] = "fitted mixture" if mix is not None else "unloaded shape"
+        return ForceEstimate(
+            s=s_grid,
+            f_body=f_body,
+            f_world=f_world,
+            loads=mix,
+            mode="ddca",
+            converged=True,
+            residual=residual,
+            elapsed_s=time.perf_counter() - start,
+            status="learned",
+            iterations=0,
+            f_body_std=std,
+            extra=extra,
+        )
+
+    def _forward_fit(self, f_body: np.ndarray, q: Configuration, s_grid: np.ndarray,
+                     y: np.ndarray, s: np.ndarray) -> tuple[GaussianLoads, float, np.ndarray] | None:  # fmt: skip
+        """Mixture fit of a profile, its forward solve, marker residual (m) and frames."""
+        from .forward import solve_shape
+
+        o = self.options
+        noise_var = None
+        if self._profile_cov is not None:
+            noise_var = np.diag(self._profile_cov).reshape(-1, 2)
+        mix = fit_mixture(s_grid, f_body, o.n_loads, c=o.c, max_loads=o.max_loads,
+                          threshold=o.peak_threshold, S=float(s_grid[-1]), noise_var=noise_var)  # fmt: skip
+        try:
+            shape = solve_shape(self.robot, q, mix)
+        except CtcrError as err:
+            log.debug("ddca: forward solve of the fitted mixture failed: %s", err)
+            return None
+        seen = ~np.isnan(y).any(axis=1)
+        pred = shape.position(s[seen])
+        residual = float(np.sqrt(np.mean(np.sum((pred - y[seen]) ** 2, axis=1))))
+        R = shape.frames(s_grid)
+        self._last_shape = shape
+        return mix, residual, R
+
+    def _prior(
+        self, mix: GaussianLoads, s_grid: np.ndarray, directions: str
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Prior (mean, covariance) on (ax, [ay], mu) from the profile-space residual covariance."""
+        n = mix.n
+        ax, ay, mu, c = (np.asarray(v) for v in (mix.ax, mix.ay, mix.mu, mix.c))
+        G = np.exp(-c[None, :] * (s_grid[:, None] - mu[None, :]) ** 2)
+        dG = G * 2 * c[None, :] * (s_grid[:, None] - mu[None, :])
+        # Jacobian of the flattened profile [fx(s0), fy(s0), fx(s1), ...] w.r.t. theta
+        cols = []
+        Z = np.zeros_like(G)
+        blocks = [(G, Z)] + ([(Z, G)] if directions == "d1d2" else []) + [(dG * ax, dG * ay)]
+        for bx, by in blocks:
+            for k in range(n):
+                col = np.empty(2 * len(s_grid))
+                col[0::2] = bx[:, k]
+                col[1::2] = by[:, k]
+                cols.append(col)
+        J = np.column_stack(cols)
+        cov_f = self._profile_cov * self.options.prior_scale
+        info = J.T @ np.linalg.solve(cov_f, J)
+        cov = np.linalg.pinv(info + 1e-9 * np.eye(info.shape[0]) * max(np.trace(info), 1.0))
+        mean = np.concatenate([ax] + ([ay] if directions == "d1d2" else []) + [mu])
+        return mean, cov
+
+    def _hybrid(self, ddca: ForceEstimate, y: np.ndarray, q: Configuration, s: np.ndarray,
+                start: float) -> ForceEstimate:  # fmt: skip
+        from solvers.inverse import estimate_loads
+
+        mix = ddca.extra.get("mixture")
+        if mix is None:
+            return dataclasses.replace(
+                ddca, mode="hybrid", converged=False, status="fallback: forward solve of the DDCA mixture failed",
+                elapsed_s=time.perf_counter() - start,
+            )  # fmt: skip
+        opts = self.inverse_options
+        prior = self._prior(mix, ddca.s, opts.directions)
+        warm_w = None
+        shape = getattr(self, "_last_shape", None)
+        if shape is not None and "w" in shape.info.extra:
+            warm_w = shape.info.extra["w"]
+        try:
+            est = estimate_loads(
+                self.robot, q, y, mix.n, s_markers=s, guess=mix, warm_w=warm_w, prior=prior,
+                options=opts,
+            )  # fmt: skip
+        except CtcrError as err:
+            return dataclasses.replace(
+                ddca, mode="hybrid", converged=False, status=f"fallback: Ipopt failed ({err})",
+                elapsed_s=time.perf_counter() - start,
+            )  # fmt: skip
+        extra = dict(est.extra)
+        extra["ddca_residual"] = ddca.residual
+        extra["prior"] = {"mean": prior[0].tolist()}
+        if not est.status.startswith("Solve_Succeeded") and est.status not in (
+            "Solved_To_Acceptable_Level",
+        ):
+            return dataclasses.replace(
+                ddca, mode="hybrid", converged=False, status=f"fallback: Ipopt {est.status}",
+                elapsed_s=time.perf_counter() - start, extra={**ddca.extra, "ipopt": est.status},
+            )  # fmt: skip
+        if math.isfinite(ddca.residual) and est.residual > ddca.residual:
+            return dataclasses.replace(
+                ddca, mode="hybrid", converged=False,
+                status=f"fallback: Ipopt residual {est.residual:.3g} m > DDCA {ddca.residual:.3g} m",
+                elapsed_s=time.perf_counter() - start, extra={**ddca.extra, "ipopt": est.status},
+            )  # fmt: skip
+        return dataclasses.replace(
+            est, mode="hybrid", converged=True, elapsed_s=time.perf_counter() - start, extra=extra
+        )

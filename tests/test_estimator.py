@@ -1,0 +1,141 @@
+"""The Estimator: modes, fallbacks, bad input, batch use, the tracker protocol."""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import pytest
+
+import ctcr_est as ce
+from ctcr_est.errors import CheckpointMismatchError, ConfigurationError, MeasurementError
+
+ROBOT = ce.load_robot("paper_2tube")
+
+
+@pytest.fixture(scope="module")
+def ddca():
+    return ce.Estimator.pretrained("paper_2tube", mode="ddca")
+
+
+def _frame(n_peaks=1, index=0, noise=1e-4):
+    sc = ce.load_scenario("scenario2").replace(n_peaks=n_peaks)
+    q, loads, _ = sc.sample(ROBOT, 900 + index)
+    S = ROBOT.length(q)
+    y = ce.solve_shape(ROBOT, q, loads).position(S * np.arange(1, 13) / 12)
+    y = y + np.random.default_rng(index).normal(0.0, noise, y.shape)
+    return q, loads, y
+
+
+def test_ddca_mode_shapes_and_determinism(ddca):
+    q, loads, y = _frame()
+    a = ddca.estimate(y, q)
+    b = ddca.estimate(y, q)
+    assert a.mode == "ddca" and a.converged and a.status == "learned"
+    assert a.s.shape == (50,) and a.f_body.shape == (50, 2) and a.f_world.shape == (50, 3)
+    np.testing.assert_array_equal(a.f_body, b.f_body)
+    assert np.all(np.isfinite(a.f_world))
+    # world vectors have the body components' magnitude
+    np.testing.assert_allclose(
+        np.linalg.norm(a.f_world, axis=1), np.linalg.norm(a.f_body, axis=1), rtol=1e-6
+    )
+    cov = ddca.measurement_covariance
+    assert cov.shape == (100, 100) and np.all(np.linalg.eigvalsh(cov) > 0)
+
+
+def test_ddca_best_fit_cascade_reports_a_residual():
+    est = ce.Estimator.pretrained(
+        "paper_2tube", mode="ddca", options=ce.EstimatorOptions(cascade="best_fit")
+    )
+    q, loads, y = _frame()
+    r = est.estimate(y, q)
+    assert 0 <= r.extra["cascade"] < est.model.n_outputs
+    assert np.isfinite(r.residual) and r.residual < 2e-3
+
+
+def test_hybrid_fits_markers_at_least_as_well_as_ddca(ddca):
+    hybrid = ddca.with_mode("hybrid")
+    for index in range(2):
+        q, loads, y = _frame(1, index)
+        r = hybrid.estimate(y, q)
+        assert r.mode == "hybrid"
+        assert np.isfinite(r.residual)
+        if r.converged:
+            assert r.residual <= r.extra["ddca_residual"] + 1e-12
+            assert r.loads is not None and r.f_body_std is not None
+        else:
+            assert r.status.startswith("fallback")
+
+
+def test_hybrid_falls_back_to_ddca_when_ipopt_fails(ddca, monkeypatch):
+    import solvers.inverse as inverse
+
+    def broken(*args, **kwargs):
+        raise ce.SolverError("synthetic failure", status="test")
+
+    monkeypatch.setattr(inverse, "estimate_loads", broken)
+    q, loads, y = _frame()
+    r = ddca.with_mode("hybrid").estimate(y, q)
+    assert not r.converged and "fallback" in r.status and "synthetic failure" in r.status
+    np.testing.assert_allclose(r.f_body, ddca.estimate(y, q).f_body)
+
+
+def test_ipopt_mode_needs_no_checkpoint():
+    est = ce.Estimator(ROBOT, mode="ipopt", n_loads=1)
+    q, loads, y = _frame(1, 1, noise=0.0)
+    r = est.estimate(y, q)
+    assert r.mode == "ipopt" and r.converged and r.residual < 1e-5
+
+
+def test_missing_markers(ddca):
+    q, loads, y = _frame()
+    y1 = y.copy()
+    y1[[3, 8]] = np.nan
+    r = ddca.estimate(y1, q)
+    assert r.extra["n_missing"] == 2 and np.all(np.isfinite(r.f_body))
+    y1[[1, 5]] = np.nan
+    with pytest.raises(MeasurementError, match="4 of 12 markers are missing"):
+        ddca.estimate(y1, q)
+
+
+def test_bad_input(ddca):
+    q, loads, y = _frame()
+    with pytest.raises(MeasurementError, match="K = 12"):
+        ddca.estimate(y[:10], q)
+    with pytest.raises(MeasurementError, match=r"shape \(K, 3\)"):
+        ddca.estimate(y[:, :2], q)
+    with pytest.raises(ConfigurationError, match="3 tubes"):
+        ddca.estimate(y, np.zeros(6))
+    with pytest.raises(ConfigurationError, match="mode"):
+        ce.Estimator(ROBOT, mode="fast")
+    with pytest.raises(ConfigurationError, match="learned model"):
+        ce.Estimator(ROBOT, mode="ddca")
+    other = ce.load_robot("nitinol_3tube")
+    with pytest.raises(CheckpointMismatchError, match="hash"):
+        ce.Estimator(other, mode="ddca", model=ddca.model)
+
+
+def test_extrapolation_is_flagged(ddca, caplog):
+    q, loads, y = _frame()
+    far = ce.Configuration(alpha=(2.5, 0.1), beta=(0.0, 0.0))
+    with caplog.at_level(logging.WARNING, logger="ctcr_est.estimator"):
+        r = ddca.estimate(y, far)
+    assert "extrapolation" in r.extra and "q.alpha[0]" in r.extra["extrapolation"][0]
+    assert any("extrapolation" in rec.message for rec in caplog.records)
+
+
+def test_estimate_batch(ddca):
+    q, loads, y = _frame()
+    out = ddca.estimate_batch(np.stack([y, y]), np.stack([q.as_vector(), q.as_vector()]))
+    assert len(out) == 2
+    np.testing.assert_array_equal(out[0].f_body, out[1].f_body)
+    with pytest.raises(MeasurementError, match=r"\(n, K, 3\)"):
+        ddca.estimate_batch(y, q)
+
+
+def test_fit_mixture_recovers_a_clean_mixture():
+    s = np.linspace(0, 0.185, 50)
+    truth = ce.GaussianLoads(ax=(0.5, -0.3), ay=(0.1, 0.0), mu=(0.05, 0.13), c=(1000.0, 1000.0))
+    fit = ce.fit_mixture(s, truth.profile(s), 2)
+    np.testing.assert_allclose(fit.mu, truth.mu, atol=1e-4)
+    np.testing.assert_allclose(fit.ax, truth.ax, atol=1e-3)
