@@ -12,6 +12,9 @@ import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
+from .cli_estimate import add_estimate
+from .cli_learn import add_adapt, add_evaluate, add_train
+from .cli_track import add_demo, add_track
 from .errors import ConfigurationError, CtcrError, LoadError
 
 log = logging.getLogger("ctcr_est")
@@ -187,7 +190,16 @@ def _run_generate(args: argparse.Namespace) -> int:
 
 
 # ---------------------------------------------------------------------------- main
-_COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [_add_simulate, _add_generate]
+_COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
+    add_demo,
+    _add_simulate,
+    _add_generate,
+    add_estimate,
+    add_track,
+    add_train,
+    add_evaluate,
+    add_adapt,
+]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -65,7 +65,9 @@ def resultant_force(s: np.ndarray, profile: np.ndarray) -> np.ndarray:
     """
     s = np.asarray(s, dtype=float)
     f = _check("profile", profile)
-    return simpson(f, x=s[..., :, None], axis=-2)
+    if s.ndim == 1:
+        return simpson(f, x=s, axis=-2)
+    return simpson(f, x=np.broadcast_to(s[..., :, None], f.shape), axis=-2)
 
 
 def force_centroid(s: np.ndarray, profile: np.ndarray) -> np.ndarray:
@@ -75,7 +77,8 @@ def force_centroid(s: np.ndarray, profile: np.ndarray) -> np.ndarray:
     """
     s = np.asarray(s, dtype=float)
     mag = np.linalg.norm(_check("profile", profile), axis=-1)
-    total = simpson(mag, x=s, axis=-1)
-    moment = simpson(mag * s, x=s, axis=-1)
+    x = s if s.ndim == 1 else np.broadcast_to(s, mag.shape)
+    total = simpson(mag, x=x, axis=-1)
+    moment = simpson(mag * s, x=x, axis=-1)
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where(total > 0, moment / np.where(total > 0, total, 1.0), np.nan)

@@ -12,7 +12,7 @@ from ctcr_est.dataset import _FIELDS, generate_dataset, load_dataset
 from ctcr_est.errors import ConfigurationError, DataFileError, SolverError
 from ctcr_est.scenario import MarkerLayout, Scenario, load_scenario
 
-METHOD = "shooting"
+METHOD = "collocation"
 
 
 def _same(a: ce.Dataset, b: ce.Dataset) -> None:

@@ -1,0 +1,260 @@
+"""``ctcr-est train | evaluate | adapt``: thin shells over :mod:`ctcr_est.experiments`.
+
+Register them in :data:`ctcr_est.cli._COMMANDS` with :func:`add_train`, :func:`add_evaluate` and
+:func:`add_adapt`. Each ``_run_*`` returns an exit code (0 ok, 1 a data or solver failure);
+bad input raises :class:`~ctcr_est.errors.CtcrError` subclasses, which ``cli.main`` maps to
+exit codes 1 and 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+from pathlib import Path
+
+from .errors import ConfigurationError
+
+__all__ = ["add_adapt", "add_evaluate", "add_train"]
+
+EXIT_OK = 0
+
+
+def _table(rows: list[tuple[str, str]]) -> str:
+    width = max(len(k) for k, _ in rows)
+    return "\n".join(f"{k.ljust(width)}  {v}" for k, v in rows)
+
+
+def _progress(args: argparse.Namespace) -> bool:
+    return bool(getattr(args, "progress", sys.stderr.isatty()))
+
+
+# ---------------------------------------------------------------------------------- train
+def add_train(sub: argparse._SubParsersAction) -> None:
+    """Add ``train``: fit a DDCA or MLP on datasets (or on a training TOML) and save it."""
+    p = sub.add_parser(
+        "train",
+        help="train a DDCA cascade or the MLP baseline",
+        description="Train on dataset folders (ctcr-est generate) or on the datasets a training "
+        "TOML names (generated on demand), write the checkpoint (.safetensors) and its resolved "
+        "configuration next to it (<out>.config.json). With --transfer the datasets are the "
+        "paper's peak-count transfer d1 d2 ... in the order given.",
+    )
+    p.add_argument(
+        "--dataset",
+        action="append",
+        default=[],
+        metavar="DIR",
+        help="dataset folder; repeatable (in order)",
+    )
+    p.add_argument("--model", choices=("ddca", "mlp"), default=None, help="default ddca")
+    p.add_argument(
+        "--transfer",
+        action="store_true",
+        help="datasets are a peak-count transfer (DDCA default mode: transfer)",
+    )
+    p.add_argument(
+        "--mode",
+        choices=("single", "transfer", "transfer_opt"),
+        default=None,
+        help="DDCA protocol (default: single for one dataset, transfer with "
+        "--transfer, else transfer_opt)",
+    )
+    p.add_argument(
+        "--config",
+        default=None,
+        metavar="TOML",
+        help="training TOML (configs/training/*.toml): datasets, options, output",
+    )
+    p.add_argument("--encoding", choices=("raw", "invariant"), default=None)
+    p.add_argument("--device", choices=("cpu", "cuda", "auto"), default=None)
+    p.add_argument(
+        "--out", default=None, metavar="CKPT", help="checkpoint path (required without --config)"
+    )
+    p.set_defaults(func=_run_train)
+
+
+def _run_train(args: argparse.Namespace) -> int:
+    from learn import NetworkOptions, TrainingOptions
+
+    from .experiments import load_train_config, train_from_config, train_model
+
+    progress = _progress(args)
+    if args.config is not None:
+        cfg = load_train_config(args.config)
+        overrides: dict[str, object] = {}
+        for key in ("out", "mode", "model", "encoding", "device"):
+            value = getattr(args, key)
+            if value is not None:
+                overrides[key] = value
+        if args.transfer and args.mode is None and cfg.model == "ddca":
+            overrides["mode"] = "transfer"
+        if args.dataset:
+            raise ConfigurationError(
+                "--dataset and --config: the config names its datasets; give one or the other"
+            )
+        res = train_from_config(cfg, overrides=overrides, progress=progress)
+    else:
+        if not args.dataset:
+            raise ConfigurationError("--dataset: give at least one dataset folder (or --config)")
+        if args.out is None:
+            raise ConfigurationError("--out: a checkpoint path is required without --config")
+        network = NetworkOptions(encoding=args.encoding or "raw")
+        training = TrainingOptions(device=args.device or "cpu", progress=progress)
+        res = train_model(
+            args.dataset,
+            model=args.model or "ddca",
+            mode=args.mode,
+            transfer=args.transfer,
+            network=network,
+            training=training,
+            out=args.out,
+        )
+    m = res.model
+    rows = [
+        (
+            "model",
+            f"{m.kind}, {m.n_cascades} {'cascades' if m.kind == 'ddca' else 'layers'}, "
+            f"hidden {m.network.hidden}, {m.network.encoding} encoding",
+        ),
+        ("robot", f"{m.robot.name} ({m.robot.hash})"),
+    ]
+    for h in m.history:
+        if h.get("kept"):
+            rows.append(
+                (
+                    f"  {h.get('dataset_name') or 'network'}",
+                    f"validation error {h['val_error']:.4f} N/m",
+                )
+            )
+    for t in res.test_errors:
+        rows.append((f"test {t['name']}", f"{t['error']:.4f} ± {t['sem']:.4f} N/m (n = {t['n']})"))
+    rows += [
+        ("time (s)", f"{res.elapsed_s:.1f}"),
+        ("checkpoint", str(res.checkpoint)),
+        ("configuration", str(res.config_file)),
+    ]
+    print(_table(rows))
+    return EXIT_OK
+
+
+# ---------------------------------------------------------------------------------- evaluate
+def add_evaluate(sub: argparse._SubParsersAction) -> None:
+    """Add ``evaluate``: regenerate one of the paper's tables with its protocol."""
+    p = sub.add_parser(
+        "evaluate",
+        help="regenerate the seed paper's tables (II, III, 7 peaks) and the encodings table",
+        description="Generate the datasets (1000 samples each by default, cached in --data), "
+        "train with the paper's protocol (60/40 train/test split) and print the table as "
+        "markdown with the paper's figures beside ours.",
+    )
+    p.add_argument("--table", required=True, choices=("2", "3", "peaks7", "encodings"))
+    p.add_argument(
+        "--noise",
+        type=float,
+        default=0.0,
+        help="marker noise standard deviation (m), e.g. 0.0001 (default 0)",
+    )
+    p.add_argument("--n", type=int, default=1000, help="samples per dataset (default 1000)")
+    p.add_argument("--workers", type=int, default=2, help="generation processes (default 2)")
+    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    p.add_argument(
+        "--data",
+        default=None,
+        metavar="DIR",
+        help="cache of generated datasets (reused between runs)",
+    )
+    p.add_argument("--out", default=None, metavar="MD", help="also write the markdown here")
+    p.set_defaults(func=_run_evaluate)
+
+
+def _run_evaluate(args: argparse.Namespace) -> int:
+    import json
+
+    from ._io import atomic_write_text
+    from .experiments import default_training, run_table
+
+    if args.threads < 1:
+        raise ConfigurationError(f"--threads must be >= 1, got {args.threads}")
+    table = run_table(
+        args.table,
+        noise=args.noise,
+        n=args.n,
+        workers=args.workers,
+        data_dir=args.data,
+        training=dataclasses.replace(default_training(), num_threads=args.threads),
+        progress=_progress(args),
+    )
+    md = table.to_markdown()
+    print(md, end="")
+    if args.out is not None:
+        out = Path(args.out)
+        atomic_write_text(out, md)
+        atomic_write_text(out.with_suffix(".json"), json.dumps(table.to_dict(), indent=1))
+        print(f"written to {out} (and {out.with_suffix('.json').name})", file=sys.stderr)
+    return EXIT_OK
+
+
+# ---------------------------------------------------------------------------------- adapt
+def add_adapt(sub: argparse._SubParsersAction) -> None:
+    """Add ``adapt``: one more cascade trained on a small recorded set."""
+    p = sub.add_parser(
+        "adapt",
+        help="adapt a DDCA checkpoint to recorded data (one more cascade)",
+        description="Read a recorded .npz (markers (n,K,3) m, q (n,2m), forces (n,J,2) body or "
+        "(n,J,3) world N, s_forces (n,J) m), turn each point force into the Gaussian of the same "
+        "resultant, train one more cascade on --fraction of the samples with the earlier "
+        "cascades frozen, report the error on the rest before and after, and save.",
+    )
+    p.add_argument("--checkpoint", required=True, metavar="CKPT")
+    p.add_argument("--recorded", required=True, metavar="FILE")
+    p.add_argument("--out", required=True, metavar="CKPT2")
+    p.add_argument(
+        "--fraction",
+        type=float,
+        default=0.4,
+        help="share of the samples used to adapt (default 0.4, the seed's)",
+    )
+    p.add_argument(
+        "--c",
+        type=float,
+        default=None,
+        help="Gaussian concentration (1/m^2; default: the checkpoint scenario's)",
+    )
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--mode", choices=("transfer", "transfer_opt"), default="transfer")
+    p.set_defaults(func=_run_adapt)
+
+
+def _run_adapt(args: argparse.Namespace) -> int:
+    from learn import TrainingOptions
+
+    from .experiments import adapt_checkpoint
+
+    training = TrainingOptions(seed=args.seed, progress=_progress(args))
+    res = adapt_checkpoint(
+        args.checkpoint,
+        args.recorded,
+        out=args.out,
+        fraction=args.fraction,
+        seed=args.seed,
+        c=args.c,
+        training=training,
+        mode=args.mode,
+    )
+
+    def fmt(v: float | None, s: float | None) -> str:
+        return "-" if v is None else f"{v:.4f} ± {s:.4f} N/m"
+
+    print(
+        _table(
+            [
+                ("samples", f"{res.n_adapt} to adapt, {res.n_test} held out"),
+                ("held-out error before", fmt(res.error_before, res.sem_before)),
+                ("held-out error after", fmt(res.error_after, res.sem_after)),
+                ("cascades", str(res.model.n_cascades)),
+                ("checkpoint", str(res.checkpoint)),
+            ]
+        )
+    )
+    return EXIT_OK

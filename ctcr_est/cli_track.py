@@ -1,0 +1,160 @@
+"""``ctcr-est track`` and ``ctcr-est demo``: thin shells over the tracker and the demo."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .errors import ConfigurationError
+
+__all__ = ["add_demo", "add_track"]
+
+
+def _table(rows: list[tuple[str, str]]) -> str:
+    width = max(len(k) for k, _ in rows)
+    return "\n".join(f"{k.ljust(width)}  {v}" for k, v in rows)
+
+
+def _floats(text: str, name: str) -> tuple[float, ...]:
+    try:
+        return tuple(float(v) for v in text.split(",") if v.strip())
+    except ValueError as err:
+        raise ConfigurationError(f"{name}: expected comma-separated numbers, got {text!r}") from err
+
+
+# ---------------------------------------------------------------------------- track
+def add_track(sub: Any) -> None:
+    """Register ``ctcr-est track``."""
+    p = sub.add_parser(
+        "track",
+        help="track the force profile over a marker recording (Kalman filter)",
+        description="Estimate every frame of a recording (Motive CSV, C3D or .npz; markers in the "
+        "robot base frame, in backbone order) and track the profile with a Kalman filter; "
+        "optionally smooth offline (RTS) and write a rerun recording.",
+    )
+    p.add_argument("recording", help="marker recording: .csv (Motive), .c3d or .npz")
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--checkpoint", help="a trained checkpoint (.safetensors)")
+    src.add_argument(
+        "--pretrained", default="paper_2tube", help="shipped model (default paper_2tube)"
+    )
+    p.add_argument("--mode", default="ddca", choices=["ddca", "hybrid"], help="per-frame estimator")
+    p.add_argument("--alpha", help="tube rotations A1,A2,... (rad), constant over the recording")
+    p.add_argument("--beta", help="tube translations B1,B2,... (m), constant over the recording")
+    p.add_argument(
+        "--smooth", action="store_true", help="offline RTS smoothing of the whole recording"
+    )
+    p.add_argument("--process-noise", type=float, default=None, help="(N/m)^2/s, random walk")
+    p.add_argument("--rerun", metavar="OUT.rrd", help="write a rerun recording")
+    p.add_argument("--spawn", action="store_true", help="also open the rerun viewer")
+    p.add_argument("--out", default="tracked.npz", help="output .npz (default tracked.npz)")
+    p.set_defaults(func=run_track)
+
+
+def run_track(args: argparse.Namespace) -> int:
+    """Run ``ctcr-est track``."""
+    import ctcr_est as ce
+
+    from . import viz
+
+    traj = ce.read_markers(args.recording)
+    if args.checkpoint:
+        est = ce.Estimator.load(args.checkpoint, mode=args.mode)
+    else:
+        est = ce.Estimator.pretrained(args.pretrained, mode=args.mode)
+    robot = est.robot
+    m = robot.n_tubes
+    alpha = _floats(args.alpha, "--alpha") if args.alpha else (0.0,) * m
+    beta = _floats(args.beta, "--beta") if args.beta else (0.0,) * m
+    q = ce.Configuration(alpha=alpha, beta=beta)
+    robot.check_configuration(q)
+    opts: dict[str, Any] = {}
+    if args.process_noise is not None:
+        opts["process_noise"] = args.process_noise
+    tracker = ce.ForceTracker.from_estimator(est, **opts)
+    t0 = time.perf_counter()
+    tracked = tracker.run(traj, q, smooth=args.smooth, progress=args.progress)
+    wall = time.perf_counter() - t0
+    written = tracked.save(args.out)
+    rrd = None
+    if args.rerun or args.spawn:
+        rec = viz.open_recording(args.rerun, spawn=args.spawn)
+        shape = ce.solve_shape(robot, q)
+        for i in range(len(tracked)):
+            raw = tracked.raw[i]
+            viz.log_frame(
+                rec, i, float(tracked.times[i]), robot, q, shape, traj.positions[i],
+                estimate=None if np.isnan(raw).any() else raw, tracked=tracked.mean[i],
+            )  # fmt: skip
+        rrd = args.rerun
+    T = len(tracked)
+    lat = tracked.latency_s[np.isfinite(tracked.latency_s)]
+    dropped = int(np.isnan(traj.positions).any(axis=2).sum())
+    rows = [
+        ("recording", f"{args.recording} ({T} frames, {traj.frame_rate:.1f} Hz)"),
+        ("estimator", f"{args.mode} ({robot.name})"),
+        ("frames", f"{T}, missing {int(tracked.missing.sum())}, gated {int(tracked.gated.sum())}"),
+        ("dropped markers", str(dropped)),
+        ("mean latency (ms)", f"{1e3 * float(lat.mean()):.3f}" if lat.size else "n/a"),
+        ("frames/s", f"{T / wall:.0f} (estimate + filter{' + smoother' if args.smooth else ''})"),
+        ("written", str(written) + (f", {rrd}" if rrd else "")),
+    ]
+    print(_table(rows))
+    return 0
+
+
+# ---------------------------------------------------------------------------- demo
+def add_demo(sub: Any) -> None:
+    """Register ``ctcr-est demo``."""
+    p = sub.add_parser(
+        "demo",
+        help="simulate a sliding contact and track it end to end (the main job)",
+        description="Simulate a 10 s recording of a contact sliding along the seed paper's "
+        "2-tube robot, estimate every frame with the shipped DDCA, track it with a Kalman "
+        "filter, refine every k-th frame with the hybrid mode, and write demo.rrd and PNG "
+        "figures.",
+    )
+    p.add_argument("--out", default="demo_out", help="output folder (default demo_out)")
+    p.add_argument("--duration", type=float, default=10.0, help="recording length (s)")
+    p.add_argument("--rate", type=float, default=120.0, help="frame rate (Hz)")
+    p.add_argument(
+        "--hybrid-every", type=int, default=12, help="hybrid refinement every k-th frame"
+    )
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-rerun", action="store_true", help="skip demo.rrd")
+    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.set_defaults(func=run_demo_command)
+
+
+def run_demo_command(args: argparse.Namespace) -> int:
+    """Run ``ctcr-est demo``."""
+    from .demo import run_demo
+
+    if args.progress:
+        print("ctcr-est demo: simulating, estimating and tracking ...", file=sys.stderr)
+    result = run_demo(
+        args.out, duration_s=args.duration, rate_hz=args.rate, hybrid_every=args.hybrid_every,
+        seed=args.seed, rerun=not args.no_rerun, figures=not args.no_figures,
+        progress=args.progress,
+    )  # fmt: skip
+    info = result.info
+    print(
+        f"Simulated {info['frames']} frames at {info['rate_hz']:.0f} Hz of a contact sliding along "
+        f"the paper's 2-tube robot (0.1 mm marker noise, {info['dropped_markers']} dropped markers)."
+    )
+    print()
+    print(result.table())
+    print()
+    print(
+        f"Kalman: {info['gated_frames']} gated and {info['missing_frames']} missing frames; hybrid: "
+        f"{info['hybrid_fallbacks']} of {info['hybrid_frames']} frames fell back to the DDCA."
+    )
+    for name, path in result.files.items():
+        print(f"{name:>9}: {Path(path).resolve()}")
+    print(f"done in {result.elapsed_s:.1f} s")
+    return 0

@@ -1,0 +1,267 @@
+"""The demo: a simulated recording tracked end to end, with a rerun recording and figures.
+
+:func:`run_demo` simulates a contact sliding along the default robot (the seed paper's 2-tube
+nylon robot) recorded at ``rate_hz`` with marker noise and dropouts, estimates every frame with
+the shipped DDCA network, tracks the profile with the Kalman filter (and smooths it offline),
+refines every ``hybrid_every``-th frame with the hybrid mode, and writes ``demo.rrd`` plus PNG
+figures into the output folder. It returns a :class:`DemoResult` (the CLI prints its table).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .configuration import Configuration
+from .errors import ConfigurationError, CtcrError
+from .metrics import force_centroid, profile_error, resultant_force
+
+__all__ = ["DemoResult", "run_demo"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class DemoResult:
+    """What the demo measured and wrote.
+
+    Attributes
+    ----------
+    rows : list of dict
+        Per estimate kind: ``kind``, ``frames``, ``profile_error`` (N/m, mean over frames),
+        ``resultant_error`` (N), ``centroid_error`` (mm), ``latency_ms`` (median per frame),
+        ``frames_per_s``.
+    files : dict of str -> Path
+        ``rrd`` and the figures.
+    elapsed_s : float
+        Wall time of the whole demo (s).
+    info : dict
+        Recording facts (frames, rate, dropped markers, gated frames...).
+    """
+
+    rows: list[dict[str, Any]]
+    files: dict[str, Path]
+    elapsed_s: float
+    info: dict[str, Any] = field(default_factory=dict)
+
+    def table(self) -> str:
+        """The rows as a markdown table."""
+        head = "| estimate | frames | profile error (N/m) | resultant error (mN) | centroid error (mm) | latency (ms/frame) | frames/s |"
+        lines = [head, "|---|---:|---:|---:|---:|---:|---:|"]
+        for r in self.rows:
+            lines.append(
+                f"| {r['kind']} | {r['frames']} | {r['profile_error']:.4f} | "
+                f"{1e3 * r['resultant_error']:.2f} | {r['centroid_error']:.1f} | "
+                f"{r['latency_ms']:.3f} | {r['frames_per_s']:.0f} |"
+            )
+        return "\n".join(lines)
+
+
+def _errors(s: np.ndarray, est_world: np.ndarray, true_world: np.ndarray,
+            est_body: np.ndarray, true_body: np.ndarray) -> tuple[float, float, float]:  # fmt: skip
+    """Mean profile error (N/m), mean resultant error (N), mean centroid error (mm)."""
+    pe = float(np.nanmean(profile_error(est_body, true_body)))
+    F_e = resultant_force(s, est_world)
+    F_t = resultant_force(s, true_world)
+    fe = float(np.nanmean(np.linalg.norm(F_e - F_t, axis=-1)))
+    ce_ = (
+        float(np.nanmean(np.abs(force_centroid(s, est_world) - force_centroid(s, true_world))))
+        * 1e3
+    )
+    return pe, fe, ce_
+
+
+def run_demo(
+    out: str | os.PathLike[str] = "demo_out",
+    *,
+    duration_s: float = 10.0,
+    rate_hz: float = 120.0,
+    hybrid_every: int = 12,
+    marker_noise: float = 1e-4,
+    dropout: float = 0.05,
+    seed: int = 0,
+    rerun: bool = True,
+    figures: bool = True,
+    progress: bool = False,
+) -> DemoResult:
+    """Run the demo and write its files into ``out``.
+
+    Parameters
+    ----------
+    out : path
+        Output folder (created).
+    duration_s, rate_hz : float
+        Length (s) and frame rate (Hz) of the simulated recording.
+    hybrid_every : int
+        Refine every k-th frame with the hybrid mode (DDCA prior + Ipopt).
+    marker_noise : float
+        Marker noise standard deviation (m).
+    dropout : float
+        Probability that a marker is missing in a frame.
+    seed : int
+    rerun, figures : bool
+        Write ``demo.rrd`` / the PNG figures.
+    progress : bool
+        Progress bars on stderr.
+
+    Returns
+    -------
+    DemoResult
+    """
+    if duration_s <= 0 or rate_hz <= 0:
+        raise ConfigurationError(f"duration_s and rate_hz must be > 0, got {duration_s}, {rate_hz}")
+    if not isinstance(hybrid_every, int) or hybrid_every < 1:
+        raise ConfigurationError(f"hybrid_every must be an integer >= 1, got {hybrid_every!r}")
+    from .estimator import Estimator
+    from .forward import solve_shape
+    from .mocap.simulate import simulate_recording
+    from .robot import load_robot
+    from .tracker import ForceTracker
+
+    t_start = time.perf_counter()
+    folder = Path(out)
+    folder.mkdir(parents=True, exist_ok=True)
+    robot = load_robot("paper_2tube")
+    q = Configuration(alpha=(0.3, 0.9), beta=(0.0, 0.0))
+    S = robot.length(q)
+    s = np.linspace(0.0, S, 50)
+
+    # ---- 1. a simulated recording of a sliding contact
+    traj, truth = simulate_recording(
+        robot, q, duration_s, rate_hz, marker_noise=marker_noise, dropout=dropout, seed=seed
+    )
+    T = len(traj)
+    log.info("demo: simulated %d frames at %.0f Hz", T, rate_hz)
+
+    # ---- 2. DDCA on every frame + Kalman tracking and RTS smoothing
+    ddca = Estimator.pretrained("paper_2tube", mode="ddca")
+    tracker = ForceTracker.from_estimator(ddca)
+    t0 = time.perf_counter()
+    tracked = tracker.run(traj, q, smooth=False, progress=progress)
+    t_track = time.perf_counter() - t0
+    smoothed = tracker.run(traj, q, smooth=True, progress=False)
+
+    # world frames of the true shapes (at the simulation's key frames, nearest in time)
+    key_idx = np.unique(np.clip(np.searchsorted(truth.times, truth.key_times), 0, T - 1))
+    frames_true = np.empty((T, 50, 3, 3))
+    shapes: dict[int, Any] = {}
+    for k in key_idx:
+        shapes[int(k)] = solve_shape(robot, q, truth.loads_at(int(k)))
+    keys = np.array(sorted(shapes))
+    nearest = keys[np.clip(np.searchsorted(keys, np.arange(T)), 0, len(keys) - 1)]
+    for k in keys:
+        frames_true[nearest == k] = shapes[int(k)].frames(s)
+    true_body = truth.f_body
+    true_world = np.einsum("tkij,tkj->tki", frames_true[:, :, :, :2], true_body)
+
+    def world(body: np.ndarray) -> np.ndarray:
+        return np.einsum("tkij,tkj->tki", frames_true[:, :, :, :2], body)
+
+    rows = []
+    valid = ~np.isnan(tracked.raw).any(axis=(1, 2))
+    lat = tracked.latency_s[valid]
+    for kind, body, latency, fps in (
+        (
+            "DDCA per frame",
+            tracked.raw,
+            float(np.median(lat)) * 1e3,
+            valid.sum() / float(lat.sum()),
+        ),
+        ("DDCA + Kalman", tracked.mean, float(np.median(lat)) * 1e3, T / t_track),
+        ("DDCA + RTS smoother (offline)", smoothed.mean, float("nan"), float("nan")),
+    ):
+        sel = ~np.isnan(body).any(axis=(1, 2))
+        pe, fe, ce_ = _errors(s, world(body)[sel], true_world[sel], body[sel], true_body[sel])
+        rows.append(dict(kind=kind, frames=int(sel.sum()), profile_error=pe, resultant_error=fe,
+                         centroid_error=ce_, latency_ms=latency, frames_per_s=fps))  # fmt: skip
+
+    # ---- 3. hybrid refinement of every k-th frame
+    hybrid = ddca.with_mode("hybrid")
+    idx = np.arange(0, T, hybrid_every)
+    hyb_body = np.full((len(idx), 50, 2), np.nan)
+    hyb_world = np.full((len(idx), 50, 3), np.nan)
+    hyb_lat = []
+    fallbacks = 0
+    hybrid_est: dict[int, Any] = {}
+    for j, i in enumerate(idx):
+        y = traj.positions[i]
+        try:
+            r = hybrid.estimate(y, q)
+        except CtcrError as err:
+            log.info("demo: frame %d has no hybrid estimate: %s", i, err)
+            continue
+        hyb_lat.append(r.elapsed_s)
+        fallbacks += int(not r.converged)
+        hyb_body[j], hyb_world[j] = r.f_body, r.f_world
+        hybrid_est[int(i)] = r
+    sel = ~np.isnan(hyb_body).any(axis=(1, 2))
+    pe, fe, ce_ = _errors(
+        s, hyb_world[sel], true_world[idx][sel], hyb_body[sel], true_body[idx][sel]
+    )
+    med = float(np.median(hyb_lat)) * 1e3 if hyb_lat else float("nan")
+    rows.append(dict(kind=f"hybrid (every {hybrid_every}th frame)", frames=int(sel.sum()),
+                     profile_error=pe, resultant_error=fe, centroid_error=ce_, latency_ms=med,
+                     frames_per_s=len(hyb_lat) / float(np.sum(hyb_lat)) if hyb_lat else float("nan")))  # fmt: skip
+
+    files: dict[str, Path] = {}
+    # ---- 4. rerun recording: the hybrid frames (10 Hz by default) with every profile kind
+    if rerun:
+        from . import viz
+
+        path = folder / "demo.rrd"
+        rec = viz.open_recording(path, application_id="ctcr-est-demo")
+        for i in idx:
+            k = int(nearest[i])
+            est = hybrid_est.get(int(i))
+            viz.log_frame(
+                rec, int(i), float(traj.times[i]), robot, q, shapes[k], traj.positions[i],
+                estimate=est, tracked=tracked.mean[i], truth=true_world[i],
+            )  # fmt: skip
+        if rec is not None:
+            rec.flush()
+        files["rrd"] = path
+    # ---- 5. figures
+    if figures:
+        try:
+            from . import figures as fig
+        except ImportError as err:  # pragma: no cover - matplotlib is the 'plot' extra
+            log.warning("demo: figures skipped (%s)", err)
+        else:
+            mid = int(idx[len(idx) // 2])
+            estimates = {"DDCA": tracked.raw[mid], "DDCA + Kalman": tracked.mean[mid]}
+            bands = {"DDCA + Kalman": tracked.std[mid]}
+            if mid in hybrid_est:
+                estimates["hybrid"] = hybrid_est[mid].f_body
+                if hybrid_est[mid].f_body_std is not None:
+                    bands["hybrid"] = hybrid_est[mid].f_body_std
+            files["profile"] = fig.plot_profile_comparison(
+                s, true_body[mid], estimates, bands, path=folder / "demo_profile.png",
+                title=f"Force profile at t = {traj.times[mid]:.2f} s",
+            )  # fmt: skip
+
+            def summary(world_prof: np.ndarray) -> np.ndarray:
+                F = np.linalg.norm(resultant_force(s, world_prof), axis=-1)
+                c = force_centroid(s, world_prof) * 1e3
+                return np.column_stack([F, c])
+
+            files["tracking"] = fig.plot_tracking(
+                traj.times, summary(world(np.nan_to_num(tracked.raw))), summary(world(tracked.mean)),
+                summary(world(smoothed.mean)), summary(true_world), path=folder / "demo_tracking.png",
+                ylabels=["resultant (N)", "centroid (mm)"], title="Sliding contact: DDCA, Kalman, RTS",
+            )  # fmt: skip
+    info = {
+        "frames": T,
+        "rate_hz": rate_hz,
+        "dropped_markers": int(np.isnan(traj.positions).any(axis=2).sum()),
+        "gated_frames": int(tracked.gated.sum()),
+        "missing_frames": int(tracked.missing.sum()),
+        "hybrid_fallbacks": fallbacks,
+        "hybrid_frames": len(hyb_lat),
+    }
+    return DemoResult(rows=rows, files=files, elapsed_s=time.perf_counter() - t_start, info=info)
