@@ -15,7 +15,7 @@
 
 Missing markers (NaN rows): Ipopt simply leaves them out. The network needs every marker, so up to
 ``max_missing`` missing markers are filled by interpolating the measured ones along the arc
-length (a cubic through the base point); more raise :class:`MeasurementError`.
+length (a cubic through the four nearest known points, the base point included); more raise :class:`MeasurementError`.
 
 A configuration outside the range the network was trained on is an extrapolation: the estimate
 is still returned, a warning is logged once per range violation and ``extra["extrapolation"]``
@@ -34,7 +34,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy.interpolate import CubicSpline
 
 from .configuration import Configuration
 from .errors import CheckpointMismatchError, ConfigurationError, CtcrError, MeasurementError
@@ -440,13 +439,18 @@ class Estimator:
                 f"the learned model tolerates at most max_missing = {self.options.max_missing}"
             )
         seen = ~missing
-        ss = np.concatenate([[0.0], s[seen]])
+        ss = np.concatenate([[0.0], s[seen]])  # the base point (0, 0, 0) at s = 0 is known
         pts = np.vstack([np.zeros((1, 3)), y[seen]])
-        spline = CubicSpline(
-            ss, pts, axis=0, bc_type=((1, np.array([0.0, 0.0, 1.0])), (2, np.zeros(3)))
-        )
         out = y.copy()
-        out[missing] = spline(s[missing])
+        for k in np.flatnonzero(missing):
+            # cubic (Lagrange) through the four known points nearest in arc length
+            near = np.argsort(np.abs(ss - s[k]), kind="stable")[:4]
+            xs = ss[near]
+            w = np.array(
+                [np.prod([(s[k] - xs[j]) / (xs[i] - xs[j]) for j in range(len(xs)) if j != i])
+                 for i in range(len(xs))]
+            )  # fmt: skip
+            out[k] = w @ pts[near]
         return out
 
     # ------------------------------------------------------------------ estimation

@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import os
+
+# The solves in this suite are small: multi-threaded BLAS (numpy's and CasADi's bundled
+# OpenBLAS) only adds contention on a loaded 2-core machine. Must be set before they load.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import random
 import shutil
 import sys

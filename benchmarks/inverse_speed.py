@@ -1,0 +1,138 @@
+"""Inverse problem speed and accuracy: Ipopt cold start, Ipopt warm start and the baseline.
+
+Cases: the paper robot, scenario 2, N = 1, 2, 3 given; markers from the *shooting* reference
+(12 markers evenly spaced on (0, S]), noise-free. Warm start: the truth perturbed by +20 % in
+amplitude and +10 mm in mu (standing in for a learned guess). Baseline: single shooting inside
+``scipy.optimize.least_squares`` (solvers/baseline.py), started from the same guesses.
+
+Prints, side by side in one run: median and p95 time, iterations, profile error (N/m),
+resultant error (% of |F|), centroid error (mm), marker residual (um), the cold-start success
+rate (converged, residual <= 1 um, resultant within 2 %, centroid within 2 mm) and the speed-up
+over the baseline. Run: ``python benchmarks/inverse_speed.py [--cases 20] [--baseline-cases 4]``.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # one-core figures (before numpy loads)
+
+import argparse  # noqa: E402
+import platform  # noqa: E402
+import time  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+import ctcr_est as ce  # noqa: E402
+from ctcr_est.metrics import force_centroid, profile_error, resultant_force  # noqa: E402
+from solvers.inverse import InverseOptions, estimate_loads  # noqa: E402
+
+
+def _case(robot, n_peaks: int, index: int):
+    sc = ce.load_scenario("scenario2").replace(n_peaks=n_peaks)
+    q, loads, _ = sc.sample(robot, 7000 + 100 * n_peaks + index)
+    S = robot.length(q)
+    s_m = S * np.arange(1, 13) / 12
+    shape = ce.solve_shape(robot, q, loads, method="shooting")
+    s = np.linspace(0.0, S, 50)
+    fw = np.einsum("kij,kj->ki", shape.frames(s)[:, :, :2], loads.profile(s))
+    return q, loads, shape.position(s_m), s, fw
+
+
+def _metrics(est, loads, s, fw):
+    F = resultant_force(s, fw)
+    return (
+        float(profile_error(est.f_body, loads.profile(s))),
+        100 * float(np.linalg.norm(est.resultant - F) / max(np.linalg.norm(F), 1e-12)),
+        1e3 * abs(est.centroid - float(force_centroid(s, fw))),
+        1e6 * est.residual,
+    )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--cases", type=int, default=20, help="cases per N for Ipopt")
+    parser.add_argument(
+        "--baseline-cases", type=int, default=4, help="cases per N for the baseline"
+    )
+    parser.add_argument("--peaks", type=int, nargs="+", default=[1, 2, 3])
+    args = parser.parse_args()
+    robot = ce.load_robot("paper_2tube")
+    opts = InverseOptions(fit_tolerance=1e-6)  # noise-free markers: fit to the model level
+    baseline = None
+    try:
+        from solvers.baseline import BaselineOptions, estimate_baseline
+
+        baseline = (estimate_baseline, BaselineOptions())
+    except ImportError as err:  # pragma: no cover
+        print(f"# baseline unavailable: {err}")
+    print(
+        "# inverse problem: paper_2tube, scenario 2, 12 markers, noise-free markers from shooting"
+    )
+    print(f"# machine: {platform.machine()}, {os.cpu_count()} cores, python {platform.python_version()}, "
+          f"OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS')}, {time.strftime('%Y-%m-%d')}")  # fmt: skip
+    # build the NLPs once before timing
+    for n in args.peaks:
+        q, loads, y, s, fw = _case(robot, n, 0)
+        estimate_loads(robot, q, y, n, options=opts)
+    head = ("| N | method | cases | median ms | p95 ms | iterations | profile err (N/m) | "
+            "resultant err (%) | centroid err (mm) | residual (um) | success |")  # fmt: skip
+    print(head)
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    summary = []
+    for n in args.peaks:
+        rows: dict[str, list] = {
+            "ipopt cold": [],
+            "ipopt warm": [],
+            "baseline cold": [],
+            "baseline warm": [],
+        }
+        for i in range(args.cases):
+            q, loads, y, s, fw = _case(robot, n, i)
+            guess = ce.GaussianLoads(
+                tuple(1.2 * a for a in loads.ax), tuple(1.2 * a for a in loads.ay),
+                tuple(min(m + 0.01, 0.98 * robot.length(q)) for m in loads.mu), loads.c,
+            )  # fmt: skip
+            for name, kw in (("ipopt cold", {}), ("ipopt warm", {"guess": guess})):
+                t = time.perf_counter()
+                est = estimate_loads(robot, q, y, n, options=opts, **kw)
+                dt = time.perf_counter() - t
+                rows[name].append((dt, est.iterations, est.converged, *_metrics(est, loads, s, fw)))
+            if baseline is not None and i < args.baseline_cases:
+                fn, bopts = baseline
+                for name, kw in (("baseline cold", {}), ("baseline warm", {"guess": guess})):
+                    t = time.perf_counter()
+                    est = fn(robot, q, y, n, options=bopts, **kw)
+                    dt = time.perf_counter() - t
+                    rows[name].append(
+                        (dt, est.iterations, est.converged, *_metrics(est, loads, s, fw))
+                    )
+        med = {}
+        for name, r in rows.items():
+            if not r:
+                continue
+            a = np.array(r, dtype=float)
+            ok = (a[:, 2] > 0) & (a[:, 6] <= 1.0) & (a[:, 4] <= 2.0) & (a[:, 5] <= 2.0)
+            med[name] = (np.median(a[:, 0]), np.median(a[:, 3]))
+            print(f"| {n} | {name} | {len(a)} | {1e3 * np.median(a[:, 0]):.1f} | "
+                  f"{1e3 * np.percentile(a[:, 0], 95):.1f} | {np.median(a[:, 1]):.0f} | "
+                  f"{np.median(a[:, 3]):.4f} (max {a[:, 3].max():.3f}) | {np.median(a[:, 4]):.2f} (max {a[:, 4].max():.1f}) | "
+                  f"{np.median(a[:, 5]):.2f} (max {a[:, 5].max():.1f}) | {np.median(a[:, 6]):.3f} (max {a[:, 6].max():.2f}) | "
+                  f"{ok.sum()}/{len(a)} |")  # fmt: skip
+        for kind in ("cold", "warm"):
+            if f"baseline {kind}" in med:
+                ratio = med[f"baseline {kind}"][0] / med[f"ipopt {kind}"][0]
+                summary.append(f"N = {n}, {kind}: Ipopt {1e3 * med[f'ipopt {kind}'][0]:.1f} ms vs baseline "
+                               f"{1e3 * med[f'baseline {kind}'][0]:.0f} ms: {ratio:.0f}x faster; median profile "
+                               f"error {med[f'ipopt {kind}'][1]:.4f} vs {med[f'baseline {kind}'][1]:.4f} N/m")  # fmt: skip
+    print()
+    print(
+        "Goals: N = 1 warm <= 10 ms, cold <= 15 ms; N = 2 warm <= 15 ms, cold <= 25 ms; N = 3 reported;"
+    )
+    print("       >= 100x faster than the baseline at equal or better profile error.")
+    for line in summary:
+        print(line)
+
+
+if __name__ == "__main__":
+    main()
