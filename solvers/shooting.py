@@ -30,7 +30,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.integrate import solve_ivp
@@ -44,6 +44,9 @@ from ctcr_est.shape import Shape, SolveInfo
 __all__ = ["ShootingOptions", "solve_shooting"]
 
 log = logging.getLogger(__name__)
+
+_WARM_NEWTON = 6  # Newton iterations tried from a warm start before falling back to continuation
+_WARM_LIMIT = 1e2  # warm starts beyond this (dimensionless) max-norm are ignored
 
 
 @dataclass(frozen=True)
@@ -343,6 +346,8 @@ def solve_shooting(
     tip_force: np.ndarray | None = None,
     tip_moment: np.ndarray | None = None,
     options: ShootingOptions | None = None,
+    *,
+    warm_start: np.ndarray | None = None,
 ) -> Shape:
     """Solve the forward kinostatics by shooting with continuation.
 
@@ -356,6 +361,15 @@ def solve_shooting(
     tip_force, tip_moment : array_like, shape (3,), optional
         World-frame tip force (N) and moment (N m).
     options : ShootingOptions, optional
+    warm_start : array_like, shape (5 + m,), optional
+        Dimensionless base unknowns of an earlier solution, ``shape.info.extra["unknowns"]``
+        (for the same robot and, normally, the same ``q`` with nearby loads). Newton is tried
+        directly at the target from it (at most 6 iterations); when that fails the usual
+        continuation from the unloaded, aligned state follows. A warm start with an entry beyond
+        100 in magnitude (a curvature of 100/S, a force of 100 K/S^2: no equilibrium of a
+        tube robot) is ignored, as integrating from it can take minutes. A warm start near another equilibrium of a multistable
+        configuration converges to that one (continuation would pick the branch reached from the
+        unloaded state). ``shape.info.extra["warm_started"]`` says whether the warm start was used.
 
     Returns
     -------
@@ -366,6 +380,8 @@ def solve_shooting(
     ------
     SolverError
         When continuation cannot reach the target (status, iterations and residual attached).
+    ConfigurationError
+        When ``warm_start`` has the wrong size or non-finite entries.
     """
     opts = options or ShootingOptions()
     loads = loads if loads is not None else GaussianLoads()
@@ -384,6 +400,23 @@ def solve_shooting(
     total_iter = 0
     steps = 0
     last_norm = float("nan")
+    warm_started = False
+    x0 = None if warm_start is None else _check_warm_start(warm_start, prob.n_unknown)
+    if x0 is not None and float(np.max(np.abs(x0))) > _WARM_LIMIT:
+        log.debug("shooting: warm start beyond %g (dimensionless) ignored", _WARM_LIMIT)
+        x0 = None
+    if x0 is not None:
+        warm_opts = replace(opts, max_newton=min(opts.max_newton, _WARM_NEWTON))
+        try:
+            x_new, norm, its, ok = _newton(prob, x0, 1.0, warm_opts)
+        except SolverError as err:  # integration failed at the warm start itself
+            log.debug("shooting: warm start failed (%s); continuing from the unloaded state", err)
+            its, ok, norm = 0, False, float("nan")
+        total_iter += its
+        if ok:
+            x, t, steps, last_norm, warm_started = x_new, 1.0, 1, norm, True
+        else:
+            log.debug("shooting: warm start did not converge (residual %.3e); continuation", norm)
     while t < 1.0:
         t_new = min(1.0, t + dt)
         if x_prev is not None and t > t_prev:
@@ -425,7 +458,7 @@ def solve_shooting(
         iterations=total_iter,
         continuation_steps=steps,
         elapsed_s=time.perf_counter() - start,
-        extra={"unknowns": x.copy(), "newton_residual": last_norm},
+        extra={"unknowns": x.copy(), "newton_residual": last_norm, "warm_started": warm_started},
     )
     if not info.converged:
         raise SolverError(
@@ -435,6 +468,23 @@ def solve_shooting(
             residual=res,
         )
     return Shape(info=info, **shape)
+
+
+def _check_warm_start(warm_start: object, n_unknown: int) -> np.ndarray:
+    try:
+        x0 = np.array(warm_start, dtype=float).reshape(-1)
+    except (TypeError, ValueError) as err:
+        raise ConfigurationError(
+            f"warm_start must be an array of numbers, got {warm_start!r}"
+        ) from err
+    if x0.size != n_unknown:
+        raise ConfigurationError(
+            f"warm_start must have {n_unknown} entries (shape.info.extra['unknowns'] of a solve "
+            f"for this robot), got {x0.size}"
+        )
+    if not np.all(np.isfinite(x0)):
+        raise ConfigurationError(f"warm_start must be finite, got {x0.tolist()}")
+    return x0
 
 
 def _output_grid(prob: _Problem, n_points: int) -> np.ndarray:
