@@ -165,6 +165,7 @@ def add_evaluate(sub: argparse._SubParsersAction) -> None:
         help="cache of generated datasets (reused between runs)",
     )
     p.add_argument("--out", default=None, metavar="MD", help="also write the markdown here")
+    p.add_argument("--plots", default=None, metavar="DIR", help="also write PNG figures here")
     p.set_defaults(func=_run_evaluate)
 
 
@@ -192,6 +193,11 @@ def _run_evaluate(args: argparse.Namespace) -> int:
         atomic_write_text(out, md)
         atomic_write_text(out.with_suffix(".json"), json.dumps(table.to_dict(), indent=1))
         print(f"written to {out} (and {out.with_suffix('.json').name})", file=sys.stderr)
+    if args.plots is not None:
+        from .experiments import plot_result_table
+
+        for path in plot_result_table(table, args.plots):
+            print(f"figure: {path}", file=sys.stderr)
     return EXIT_OK
 
 

@@ -1615,3 +1615,52 @@ def reality_gap_experiment(
     return adapt_checkpoint(
         checkpoint, rec, out=folder / "adapted.safetensors", fraction=fraction, seed=seed
     )
+
+
+def plot_result_table(table: ResultTable, folder: str | os.PathLike[str]) -> list[Path]:
+    """Figures of a regenerated table (extra ``plot``), written into ``folder``.
+
+    Table II: error against the number of markers beside the paper's curve; Table III: the
+    scenario table as grouped bars beside the paper's; the 7-peak and encodings tables as bars.
+
+    Returns
+    -------
+    list of Path
+        The PNG files written.
+    """
+    from . import figures
+
+    out = Path(folder)
+    out.mkdir(parents=True, exist_ok=True)
+    noise = float(table.settings.get("noise", 0.0))
+    tag = f"_noise{noise * 1e3:g}mm" if noise else ""
+    written: list[Path] = []
+    if table.name == "2":
+        counts = [int(c.split("=")[1]) for c in table.columns]
+        errors = {r: [table.cell(r, c).error for c in table.columns] for r in table.rows}
+        stds = {r: [table.cell(r, c).sem for c in table.columns] for r in table.rows}
+        paper = {"paper": list(figures.PAPER_TABLE_II["error"])} if not noise else None
+        written.append(
+            figures.plot_error_vs_markers(
+                counts, errors, paper, errors_std=stds,
+                paper_counts=list(figures.PAPER_TABLE_II["counts"]),
+                path=out / f"table2_markers{tag}.png",
+                title="Profile error against the number of markers (Table II)",
+            )
+        )  # fmt: skip
+    else:
+        nested: dict[str, dict[Any, dict[str, float]]] = {}
+        for c in table.cells:
+            if table.name == "3":
+                scenario, method = c.row.split(" ", 1)
+                peaks: Any = int(c.column.split("=")[1])
+            else:
+                scenario, method, peaks = table.name, c.row, c.column
+            nested.setdefault(scenario, {}).setdefault(peaks, {})[method] = c.error
+        paper3 = figures.PAPER_TABLE_III if table.name == "3" and not noise else None
+        written.append(
+            figures.plot_scenario_bars(
+                nested, paper3, path=out / f"table{table.name}{tag}.png", title=table.title
+            )
+        )
+    return written

@@ -82,6 +82,9 @@ def test_table_scenarios_protocol(tmp_path) -> None:
     assert t.cell("scenario1 MLP", "N = 2").info["depth"] == 2
     # the datasets were cached and are reused
     assert len(list(tmp_path.iterdir())) == 2
+    # figures of the table (Table III as grouped bars)
+    pngs = ex.plot_result_table(t, tmp_path / "plots")
+    assert len(pngs) == 1 and pngs[0].stat().st_size > 10_000
 
 
 def test_table_peaks_and_markers_and_encodings(tmp_path) -> None:
@@ -91,6 +94,8 @@ def test_table_peaks_and_markers_and_encodings(tmp_path) -> None:
         counts=(6, 3), n=30, data_dir=tmp_path, network=TINY_NET, training=TINY_TRAIN
     )
     assert [c.column for c in t2.cells] == ["l = 6", "l = 3"]
+    pngs = ex.plot_result_table(t2, tmp_path / "plots")
+    assert pngs[0].name == "table2_markers.png" and pngs[0].stat().st_size > 10_000
     te = ex.table_encodings(
         n=30, data_dir=tmp_path, network=TINY_NET, training=TINY_TRAIN, offset=(5e-3, 0.0, 0.0)
     )
