@@ -12,7 +12,6 @@ import hashlib
 import json
 import math
 import os
-import sys
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from ._checks import finite_float, positive_float
-from ._toml import tomllib
+from ._configs import available, read_config, search_paths
 from .configuration import Configuration
 from .errors import ConfigurationError, DataFileError
 
@@ -397,22 +396,12 @@ def robot_search_paths() -> list[Path]:
     ``$CTCR_EST_CONFIGS/robots`` if set, the repository's ``configs/robots`` (source checkout or
     editable install), then ``<prefix>/share/ctcr-est/configs/robots`` (wheel install).
     """
-    paths = []
-    env = os.environ.get("CTCR_EST_CONFIGS")
-    if env:
-        paths.append(Path(env) / "robots")
-    paths.append(Path(__file__).resolve().parent.parent / "configs" / "robots")
-    paths.append(Path(sys.prefix) / "share" / "ctcr-est" / "configs" / "robots")
-    return paths
+    return search_paths("robots")
 
 
 def available_robots() -> list[str]:
     """Names of the robot files found on :func:`robot_search_paths`."""
-    names: set[str] = set()
-    for folder in robot_search_paths():
-        if folder.is_dir():
-            names.update(p.stem for p in folder.glob("*.toml"))
-    return sorted(names)
+    return available("robots")
 
 
 def load_robot(name_or_path: str | os.PathLike[str]) -> Robot:
@@ -425,24 +414,7 @@ def load_robot(name_or_path: str | os.PathLike[str]) -> Robot:
     ConfigurationError
         The file has unknown keys or invalid tube parameters.
     """
-    text = os.fspath(name_or_path)
-    path = Path(text)
-    if not (path.suffix == ".toml" or path.exists()):
-        for folder in robot_search_paths():
-            candidate = folder / f"{text}.toml"
-            if candidate.is_file():
-                path = candidate
-                break
-        else:
-            raise DataFileError(
-                f"robot {text!r} not found: not a file, and not one of {available_robots()}"
-            )
-    if not path.is_file():
-        raise DataFileError(f"robot file {str(path)!r} does not exist")
-    try:
-        data = tomllib.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as err:
-        raise DataFileError(f"robot file {str(path)!r} is not valid TOML: {err}") from err
+    path, data = read_config("robots", "robot", name_or_path)
     robot = Robot.from_dict(data, origin=str(path))
     if "name" not in data:
         robot = Robot(tubes=robot.tubes, name=path.stem, source=robot.source)

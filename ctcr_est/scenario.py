@@ -10,16 +10,15 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from ._toml import tomllib
+from ._configs import available, read_config, search_paths
 from .configuration import Configuration
-from .errors import ConfigurationError, DataFileError
+from .errors import ConfigurationError
 from .loads import GaussianLoads
 from .robot import Robot
 
@@ -267,45 +266,18 @@ class Scenario:
 
 def scenario_search_paths() -> list[Path]:
     """Folders searched for ``NAME.toml`` by :func:`load_scenario` (see ``robot_search_paths``)."""
-    paths = []
-    env = os.environ.get("CTCR_EST_CONFIGS")
-    if env:
-        paths.append(Path(env) / "scenarios")
-    paths.append(Path(__file__).resolve().parent.parent / "configs" / "scenarios")
-    paths.append(Path(sys.prefix) / "share" / "ctcr-est" / "configs" / "scenarios")
-    return paths
+    return search_paths("scenarios")
 
 
 def available_scenarios() -> list[str]:
     """Names of the scenario files found."""
-    names: set[str] = set()
-    for folder in scenario_search_paths():
-        if folder.is_dir():
-            names.update(p.stem for p in folder.glob("*.toml"))
-    return sorted(names)
+    return available("scenarios")
 
 
 def load_scenario(name_or_path: str | os.PathLike[str] | Scenario) -> Scenario:
     """Load a scenario from ``configs/scenarios/NAME.toml`` or a TOML path."""
     if isinstance(name_or_path, Scenario):
         return name_or_path
-    text = os.fspath(name_or_path)
-    path = Path(text)
-    if not (path.suffix == ".toml" or path.exists()):
-        for folder in scenario_search_paths():
-            candidate = folder / f"{text}.toml"
-            if candidate.is_file():
-                path = candidate
-                break
-        else:
-            raise DataFileError(
-                f"scenario {text!r} not found: not a file, and not one of {available_scenarios()}"
-            )
-    if not path.is_file():
-        raise DataFileError(f"scenario file {str(path)!r} does not exist")
-    try:
-        data = tomllib.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as err:
-        raise DataFileError(f"scenario file {str(path)!r} is not valid TOML: {err}") from err
+    path, data = read_config("scenarios", "scenario", name_or_path)
     data.setdefault("name", path.stem)
     return Scenario.from_dict(data, origin=str(path))
