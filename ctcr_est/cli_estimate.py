@@ -224,7 +224,12 @@ def add_estimate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--alpha", required=True, help="tube rotations A1,A2,... (rad)")
     p.add_argument("--beta", default=None, help="tube translations B1,B2,... (m, <= 0); default 0")
     p.add_argument("--s-markers", default=None, metavar="S1,S2,...", help="marker arc lengths (m)")
-    p.add_argument("--mode", choices=("ddca", "hybrid", "ipopt"), default="hybrid")
+    p.add_argument(
+        "--mode",
+        choices=("ddca", "hybrid", "ipopt"),
+        default="hybrid",
+        help="ddca: the learned model; hybrid (default): refined by Ipopt; ipopt: Ipopt alone",
+    )
     p.add_argument(
         "--n-loads",
         type=int,
@@ -280,7 +285,8 @@ def _run_estimate(args: argparse.Namespace) -> int:
         ("robot", f"{est.robot.name} (S = {est.robot.length(q) * 1e3:.2f} mm)"),
         ("markers", f"{frame.source}: K = {frame.markers.shape[0]}, "
                     f"{int(np.isnan(frame.markers).any(axis=1).sum())} missing"),
-        ("mode", r.mode + (" (frames of the fitted mixture)" if r.mode == "ddca" else "")),
+        ("mode", r.mode + (f" (world frames of the {r.extra['frames']})"
+                           if r.mode == "ddca" and "frames" in r.extra else "")),
     ]  # fmt: skip
     if r.loads is not None and r.loads.n > 0:
         for k in range(r.loads.n):
@@ -300,7 +306,7 @@ def _run_estimate(args: argparse.Namespace) -> int:
         ("resultant (N)", f"{F[0]:+.5f}, {F[1]:+.5f}, {F[2]:+.5f} (|F| = {np.linalg.norm(F):.5f})"),
         ("centroid (mm)", f"{r.centroid * 1e3:.2f}" if math.isfinite(r.centroid) else "none (zero force)"),
         ("residual (mm)", f"{r.residual * 1e3:.4f}" if math.isfinite(r.residual) else "n/a"),
-        ("time (ms)", f"{r.elapsed_s * 1e3:.1f}"),
+        ("time (ms)", f"{r.elapsed_s * 1e3:.1f} (a first call: includes building the solvers)"),
         ("converged", f"{r.converged} ({r.status}, {r.iterations} iterations)"),
     ]  # fmt: skip
     if r.extra.get("extrapolation"):

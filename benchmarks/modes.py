@@ -1,0 +1,392 @@
+"""Estimator modes side by side: DDCA, hybrid (DDCA -> Ipopt), Ipopt and the least-squares baseline.
+
+Held-out data: seed scenario 2 (beta = 0, 0 <= alpha_i < pi/2) with N = 1, 2, 3 Gaussian loads
+and 0.1 mm marker noise, ``--n`` samples per N (default 70, 210 in all), seeds ``--seed + N - 1``
+(default 2601..2603; the shipped model was trained on 2101..2103 and tested on 2201..2203).
+The model is ``Estimator.pretrained("paper_2tube")``; hybrid and ipopt are given the true N; the
+baseline (``solvers.baseline.estimate_baseline``, the seed paper's reference [6]) runs on the
+first ``--baseline-n`` samples per N because it is slow.
+
+Per mode and N: profile error (the paper's "RMSE", mean over samples of |f - f_true|, world
+frame, N/m; mean and p95 over samples; also the body-frame mean), resultant-force error
+|F - F_true| (N), centroid error (mm), RMS marker residual (mm), median and p95 latency (ms) and
+the fraction with converged = False (for hybrid: the fallback rate to the DDCA estimate). The
+DDCA accuracy figures use ``EstimatorOptions(ddca_frames="fit")`` (world frames from a forward
+solve of the fitted mixture); its latency is timed on the default ``ddca_frames="unloaded"``
+path, at a configuration seen before (the frames are cached per q) and, separately, at a new
+one. Hybrid and ipopt are timed after one untimed warm-up solve per N (which builds and caches
+the NLP). The "truth" row's residual is that of the true shape: the noise level.
+
+Figures, never pass/fail: the goals of issue #6 are printed beside them.
+
+Run: ``python benchmarks/modes.py [--n 70] [--baseline-n 10] [--out modes.md]``. One BLAS thread.
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")  # one BLAS thread, before numpy is imported
+
+import argparse  # noqa: E402
+import math  # noqa: E402
+import platform  # noqa: E402
+import sys  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+from collections import Counter  # noqa: E402
+from collections.abc import Callable  # noqa: E402
+from dataclasses import dataclass, field  # noqa: E402
+from pathlib import Path  # noqa: E402
+from typing import Any  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+import ctcr_est as ce  # noqa: E402
+from ctcr_est.metrics import force_centroid, profile_error, resultant_force  # noqa: E402
+
+NOISE = 1e-4  # m
+
+
+@dataclass
+class Record:
+    """Per-sample figures of one mode on one N (lists of floats)."""
+
+    prof: list[float] = field(default_factory=list)
+    prof_body: list[float] = field(default_factory=list)
+    res: list[float] = field(default_factory=list)
+    cen: list[float] = field(default_factory=list)
+    resid: list[float] = field(default_factory=list)
+    lat: list[float] = field(default_factory=list)
+    failed: list[bool] = field(default_factory=list)
+    rows: list[int] = field(default_factory=list)
+    statuses: list[str] = field(default_factory=list)
+
+    def add(self, r: ce.ForceEstimate, truth: dict[str, np.ndarray], row: int) -> None:
+        self.prof.append(float(profile_error(r.f_world, truth["f_world"])))
+        self.prof_body.append(float(profile_error(r.f_body, truth["f_body"])))
+        self.res.append(float(np.linalg.norm(r.resultant - truth["F"])))
+        self.cen.append(abs(r.centroid - float(truth["centroid"])))
+        self.resid.append(float(r.residual))
+        self.failed.append(not r.converged)
+        self.rows.append(row)
+        if not r.converged:
+            self.statuses.append(r.status)
+
+
+def pct(values: list[float], q: float) -> float:
+    a = np.asarray(values, dtype=float)
+    a = a[np.isfinite(a)]
+    return float(np.percentile(a, q)) if a.size else math.nan
+
+
+def mean(values: list[float]) -> float:
+    a = np.asarray(values, dtype=float)
+    a = a[np.isfinite(a)]
+    return float(a.mean()) if a.size else math.nan
+
+
+def timed(
+    fn: Callable[..., ce.ForceEstimate], *args: Any, **kw: Any
+) -> tuple[ce.ForceEstimate, float]:
+    t0 = time.perf_counter()
+    r = fn(*args, **kw)
+    return r, time.perf_counter() - t0
+
+
+def dataset(n_peaks: int, n: int, seed: int, folder: Path, workers: int) -> ce.Dataset:
+    return ce.generate_dataset(
+        "paper_2tube",
+        "scenario2",
+        n=n,
+        seed=seed,
+        out=folder / f"s2_N{n_peaks}_n{n}_seed{seed}",
+        workers=workers,
+        n_peaks=n_peaks,
+        marker_noise=NOISE,
+        progress=False,
+    )
+
+
+def truth_of(ds: ce.Dataset, i: int) -> dict[str, np.ndarray]:
+    s = ds.s_grid[i]
+    fw = ds.f_world[i]
+    return {
+        "f_world": fw,
+        "f_body": ds.f_body[i],
+        "F": resultant_force(s, fw),
+        "centroid": force_centroid(s, fw),
+    }
+
+
+def run_n(
+    n_peaks: int,
+    ds: ce.Dataset,
+    est: ce.Estimator,
+    baseline_n: int,
+    log: Callable[[str], None],
+) -> dict[str, Record]:
+    """Every mode on every sample of ``ds``; returns one :class:`Record` per row of the table."""
+    ddca_fast = est.with_mode("ddca")
+    ddca_fit = ce.Estimator(
+        est.robot,
+        "ddca",
+        model=est.model,
+        options=ce.EstimatorOptions(ddca_frames="fit", n_loads=n_peaks),
+    )
+    hybrid = ce.Estimator(est.robot, "hybrid", model=est.model, n_loads=n_peaks)
+    ipopt = ce.Estimator(est.robot, "ipopt", n_loads=n_peaks)
+    recs = {k: Record() for k in ("truth", "ddca", "ddca new q", "hybrid", "ipopt", "baseline")}
+    estimate_baseline = None
+    try:
+        from solvers.baseline import estimate_baseline
+    except ImportError as err:  # pragma: no cover - depends on the colleague's module
+        log(f"  note: baseline skipped ({err})")
+    y0, q0, s0 = ds.markers[0], ce.Configuration.from_vector(ds.q[0]), ds.s_markers[0]
+    for e in (hybrid, ipopt, ddca_fit):  # warm-up: builds the NLP / forward model for this N
+        e.estimate(y0, q0, s0)
+    q_other = ce.Configuration(alpha=tuple(a + 1e-3 for a in q0.alpha), beta=q0.beta)
+    ddca_fast.estimate(y0, q_other, s0)  # warm-up at a q not in the data (keeps "new q" new)
+    t_start = time.perf_counter()
+    for i in range(len(ds)):
+        y, s = ds.markers[i], ds.s_markers[i]
+        q = ce.Configuration.from_vector(ds.q[i])
+        truth = truth_of(ds, i)
+        seen = ~np.isnan(y).any(axis=1)
+        recs["truth"].resid.append(
+            float(np.sqrt(np.mean(np.sum((y[seen] - ds.markers_clean[i][seen]) ** 2, axis=1))))
+        )
+        _, t_new = timed(ddca_fast.estimate, y, q, s)
+        recs["ddca new q"].lat.append(t_new)
+        _, t_seen = timed(ddca_fast.estimate, y, q, s)
+        r = ddca_fit.estimate(y, q, s)
+        recs["ddca"].add(r, truth, i)
+        recs["ddca"].lat.append(t_seen)
+        for name, e in (("hybrid", hybrid), ("ipopt", ipopt)):
+            r, t = timed(e.estimate, y, q, s)
+            recs[name].add(r, truth, i)
+            recs[name].lat.append(t)
+        if estimate_baseline is not None and i < baseline_n:
+            try:
+                r, t = timed(estimate_baseline, est.robot, q, y, n_peaks, s_markers=s)
+            except ce.CtcrError as err:
+                log(f"  baseline failed on sample {i}: {err}")
+                recs["baseline"].failed.append(True)
+            else:
+                recs["baseline"].add(r, truth, i)
+                recs["baseline"].lat.append(t)
+        if (i + 1) % 10 == 0 or i + 1 == len(ds):
+            log(
+                f"  N = {n_peaks}: {i + 1}/{len(ds)} samples ({time.perf_counter() - t_start:.0f} s)"
+            )
+    return recs
+
+
+COLUMNS = (
+    "mode",
+    "n",
+    "profile err mean",
+    "p95",
+    "body mean",
+    "resultant err (N)",
+    "centroid err (mm)",
+    "residual (mm)",
+    "latency median (ms)",
+    "p95 (ms)",
+    "not converged",
+)
+
+
+def fmt(v: float, digits: int = 4) -> str:
+    return "-" if not math.isfinite(v) else f"{v:.{digits}g}"
+
+
+def table_rows(recs: dict[str, Record]) -> list[list[str]]:
+    rows = []
+    for name, r in recs.items():
+        n = len(r.prof) if r.prof else len(r.resid) or len(r.lat)
+        if n == 0 and not r.failed:
+            continue
+        fallback = "-"
+        if name in ("hybrid", "ipopt", "baseline") and r.failed:
+            fallback = f"{100 * np.mean(r.failed):.1f} %"
+        rows.append(
+            [
+                name + (" (fit frames)" if name == "ddca" else ""),
+                str(max(n, len(r.failed))),
+                fmt(mean(r.prof)),
+                fmt(pct(r.prof, 95)),
+                fmt(mean(r.prof_body)),
+                fmt(mean(r.res)),
+                fmt(1e3 * mean(r.cen), 3),
+                fmt(1e3 * mean(r.resid), 3),
+                fmt(1e3 * pct(r.lat, 50), 3),
+                fmt(1e3 * pct(r.lat, 95), 3),
+                fallback,
+            ]
+        )
+    return rows
+
+
+def failure_summary(recs: dict[str, Record]) -> str:
+    """One line per mode with non-converged samples: their statuses and counts."""
+    lines = []
+    for name, r in recs.items():
+        if r.statuses:
+            counts = Counter(s[:70] for s in r.statuses)
+            lines.append(
+                f"{name} not converged: " + "; ".join(f"{k} x{v}" for k, v in counts.items())
+            )
+    return "".join("\n" + ln for ln in lines)
+
+
+def render(rows: list[list[str]], markdown: bool) -> str:
+    if markdown:
+        lines = ["| " + " | ".join(COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
+        lines += ["| " + " | ".join(r) + " |" for r in rows]
+        return "\n".join(lines)
+    widths = [max(len(c), *(len(r[j]) for r in rows)) for j, c in enumerate(COLUMNS)]
+    out = [
+        "  ".join(c.rjust(w) if j else c.ljust(w) for j, (c, w) in enumerate(zip(COLUMNS, widths)))
+    ]
+    for r in rows:
+        out.append(
+            "  ".join(v.rjust(w) if j else v.ljust(w) for j, (v, w) in enumerate(zip(r, widths)))
+        )
+    return "\n".join(out)
+
+
+def goals(all_recs: dict[int, dict[str, Record]]) -> list[list[str]]:
+    """(goal, measured, met) rows."""
+    out = []
+
+    def row(goal: str, measured: str, ok: bool | None) -> None:
+        out.append([goal, measured, "-" if ok is None else ("met" if ok else "NOT met")])
+
+    for N, recs in all_recs.items():
+        d, h = mean(recs["ddca"].prof), mean(recs["hybrid"].prof)
+        limit = 0.5 if N == 1 else 1.0
+        row(
+            f"N={N}: hybrid profile err <= {limit:g} x DDCA",
+            f"{h:.4f} / {d:.4f} = {h / d:.2f} x",
+            h <= limit * d,
+        )
+    for N, recs in all_recs.items():
+        d, h = mean(recs["ddca"].res), mean(recs["hybrid"].res)
+        row(
+            f"N={N}: hybrid resultant err <= 0.5 x DDCA",
+            f"{h:.5f} / {d:.5f} N = {h / d:.2f} x",
+            h <= 0.5 * d,
+        )
+    for N, recs in all_recs.items():
+        noise, h = mean(recs["truth"].resid), mean(recs["hybrid"].resid)
+        row(
+            f"N={N}: hybrid marker residual at the noise level (<= 1.1 x truth's)",
+            f"{1e3 * h:.4f} / {1e3 * noise:.4f} mm = {h / noise:.2f} x",
+            h <= 1.1 * noise,
+        )
+    failed = [f for recs in all_recs.values() for f in recs["hybrid"].failed]
+    rate = float(np.mean(failed)) if failed else math.nan
+    row(
+        "hybrid fallback rate < 2 %",
+        f"{100 * rate:.1f} % ({sum(failed)}/{len(failed)})",
+        rate < 0.02,
+    )
+    lat_h = [t for recs in all_recs.values() for t in recs["hybrid"].lat]
+    med_h = pct(lat_h, 50)
+    row("hybrid median latency <= 20 ms", f"{1e3 * med_h:.1f} ms", med_h <= 0.020)
+    lat_b = [t for recs in all_recs.values() for t in recs["baseline"].lat]
+    if lat_b:
+        # same samples as the baseline's for the ratio
+        lat_hs = [
+            recs["hybrid"].lat[j] for recs in all_recs.values() for j in recs["baseline"].rows
+        ]
+        ratio = pct(lat_b, 50) / pct(lat_hs, 50)
+        row(
+            "hybrid >= 100 x faster than the baseline (medians, same samples)",
+            f"{1e3 * pct(lat_b, 50):.0f} ms / {1e3 * pct(lat_hs, 50):.1f} ms = {ratio:.0f} x",
+            ratio >= 100,
+        )
+    else:
+        row("hybrid >= 100 x faster than the baseline", "baseline not run", None)
+    lat_d = [t for recs in all_recs.values() for t in recs["ddca"].lat]
+    lat_dn = [t for recs in all_recs.values() for t in recs["ddca new q"].lat]
+    row(
+        "DDCA end-to-end median <= 0.5 ms (q seen before)",
+        f"{1e3 * pct(lat_d, 50):.3f} ms",
+        pct(lat_d, 50) <= 0.5e-3,
+    )
+    row(
+        "  (for reference: DDCA at a new q, unloaded frames solved)",
+        f"{1e3 * pct(lat_dn, 50):.2f} ms",
+        None,
+    )
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--n", type=int, default=70, help="samples per peak count (default 70)")
+    parser.add_argument("--peaks", default="1,2,3", help="peak counts (default 1,2,3)")
+    parser.add_argument("--seed", type=int, default=2601, help="seed of N = 1 (N uses seed+N-1)")
+    parser.add_argument("--baseline-n", type=int, default=10, help="baseline samples per N")
+    parser.add_argument("--data", default=None, help="dataset folder to keep/reuse (default tmp)")
+    parser.add_argument("--workers", type=int, default=1, help="dataset generation processes")
+    parser.add_argument("--out", default=None, help="write the tables as markdown")
+    args = parser.parse_args(argv)
+    peaks = [int(v) for v in args.peaks.split(",")]
+
+    def log(msg: str) -> None:
+        print(msg, file=sys.stderr, flush=True)
+
+    import torch
+
+    torch.set_num_threads(1)
+    header = [
+        f"# Estimator modes on held-out scenario 2 data: N = {args.peaks}, {args.n} samples per N, "
+        f"marker noise {NOISE * 1e3:g} mm, seeds {args.seed}..{args.seed + len(peaks) - 1}",
+        f"# machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores "
+        f"(shared), python {platform.python_version()}, numpy {np.__version__}, one BLAS thread",
+        "# model: Estimator.pretrained('paper_2tube'); hybrid/ipopt/baseline given the true N; "
+        f"baseline on the first {args.baseline_n} samples per N",
+        "# DDCA accuracy with ddca_frames='fit' (world frames of the fitted mixture's forward "
+        "solve); DDCA latency on the default ddca_frames='unloaded' path",
+        "# profile err: mean over samples of |f - f_true| (world frame, N/m), mean and p95 over "
+        "samples; body mean: the same in body components; residual: RMS marker residual; "
+        "'truth' = residual of the true shape (the noise level); not converged: converged=False "
+        "(hybrid: fell back to the DDCA estimate)",
+    ]
+    print("\n".join(header), flush=True)
+    est = ce.Estimator.pretrained("paper_2tube", mode="ddca")
+    all_recs: dict[int, dict[str, Record]] = {}
+    md = ["\n".join(h.lstrip("# ") + "  " for h in header)]
+    with tempfile.TemporaryDirectory(prefix="ctcr-modes-") as tmp:
+        folder = Path(args.data) if args.data else Path(tmp)
+        for N in peaks:
+            t0 = time.perf_counter()
+            ds = dataset(N, args.n, args.seed + N - 1, folder, args.workers)
+            log(f"N = {N}: {len(ds)} samples generated in {time.perf_counter() - t0:.1f} s")
+            all_recs[N] = run_n(N, ds, est, args.baseline_n, log)
+            rows = table_rows(all_recs[N])
+            why = failure_summary(all_recs[N])
+            print(f"\n## N = {N}\n" + render(rows, markdown=False) + why, flush=True)
+            md.append(f"## N = {N}\n\n" + render(rows, markdown=True) + why.replace("\n", "\n\n"))
+    g = goals(all_recs)
+    width = max(len(r[0]) for r in g)
+    mwidth = max(len(r[1]) for r in g)
+    print("\n## Goals (issue #6)")
+    for goal, measured, ok in g:
+        print(f"{goal.ljust(width)}  {measured.ljust(mwidth)}  {ok}")
+    md.append(
+        "## Goals (issue #6)\n\n| goal | measured | |\n|---|---|---|\n"
+        + "\n".join(f"| {a} | {b} | {c} |" for a, b, c in g)
+    )
+    if args.out:
+        Path(args.out).write_text("\n\n".join(md) + "\n")
+        print(f"\nmarkdown written to {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
