@@ -178,15 +178,14 @@ def fit_mixture(
             gap = int(np.argmax(np.diff(grid)))
             mu.append(float(0.5 * (grid[gap] + grid[gap + 1])))
         mu_arr = np.array(mu)
-        for _ in range(8):  # Gauss-Newton on (amplitudes, mu)
+        for _ in range(5):  # variable projection: amplitudes in closed form, Gauss-Newton on mu
             G = np.exp(-c * (s[:, None] - mu_arr[None, :]) ** 2)
             amps = np.linalg.lstsq(G, f, rcond=None)[0]
             r = (G @ amps - f).reshape(-1)
             dG = G * 2 * c * (s[:, None] - mu_arr[None, :])
             Jmu = (dG[:, :, None] * amps[None, :, :]).transpose(0, 2, 1).reshape(-1, n)
-            J = np.concatenate([np.kron(G, np.eye(2)), Jmu], axis=1)
-            step = np.linalg.lstsq(J, -r, rcond=None)[0]
-            mu_arr = np.clip(mu_arr + np.clip(step[2 * n :], -0.02, 0.02), lo, hi)
+            step = np.linalg.lstsq(Jmu, -r, rcond=None)[0]
+            mu_arr = np.clip(mu_arr + np.clip(step, -0.02, 0.02), lo, hi)
         G = np.exp(-c * (s[:, None] - mu_arr[None, :]) ** 2)
         amps = np.linalg.lstsq(G, f, rcond=None)[0]
         resid = G @ amps - f
@@ -265,8 +264,13 @@ class Estimator:
         self.mode = mode
         self.options = opts
         self.model = model
+        self._custom_inverse = inverse_options is not None
+        # noisy data: tol 1e-6 is far below the noise; the hybrid's refinement is bounded
         self.inverse_options = inverse_options or InverseOptions(
-            marker_noise=opts.marker_noise, c=opts.c
+            marker_noise=opts.marker_noise,
+            c=opts.c,
+            ipopt_tol=1e-6,
+            max_iter=50 if mode == "hybrid" else 200,
         )
         self._predictor = model.predictor() if model is not None else None
         self._frames_cache: dict[tuple[float, ...], np.ndarray] = {}
