@@ -660,16 +660,30 @@ class Estimator:
                 elapsed_s=time.perf_counter() - start,
             )  # fmt: skip
         opts = self.inverse_options
-        prior = self._prior(mix, ddca.s, opts.directions)
         warm_w = None
         shape = getattr(self, "_last_shape", None)
         if shape is not None and "w" in shape.info.extra:
             warm_w = shape.info.extra["w"]
-        try:
+
+        def refine(mixture: GaussianLoads, w: Any) -> tuple[ForceEstimate, Any]:
+            prior = self._prior(mixture, ddca.s, opts.directions)
             est = estimate_loads(
-                self.robot, q, y, mix.n, s_markers=s, guess=mix, warm_w=warm_w, prior=prior,
+                self.robot, q, y, mixture.n, s_markers=s, guess=mixture, warm_w=w, prior=prior,
                 options=opts,
             )  # fmt: skip
+            return est, prior
+
+        try:
+            est, prior = refine(mix, warm_w)
+            # the DDCA profile may hide a peak: with a fit above the noise level and N free,
+            # one more Gaussian (from the profile fitted with N + 1) gets its chance
+            o = self.options
+            if not est.extra.get("fits", True) and o.n_loads is None and mix.n < o.max_loads:
+                mix2 = fit_mixture(ddca.s, ddca.f_body, mix.n + 1, c=o.c, max_loads=o.max_loads,
+                                   S=float(ddca.s[-1]))  # fmt: skip
+                est2, prior2 = refine(mix2, None)
+                if est2.extra.get("ipopt_success") and est2.residual < est.residual:
+                    est, prior = est2, prior2
         except CtcrError as err:
             return dataclasses.replace(
                 ddca, mode="hybrid", converged=False, status=f"fallback: Ipopt failed ({err})",
@@ -678,9 +692,7 @@ class Estimator:
         extra = dict(est.extra)
         extra["ddca_residual"] = ddca.residual
         extra["prior"] = {"mean": prior[0].tolist()}
-        if not est.status.startswith("Solve_Succeeded") and est.status not in (
-            "Solved_To_Acceptable_Level",
-        ):
+        if not est.extra.get("ipopt_success", False):
             return dataclasses.replace(
                 ddca, mode="hybrid", converged=False, status=f"fallback: Ipopt {est.status}",
                 elapsed_s=time.perf_counter() - start, extra={**ddca.extra, "ipopt": est.status},

@@ -812,6 +812,13 @@ def estimate_loads(
     return out
 
 
+def fit_tol_of(opts: InverseOptions) -> float:
+    """RMS marker residual (m) below which a solution fits (see ``InverseOptions``)."""
+    if opts.fit_tolerance is not None:
+        return float(opts.fit_tolerance)
+    return opts.fit_factor * opts.marker_noise
+
+
 def _better(a: _Solved, b: _Solved) -> bool:
     if a.success != b.success:
         return a.success
@@ -842,7 +849,9 @@ def _solve_from(prob: InverseProblem, robot: Robot, q: Configuration, g: Gaussia
                 y: np.ndarray, mask: np.ndarray) -> _Solved | None:  # fmt: skip
     model = prob.model
     if w is not None and np.shape(w) != (prob.nw,):
-        log.debug("inverse: ignoring a warm w of shape %s (model has %d unknowns)", np.shape(w), prob.nw)
+        log.debug(
+            "inverse: ignoring a warm w of shape %s (model has %d unknowns)", np.shape(w), prob.nw
+        )
         w = None
     if w is None:
         try:
@@ -897,12 +906,19 @@ def _make_estimate(prob: InverseProblem, robot: Robot, q: Configuration, best: _
         converged=converged,
         residual=best.rms,
         elapsed_s=time.perf_counter() - start,
-        status=best.status if converged or not best.success else "poor_fit",
+        status=best.status if converged or not best.success else f"poor_fit: {best.status}",
         iterations=best.iterations,
         f_body_std=band,
         covariance=cov,
         markers_model=best.markers_model,
-        extra={"starts": tried, "chi2": chi2, "n_free": prob.n_theta, "nlp_build_s": prob.build_s},
+        extra={
+            "starts": tried,
+            "chi2": chi2,
+            "n_free": prob.n_theta,
+            "nlp_build_s": prob.build_s,
+            "ipopt_success": bool(best.success),
+            "fits": bool(best.rms <= fit_tol_of(opts)),
+        },
     )
 
 
