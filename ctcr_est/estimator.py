@@ -72,6 +72,10 @@ class EstimatorOptions:
         Most missing markers the network tolerates (filled by interpolation).
     prior_scale : float
         Multiplies the prior covariance of the hybrid mode (1 = as learned; larger = weaker).
+    prior_amplitude_std, prior_mu_std : float
+        Widest the hybrid prior may be: amplitudes within this many N/m, peak locations within
+        this many m of the DDCA mixture (a floor on the prior precision, so overlapping
+        Gaussians cannot slide along a flat valley).
     c : float
         Concentration (1/m^2) of the fitted Gaussians.
     ddca_frames : {"unloaded", "fit"}
@@ -87,6 +91,8 @@ class EstimatorOptions:
     peak_threshold: float = 0.2
     max_missing: int = 2
     prior_scale: float = 1.0
+    prior_amplitude_std: float = 1.0
+    prior_mu_std: float = 0.02
     c: float = 1000.0
     ddca_frames: str = "unloaded"
 
@@ -103,7 +109,7 @@ class EstimatorOptions:
             raise ConfigurationError(
                 f"cascade must be an index, 'deepest' or 'best_fit', got {self.cascade!r}"
             )
-        for name in ("marker_noise", "prior_scale", "c"):
+        for name in ("marker_noise", "prior_scale", "c", "prior_amplitude_std", "prior_mu_std"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ConfigurationError(f"{name} must be > 0, got {v!r}")
@@ -645,7 +651,15 @@ class Estimator:
         J = np.column_stack(cols)
         cov_f = self._profile_cov * self.options.prior_scale
         info = J.T @ np.linalg.solve(cov_f, J)
-        cov = np.linalg.pinv(info + 1e-9 * np.eye(info.shape[0]) * max(np.trace(info), 1.0))
+        # overlapping Gaussians make the profile-space information nearly singular; a floor on
+        # the prior precision (amplitudes within prior_amplitude_std, locations within
+        # prior_mu_std of the DDCA mixture) keeps the MAP problem well posed in every direction
+        o = self.options
+        n_amp = n * (2 if directions == "d1d2" else 1)
+        floor = np.concatenate(
+            [np.full(n_amp, o.prior_amplitude_std**-2), np.full(n, o.prior_mu_std**-2)]
+        )
+        cov = np.linalg.inv(info + np.diag(floor))
         mean = np.concatenate([ax] + ([ay] if directions == "d1d2" else []) + [mu])
         return mean, cov
 

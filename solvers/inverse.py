@@ -96,9 +96,10 @@ class InverseOptions:
         Ipopt's ``max_iter``.
     covariance : bool
         Compute the Laplace covariance and the profile band.
-    hessian : {"gauss-newton", "exact"}
-        Ipopt's Hessian: the objective's own (Gauss-Newton: positive semidefinite, exact at a
-        zero-residual fit) or the exact Hessian of the Lagrangian.
+    hessian : {"exact", "gauss-newton"}
+        Ipopt's Hessian: the exact Hessian of the Lagrangian (default), or the objective's own
+        (Gauss-Newton: positive semidefinite, exact only at a zero-residual fit; with noisy
+        markers it made Ipopt cycle on 2-peak problems, 8 of 40 hitting the iteration limit).
     fit_factor : float
         Default ``fit_tolerance = fit_factor * sigma``.
     collocation : CollocationOptions
@@ -117,7 +118,7 @@ class InverseOptions:
     ipopt_tol: float = 1e-8
     max_iter: int = 200
     covariance: bool = True
-    hessian: str = "gauss-newton"
+    hessian: str = "exact"
     fit_factor: float = 3.0
     collocation: CollocationOptions = field(default_factory=CollocationOptions)
 
