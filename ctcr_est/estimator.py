@@ -280,6 +280,7 @@ class Estimator:
         )
         self._predictor = model.predictor() if model is not None else None
         self._frames_cache: dict[tuple[float, ...], np.ndarray] = {}
+        self._unloaded_cache: dict[tuple[float, ...], Any] = {}
         self._warned: set[str] = set()
         self._prior_cov: np.ndarray | None = None
         if model is not None:
@@ -330,6 +331,7 @@ class Estimator:
             inverse_options=self.inverse_options,
         )
         other._frames_cache = self._frames_cache
+        other._unloaded_cache = self._unloaded_cache
         return other
 
     # ------------------------------------------------------------------ tracker protocol
@@ -527,14 +529,24 @@ class Estimator:
             return c % n_out
         return n_out - 1
 
+    def _unloaded(self, q: Configuration) -> Any:
+        """The unloaded shape at ``q`` (cached per q: streams usually keep q fixed)."""
+        key = q.alpha + q.beta
+        shape = self._unloaded_cache.get(key)
+        if shape is None:
+            from .forward import solve_shape
+
+            shape = solve_shape(self.robot, q, None)
+            if len(self._unloaded_cache) > 256:
+                self._unloaded_cache.clear()
+            self._unloaded_cache[key] = shape
+        return shape
+
     def _unloaded_frames(self, q: Configuration, s_grid: np.ndarray) -> np.ndarray:
         key = q.alpha + q.beta
         R = self._frames_cache.get(key)
         if R is None:
-            from .forward import solve_shape
-
-            shape = solve_shape(self.robot, q, None)
-            R = shape.frames(s_grid)
+            R = self._unloaded(q).frames(s_grid)
             if len(self._frames_cache) > 256:
                 self._frames_cache.clear()
             self._frames_cache[key] = R
@@ -618,8 +630,8 @@ class Estimator:
             noise_var = np.diag(self._profile_cov).reshape(-1, 2)
         mix = fit_mixture(s_grid, f_body, o.n_loads, c=o.c, max_loads=o.max_loads,
                           threshold=o.peak_threshold, S=float(s_grid[-1]), noise_var=noise_var)  # fmt: skip
-        try:
-            shape = solve_shape(self.robot, q, mix)
+        try:  # warm from the unloaded shape at q (no continuation from the aligned robot)
+            shape = solve_shape(self.robot, q, mix, warm=self._unloaded(q))
         except CtcrError as err:
             log.debug("ddca: forward solve of the fitted mixture failed: %s", err)
             return None
