@@ -39,14 +39,13 @@ import struct
 import time
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
-from types import TracebackType
 from typing import Any
 
 import numpy as np
 
 from .._checks import positive_float
 from ..errors import ConfigurationError, DataFileError, MeasurementError
-from .sources import MarkerFrame
+from .sources import ClosingSource, MarkerFrame
 
 __all__ = [
     "NatNetSource",
@@ -281,7 +280,7 @@ def parse_frame_packet(packet: bytes, version: Sequence[int] | str) -> NatNetFra
     )
 
 
-class NatNetSource:
+class NatNetSource(ClosingSource):
     """Live marker frames from Motive over NatNet (a :class:`~ctcr_est.mocap.MarkerSource`).
 
     Parameters
@@ -485,14 +484,3 @@ class NatNetSource:
         """Close the sockets; an iteration in progress ends."""
         self._closed = True
         self._close_sockets()
-
-    def __enter__(self) -> NatNetSource:
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()

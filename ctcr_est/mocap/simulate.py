@@ -25,7 +25,6 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from types import TracebackType
 from typing import Any
 
 import numpy as np
@@ -36,7 +35,7 @@ from ..configuration import Configuration
 from ..errors import ConfigurationError, LoadError, SolverError
 from ..loads import GaussianLoads
 from ..robot import Robot
-from .sources import MarkerFrame, TrajectorySource
+from .sources import ClosingSource, MarkerFrame, TrajectorySource
 from .trajectory import MarkerTrajectory
 
 __all__ = [
@@ -470,7 +469,7 @@ def simulate_recording(
     return MarkerTrajectory(times, noisy, labels, source), truth
 
 
-class SimulatedSource:
+class SimulatedSource(ClosingSource):
     """A simulated recording as a :class:`~ctcr_est.mocap.MarkerSource`.
 
     Parameters
@@ -571,14 +570,3 @@ class SimulatedSource:
     def close(self) -> None:
         """Stop the replay; a running iteration ends at the next frame."""
         self._replay.close()
-
-    def __enter__(self) -> SimulatedSource:
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()

@@ -10,16 +10,19 @@ be closed and used as a context manager::
 
 from __future__ import annotations
 
+import abc
 import time
 from collections.abc import Callable, Iterator
 from types import TracebackType
-from typing import Any, NamedTuple, Protocol, runtime_checkable
+from typing import Any, NamedTuple, Protocol, TypeVar, runtime_checkable
 
 import numpy as np
 
 from .._checks import positive_float
 from ..errors import ConfigurationError, MeasurementError
 from .trajectory import MarkerTrajectory
+
+_S = TypeVar("_S", bound="ClosingSource")
 
 __all__ = ["MarkerFrame", "MarkerSource", "TrajectorySource", "record"]
 
@@ -60,7 +63,26 @@ class MarkerSource(Protocol):
     ) -> None: ...
 
 
-class TrajectorySource:
+class ClosingSource(abc.ABC):
+    """Base of the sources: used as a context manager, a source is closed on exit."""
+
+    @abc.abstractmethod
+    def close(self) -> None:
+        """Stop the source; a running iteration ends."""
+
+    def __enter__(self: _S) -> _S:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+
+class TrajectorySource(ClosingSource):
     """Replay a :class:`MarkerTrajectory` as a :class:`MarkerSource`.
 
     Parameters
@@ -113,17 +135,6 @@ class TrajectorySource:
     def close(self) -> None:
         """Stop the replay; a running iteration ends at the next frame."""
         self._closed = True
-
-    def __enter__(self) -> TrajectorySource:
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
 
 
 def record(
