@@ -109,8 +109,8 @@ class Tube:
         """Shear modulus (Pa): ``G`` if given, else ``E / (2 (1 + nu))``."""
         if self.G is not None:
             return self.G
-        assert self.nu is not None  # guaranteed by __post_init__
-        return self.E / (2.0 * (1.0 + self.nu))
+        nu = float(self.nu) if self.nu is not None else 0.0  # exactly one is set (__post_init__)
+        return self.E / (2.0 * (1.0 + nu))
 
     @property
     def I(self) -> float:  # noqa: E743 - the conventional symbol
@@ -144,8 +144,7 @@ class Tube:
         }
         if self.nu is not None:
             out["nu"] = self.nu
-        else:
-            assert self.G is not None
+        elif self.G is not None:
             out["G"] = self.G
         return out
 
