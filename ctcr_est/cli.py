@@ -14,7 +14,7 @@ from pathlib import Path
 
 from .cli_estimate import add_estimate
 from .cli_learn import add_adapt, add_evaluate, add_train
-from .cli_track import add_demo, add_track
+from .cli_track import add_bench, add_demo, add_track
 from .errors import ConfigurationError, CtcrError, LoadError
 
 log = logging.getLogger("ctcr_est")
@@ -199,6 +199,7 @@ _COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
     add_train,
     add_evaluate,
     add_adapt,
+    add_bench,
 ]
 
 

@@ -12,7 +12,7 @@ import numpy as np
 
 from .errors import ConfigurationError
 
-__all__ = ["add_demo", "add_track"]
+__all__ = ["add_bench", "add_demo", "add_track"]
 
 
 def _table(rows: list[tuple[str, str]]) -> str:
@@ -157,4 +157,26 @@ def run_demo_command(args: argparse.Namespace) -> int:
     for name, path in result.files.items():
         print(f"{name:>9}: {Path(path).resolve()}")
     print(f"done in {result.elapsed_s:.1f} s")
+    return 0
+
+
+# ---------------------------------------------------------------------------- bench
+def add_bench(sub: Any) -> None:
+    """Register ``ctcr-est bench``."""
+    p = sub.add_parser(
+        "bench",
+        help="quick timings of forward solves and the three estimator modes on this machine",
+        description="Time a forward solve (shooting, collocation) and the ddca, hybrid and ipopt "
+        "estimates on the paper robot. The full benchmarks are the scripts in benchmarks/.",
+    )
+    p.add_argument("--repeats", type=int, default=20, help="repetitions per operation")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=run_bench_command)
+
+
+def run_bench_command(args: argparse.Namespace) -> int:
+    """Run ``ctcr-est bench``."""
+    from .bench import format_rows, run_bench
+
+    print(format_rows(run_bench(repeats=args.repeats, seed=args.seed)))
     return 0

@@ -57,3 +57,11 @@ def test_track_rejects_bad_configuration(tmp_path, capsys):
     code = main(["track", str(rec), "--beta", "0.01,0", "--out", str(tmp_path / "t.npz")])
     assert code == 2
     assert "q.beta[0]" in capsys.readouterr().err
+
+
+def test_bench_prints_every_operation(capsys):
+    assert main(["bench", "--repeats", "2"]) == 0
+    text = capsys.readouterr().out
+    for needle in ("shooting", "collocation", "estimate, ddca", "estimate, hybrid", "ipopt"):
+        assert needle in text
+    assert main(["bench", "--repeats", "1"]) == 2
