@@ -59,13 +59,9 @@ def main() -> None:
     args = parser.parse_args()
     robot = ce.load_robot("paper_2tube")
     opts = InverseOptions(fit_tolerance=1e-6)  # noise-free markers: fit to the model level
-    baseline = None
-    try:
-        from solvers.baseline import BaselineOptions, estimate_baseline
+    from solvers.baseline import BaselineOptions, estimate_baseline
 
-        baseline = (estimate_baseline, BaselineOptions())
-    except ImportError as err:  # pragma: no cover
-        print(f"# baseline unavailable: {err}")
+    baseline = (estimate_baseline, BaselineOptions())
     print(
         "# inverse problem: paper_2tube, scenario 2, 12 markers, noise-free markers from shooting"
     )
@@ -98,7 +94,7 @@ def main() -> None:
                 est = estimate_loads(robot, q, y, n, options=opts, **kw)
                 dt = time.perf_counter() - t
                 rows[name].append((dt, est.iterations, est.converged, *_metrics(est, loads, s, fw)))
-            if baseline is not None and i < args.baseline_cases:
+            if i < args.baseline_cases:
                 fn, bopts = baseline
                 for name, kw in (("baseline cold", {}), ("baseline warm", {"guess": guess})):
                     t = time.perf_counter()

@@ -138,11 +138,8 @@ def run_n(
     hybrid = ce.Estimator(est.robot, "hybrid", model=est.model, n_loads=n_peaks)
     ipopt = ce.Estimator(est.robot, "ipopt", n_loads=n_peaks)
     recs = {k: Record() for k in ("truth", "ddca", "ddca new q", "hybrid", "ipopt", "baseline")}
-    estimate_baseline = None
-    try:
-        from solvers.baseline import estimate_baseline
-    except ImportError as err:  # pragma: no cover - depends on the colleague's module
-        log(f"  note: baseline skipped ({err})")
+    from solvers.baseline import estimate_baseline
+
     y0, q0, s0 = ds.markers[0], ce.Configuration.from_vector(ds.q[0]), ds.s_markers[0]
     for e in (hybrid, ipopt, ddca_fit):  # warm-up: builds the NLP / forward model for this N
         e.estimate(y0, q0, s0)
@@ -167,7 +164,7 @@ def run_n(
             r, t = timed(e.estimate, y, q, s)
             recs[name].add(r, truth, i)
             recs[name].lat.append(t)
-        if estimate_baseline is not None and i < baseline_n:
+        if i < baseline_n:
             try:
                 r, t = timed(estimate_baseline, est.robot, q, y, n_peaks, s_markers=s)
             except ce.CtcrError as err:

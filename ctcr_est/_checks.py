@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from .errors import ConfigurationError, CtcrError
+from .errors import ConfigurationError, CtcrError, MeasurementError
 
 
 def finite_float(name: str, value: Any, error: type[CtcrError] = ConfigurationError) -> float:
@@ -61,3 +61,54 @@ def finite_vector(
 def _short(value: Any) -> str:
     text = repr(list(value)) if isinstance(value, Sequence) else repr(value)
     return text if len(text) < 120 else text[:117] + "..."
+
+
+def check_markers(markers: Any, s_markers: Any, S: float) -> tuple[np.ndarray, np.ndarray]:
+    """Validate one frame of markers and their arc lengths.
+
+    Parameters
+    ----------
+    markers : array_like, shape (K, 3)
+        Positions (m); a row is all NaN (missing marker) or finite.
+    s_markers : array_like, shape (K,), or None
+        Arc lengths (m) in ``(0, S]``; default K evenly spaced on ``(0, S]``.
+    S : float
+        Robot length (m).
+
+    Returns
+    -------
+    (markers (K, 3), s_markers (K,))
+
+    Raises
+    ------
+    MeasurementError
+        Wrong shapes, partly-NaN rows, infinities, arc lengths outside ``(0, S]``.
+    """
+    try:
+        y = np.asarray(markers, dtype=float)
+    except (TypeError, ValueError) as err:
+        raise MeasurementError(f"markers must be a (K, 3) array of numbers: {err}") from err
+    if y.ndim != 2 or y.shape[1] != 3:
+        raise MeasurementError(f"markers must have shape (K, 3), got {y.shape}")
+    K = y.shape[0]
+    if s_markers is None:
+        s = S * np.arange(1, K + 1) / K
+    else:
+        s = np.asarray(s_markers, dtype=float)
+        if s.shape != (K,):
+            raise MeasurementError(f"s_markers must have shape ({K},) like markers, got {s.shape}")
+        bad = ~np.isfinite(s) | (s <= 0) | (s > S * (1 + 1e-12))
+        if bad.any():
+            k = int(np.flatnonzero(bad)[0])
+            raise MeasurementError(f"s_markers[{k}] = {s[k]!r} m must lie in (0, S] = (0, {S!r}]")
+    rows_nan = np.isnan(y).any(axis=1)
+    partial = rows_nan & ~np.isnan(y).all(axis=1)
+    if partial.any():
+        k = int(np.flatnonzero(partial)[0])
+        raise MeasurementError(
+            f"markers[{k}] = {y[k].tolist()} is partly NaN: a row is all NaN or none"
+        )
+    if np.isinf(y).any():
+        k = int(np.flatnonzero(np.isinf(y).any(axis=1))[0])
+        raise MeasurementError(f"markers[{k}] = {y[k].tolist()} is not finite")
+    return y, s

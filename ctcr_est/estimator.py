@@ -35,6 +35,7 @@ from typing import Any
 
 import numpy as np
 
+from ._checks import check_markers
 from .configuration import Configuration
 from .errors import CheckpointMismatchError, ConfigurationError, CtcrError, MeasurementError
 from .estimate import ForceEstimate
@@ -366,30 +367,12 @@ class Estimator:
             )
         self.robot.check_configuration(q)
         S = self.robot.length(q)
-        try:
-            y = np.asarray(markers, dtype=float)
-        except (TypeError, ValueError) as err:
-            raise MeasurementError(f"markers must be a (K, 3) array of numbers: {err}") from err
-        if y.ndim != 2 or y.shape[1] != 3:
-            raise MeasurementError(f"markers must have shape (K, 3), got {y.shape}")
+        y, s = check_markers(markers, s_markers, S)
         K = y.shape[0]
         if self.model is not None and self.mode != "ipopt" and K != self.model.n_markers:
             raise MeasurementError(
                 f"markers has {K} rows but the checkpoint was trained with K = {self.model.n_markers}"
             )
-        if np.isinf(y).any():
-            k = int(np.flatnonzero(np.isinf(y).any(axis=1))[0])
-            raise MeasurementError(f"markers[{k}] = {y[k].tolist()} is not finite")
-        nan_rows = np.isnan(y).any(axis=1)
-        if (nan_rows & ~np.isnan(y).all(axis=1)).any():
-            k = int(np.flatnonzero(nan_rows & ~np.isnan(y).all(axis=1))[0])
-            raise MeasurementError(f"markers[{k}] = {y[k].tolist()} is partly NaN")
-        if s_markers is None:
-            s = S * np.arange(1, K + 1) / K
-        else:
-            s = np.asarray(s_markers, dtype=float)
-            if s.shape != (K,) or not np.all(np.isfinite(s)):
-                raise MeasurementError(f"s_markers must be a finite ({K},) array, got {s!r}")
         if self.model is not None:
             self._check_range(q)
         return y, q, s

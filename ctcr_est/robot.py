@@ -12,7 +12,6 @@ import hashlib
 import json
 import math
 import os
-from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -418,11 +417,3 @@ def load_robot(name_or_path: str | os.PathLike[str]) -> Robot:
     if "name" not in data:
         robot = Robot(tubes=robot.tubes, name=path.stem, source=robot.source)
     return robot
-
-
-def as_tubes(items: Iterable[Tube | dict[str, Any]]) -> tuple[Tube, ...]:
-    """Tubes from Tube objects or TOML-style dicts."""
-    out = []
-    for item in items:
-        out.append(item if isinstance(item, Tube) else Tube(**item))
-    return tuple(out)

@@ -41,6 +41,7 @@ from typing import Any
 import numpy as np
 from scipy.optimize import least_squares
 
+from ctcr_est._checks import check_markers
 from ctcr_est.configuration import Configuration
 from ctcr_est.errors import ConfigurationError, MeasurementError, SolverError
 from ctcr_est.estimate import ForceEstimate
@@ -50,9 +51,8 @@ from ctcr_est.shape import Shape
 
 from .inverse import (
     InverseOptions,
-    _check_markers,
-    _profile_band,
     linear_response_guess,
+    profile_band,
     profile_grid,
 )
 from .shooting import ShootingOptions, solve_shooting
@@ -391,7 +391,7 @@ def estimate_baseline(
         raise ConfigurationError(f"n_loads must be an integer >= 1, got {n_loads!r}")
     n_loads = int(n_loads)
     S = robot.length(q)
-    y, s = _check_markers(markers, s_markers, S)
+    y, s = check_markers(markers, s_markers, S)
     used = ~np.isnan(y).any(axis=1)
     n_used = int(used.sum())
     per_load = 3 if opts.directions == "d1d2" else 2
@@ -480,7 +480,7 @@ def estimate_baseline(
         n_blocks = z.size // n_loads
         perm = np.concatenate([b * n_loads + order for b in range(n_blocks)])
         cov = (T[:, None] * cov_z * T[None, :])[np.ix_(perm, perm)]
-        band = _profile_band(loads, cov, s_grid, opts.inverse_options())
+        band = profile_band(loads, cov, s_grid, opts.inverse_options())
     except np.linalg.LinAlgError as err:
         log.warning("baseline: Gauss-Newton covariance failed: %s", err)
 

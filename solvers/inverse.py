@@ -41,6 +41,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from ctcr_est._checks import check_markers
 from ctcr_est.configuration import Configuration
 from ctcr_est.errors import ConfigurationError, MeasurementError, SolverError
 from ctcr_est.estimate import ForceEstimate
@@ -55,6 +56,7 @@ __all__ = [
     "estimate_loads",
     "get_problem",
     "linear_response_guess",
+    "profile_band",
     "profile_grid",
 ]
 
@@ -347,7 +349,6 @@ class InverseProblem:
             )  # fmt: skip
         self.solver = ca.nlpsol("ctcr_inverse", "ipopt", nlp, nlp_opts)
         self._markers_fn = ca.Function("markers", [x, p], [ca.horzcat(*marker_pos)]) if K else None
-        self._theta_si_fn = ca.Function("theta_si", [x, p], [theta_si])
         # sensitivities for the Laplace covariance: states (w, P) are implicit functions of theta
         xs = ca.vertcat(w, ca.reshape(P, -1, 1))
         res_markers = ca.vertcat(*[ca.sqrt(mask[k]) * (marker_pos[k] - Y[:, k]) / sigma
@@ -552,37 +553,6 @@ def get_problem(
 # ---------------------------------------------------------------------------------------------
 # public entry point
 # ---------------------------------------------------------------------------------------------
-def _check_markers(markers: Any, s_markers: Any, S: float) -> tuple[np.ndarray, np.ndarray]:
-    try:
-        y = np.asarray(markers, dtype=float)
-    except (TypeError, ValueError) as err:
-        raise MeasurementError(f"markers must be a (K, 3) array of numbers: {err}") from err
-    if y.ndim != 2 or y.shape[1] != 3:
-        raise MeasurementError(f"markers must have shape (K, 3), got {y.shape}")
-    K = y.shape[0]
-    if s_markers is None:
-        s = S * np.arange(1, K + 1) / K
-    else:
-        s = np.asarray(s_markers, dtype=float)
-        if s.shape != (K,):
-            raise MeasurementError(f"s_markers must have shape ({K},) like markers, got {s.shape}")
-        bad = ~np.isfinite(s) | (s <= 0) | (s > S * (1 + 1e-12))
-        if bad.any():
-            k = int(np.flatnonzero(bad)[0])
-            raise MeasurementError(f"s_markers[{k}] = {s[k]!r} m must lie in (0, S] = (0, {S!r}]")
-    rows_nan = np.isnan(y).any(axis=1)
-    partial = rows_nan & ~np.isnan(y).all(axis=1)
-    if partial.any():
-        k = int(np.flatnonzero(partial)[0])
-        raise MeasurementError(
-            f"markers[{k}] = {y[k].tolist()} is partly NaN: a row is all NaN or none"
-        )
-    if np.isinf(y).any():
-        k = int(np.flatnonzero(np.isinf(y).any(axis=1))[0])
-        raise MeasurementError(f"markers[{k}] = {y[k].tolist()} is not finite")
-    return y, s
-
-
 def linear_response_guess(
     robot: Robot, q: Configuration, y: np.ndarray, s: np.ndarray, mask: np.ndarray,
     n_loads: int, options: InverseOptions, n_grid: int = 24,
@@ -726,7 +696,7 @@ def estimate_loads(
     start = time.perf_counter()
     robot.check_configuration(q)
     S = robot.length(q)
-    y, s = _check_markers(markers, s_markers, S)
+    y, s = check_markers(markers, s_markers, S)
     mask = (~np.isnan(y).any(axis=1)).astype(float)
     n_used = int(mask.sum())
     if n_loads is None:
@@ -892,11 +862,9 @@ def _make_estimate(prob: InverseProblem, robot: Robot, q: Configuration, best: _
             n_blocks = prob.n_theta // prob.n
             perm = np.concatenate([b * prob.n + order for b in range(n_blocks)])
             cov = cov_unsorted[np.ix_(perm, perm)]
-            band = _profile_band(loads, cov, s_grid, opts)
+            band = profile_band(loads, cov, s_grid, opts)
         except (RuntimeError, ValueError, np.linalg.LinAlgError) as err:  # pragma: no cover
             log.warning("inverse: Laplace covariance failed: %s", err)
-    used = int(np.sum(best.params[0:0].size == 0))  # placeholder keeps mypy quiet
-    del used
     chi2 = 2.0 * (best.objective)  # includes the (small) penalty terms
     return ForceEstimate(
         s=s_grid,
@@ -923,10 +891,9 @@ def _make_estimate(prob: InverseProblem, robot: Robot, q: Configuration, best: _
     )
 
 
-def _profile_band(loads: GaussianLoads, cov: np.ndarray, s: np.ndarray,
+def profile_band(loads: GaussianLoads, cov: np.ndarray, s: np.ndarray,
                   opts: InverseOptions) -> np.ndarray:  # fmt: skip
     """One-sigma band of the body-frame profile from the parameter covariance (linearised)."""
-    n = loads.n
     ax, ay, mu, c = (np.asarray(v) for v in (loads.ax, loads.ay, loads.mu, loads.c))
     G = np.exp(-c[None, :] * (s[:, None] - mu[None, :]) ** 2)  # (S, n)
     dG_dmu = G * 2 * c[None, :] * (s[:, None] - mu[None, :])
@@ -939,7 +906,6 @@ def _profile_band(loads: GaussianLoads, cov: np.ndarray, s: np.ndarray,
         dG_dc = -G * (s[:, None] - mu[None, :]) ** 2
         Jx = np.hstack([Jx, dG_dc * ax[None, :]])
         Jy = np.hstack([Jy, dG_dc * ay[None, :]])
-    del n
     vx = np.einsum("ij,jk,ik->i", Jx, cov, Jx)
     vy = np.einsum("ij,jk,ik->i", Jy, cov, Jy)
     return np.sqrt(np.maximum(np.column_stack([vx, vy]), 0.0))
