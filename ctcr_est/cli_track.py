@@ -91,6 +91,7 @@ def run_track(args: argparse.Namespace) -> int:
                 rec, i, float(tracked.times[i]), robot, q, shape, traj.positions[i],
                 estimate=None if np.isnan(raw).any() else raw, tracked=tracked.mean[i],
             )  # fmt: skip
+        viz.close_recording(rec)
         rrd = args.rerun
     T = len(tracked)
     lat = tracked.latency_s[np.isfinite(tracked.latency_s)]

@@ -223,8 +223,7 @@ def run_demo(
                 rec, int(i), float(traj.times[i]), robot, q, shapes[k], traj.positions[i],
                 estimate=est, tracked=tracked.mean[i], truth=true_world[i],
             )  # fmt: skip
-        if rec is not None:
-            rec.flush()
+        viz.close_recording(rec)
         files["rrd"] = path
     # ---- 5. figures
     if figures:

@@ -74,6 +74,7 @@ __all__ = [
     "log_robot",
     "log_scalars",
     "open_recording",
+    "close_recording",
     "set_force_scale",
     "set_frame",
     "tube_path",
@@ -684,3 +685,16 @@ def open_recording(
         rec.save(str(target))
     rec.log("robot", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
     return rec
+
+
+def close_recording(rec: rr.RecordingStream | None) -> None:
+    """Flush ``rec`` and close its sinks, so a saved ``.rrd`` is complete on disk.
+
+    rerun writes the footer (the manifest that ``rerun.chunk.RrdReader(...).store()`` and
+    fast viewers rely on) only when the file sink closes; :meth:`~rerun.RecordingStream.flush`
+    alone leaves a file without it. Call this once logging is done. ``None`` does nothing.
+    """
+    if rec is None:
+        return
+    rec.flush()
+    rec.disconnect()

@@ -48,6 +48,10 @@ def test_track_a_recording_file(tmp_path, capsys):
     tracked = ce.TrackedProfile.load(out)
     assert tracked.mean.shape == (len(traj), 50, 2) and np.all(np.isfinite(tracked.mean))
     assert rrd.stat().st_size > 1000
+    from rerun.chunk import RrdReader  # complete file (footer written) while main() has returned
+
+    paths = {str(c.entity_path) for c in RrdReader(rrd).store().stream()}
+    assert any(p.startswith("/robot") for p in paths)
 
 
 def test_track_rejects_bad_configuration(tmp_path, capsys):

@@ -88,8 +88,7 @@ def _log_frames(path: Path, scene: dict[str, Any], n_frames: int = 3) -> None:
             tracked=0.5 * est.f_body * (i + 1),  # body components, (50, 2)
             truth=est.f_world,  # world vectors, (50, 3)
         )
-    rec.flush()
-    del rec
+    viz.close_recording(rec)  # rec stays referenced: the footer must come from closing
 
 
 def test_rrd_paths_frames_and_counts(tmp_path: Path, scene: dict[str, Any]) -> None:
@@ -247,6 +246,17 @@ def test_bad_input_raises_naming_the_field(tmp_path: Path, scene: dict[str, Any]
         viz.set_frame(None, 1.5, 0.0)  # type: ignore[arg-type]
     with pytest.raises(ce.ConfigurationError, match="time_s"):
         viz.set_frame(None, 1, float("nan"))
+
+
+def test_close_recording_completes_file_while_stream_alive(tmp_path: Path) -> None:
+    """flush() alone leaves an .rrd without its footer; close_recording writes it."""
+    rec = viz.open_recording(tmp_path / "alive.rrd")
+    viz.set_frame(rec, 0, 0.0)
+    rec.log("robot/probe", __import__("rerun").Points3D([[0.0, 0.0, 0.0]]))
+    viz.close_recording(rec)
+    paths = {c.entity_path for c in rrc.RrdReader(str(tmp_path / "alive.rrd")).store().stream()}
+    assert "/robot/probe" in paths
+    viz.close_recording(None)  # nothing to close
 
 
 def test_open_recording(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
