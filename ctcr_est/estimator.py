@@ -279,6 +279,9 @@ class Estimator:
             ipopt_tol=1e-6,
             max_iter=50 if mode == "hybrid" else 200,
         )
+        # the DDCA mixture's forward solve uses the inverse problem's mesh, so its states are
+        # the hybrid refinement's warm start as they are (no second forward solve)
+        self._mesh = dataclasses.asdict(self.inverse_options.collocation)
         self._predictor = model.predictor() if model is not None else None
         self._frames_cache: dict[tuple[float, ...], np.ndarray] = {}
         self._unloaded_cache: dict[tuple[float, ...], Any] = {}
@@ -519,7 +522,7 @@ class Estimator:
         if shape is None:
             from .forward import solve_shape
 
-            shape = solve_shape(self.robot, q, None)
+            shape = solve_shape(self.robot, q, None, **self._mesh)
             if len(self._unloaded_cache) > 256:
                 self._unloaded_cache.clear()
             self._unloaded_cache[key] = shape
@@ -614,7 +617,7 @@ class Estimator:
         mix = fit_mixture(s_grid, f_body, o.n_loads, c=o.c, max_loads=o.max_loads,
                           threshold=o.peak_threshold, S=float(s_grid[-1]), noise_var=noise_var)  # fmt: skip
         try:  # warm from the unloaded shape at q (no continuation from the aligned robot)
-            shape = solve_shape(self.robot, q, mix, warm=self._unloaded(q))
+            shape = solve_shape(self.robot, q, mix, warm=self._unloaded(q), **self._mesh)
         except CtcrError as err:
             log.debug("ddca: forward solve of the fitted mixture failed: %s", err)
             return None

@@ -39,7 +39,6 @@ from typing import Any
 import casadi as ca
 import numpy as np
 import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 
 from ctcr_est._checks import check_markers
 from ctcr_est.configuration import Configuration
@@ -58,11 +57,19 @@ __all__ = [
     "linear_response_guess",
     "profile_band",
     "profile_grid",
+    "inverse_mesh",
 ]
 
 log = logging.getLogger(__name__)
 
 N_PROFILE = 50
+
+
+def inverse_mesh() -> CollocationOptions:
+    """The default mesh of the inverse problem: Radau degree 5, one interval per segment,
+    intervals at most 8 cm (see ``InverseOptions.collocation``; measured with
+    ``benchmarks/inverse_speed.py --mesh-check``)."""
+    return CollocationOptions(intervals=1, max_interval=0.08, degree=5)
 
 
 @dataclass(frozen=True)
@@ -105,7 +112,11 @@ class InverseOptions:
     fit_factor : float
         Default ``fit_tolerance = fit_factor * sigma``.
     collocation : CollocationOptions
-        The mesh (shared with the forward model).
+        The mesh of the NLP (default :func:`inverse_mesh`: Radau degree 5, one interval per
+        segment up to 8 cm; markers within 0.29 um of the shooting reference on the paper robot
+        and 0.05 um on the 3-tube robot, against 0.04 / 0.49 um for the forward model's default
+        mesh, with 21 instead of 33 points on the paper robot, so each Ipopt iteration is
+        cheaper). Warm starts (``warm_w``) must come from a model with the same mesh.
     """
 
     marker_noise: float = 1e-4
@@ -122,7 +133,7 @@ class InverseOptions:
     covariance: bool = True
     hessian: str = "exact"
     fit_factor: float = 3.0
-    collocation: CollocationOptions = field(default_factory=CollocationOptions)
+    collocation: CollocationOptions = field(default_factory=lambda: inverse_mesh())
 
     def __post_init__(self) -> None:
         def positive(name: str) -> None:
@@ -335,6 +346,16 @@ class InverseProblem:
             "mu_strategy": "adaptive",
             "mumps_pivtol": 0.0,
             "linear_solver": "mumps",
+            # the NLP is dimensionless already (states in Ls, K units; residuals / sigma):
+            # Ipopt's gradient-based rescaling took 2-peak solves from 10 to 36 iterations
+            "nlp_scaling_method": "none",
+            # MUMPS' own row/column scaling costs more than it brings on this scaled KKT
+            "mumps_scaling": 0,
+            "mumps_permuting_scaling": 0,
+            # no residual check / refinement of every KKT solve (the line search still guards
+            # the step): about 1 ms of a 13 ms solve
+            "fast_step_computation": "yes",
+            "min_refinement_steps": 0,
         }
         nlp_opts: dict[str, Any] = {"ipopt": ipopt_opts, "print_time": False}
         if options.hessian == "gauss-newton":
@@ -353,12 +374,25 @@ class InverseProblem:
         xs = ca.vertcat(w, ca.reshape(P, -1, 1))
         res_markers = ca.vertcat(*[ca.sqrt(mask[k]) * (marker_pos[k] - Y[:, k]) / sigma
                                    for k in range(K)])  # fmt: skip
-        self._sens_fn = ca.Function(
+        # Laplace covariance: the states (w, P) are implicit functions of theta, so the marker
+        # residual's Jacobian is J = R_t - R_x G_x^-1 G_t; the sparse solve runs inside CasADi
+        # (QR with the symbolic analysis done here, once) so a call costs ~0.4 ms, not ~2 ms of
+        # Python-side sparse conversions and SuperLU
+        xs = ca.vertcat(w, ca.reshape(P, -1, 1))
+        res_markers = ca.vertcat(*[ca.sqrt(mask[k]) * (marker_pos[k] - Y[:, k]) / sigma
+                                   for k in range(K)])  # fmt: skip
+        sens = ca.Function(
             "sens",
             [x, p],
             [ca.jacobian(g, xs), ca.jacobian(g, theta), ca.jacobian(res_markers, xs),
-             ca.jacobian(res_markers, theta), ca.jacobian(theta_si, theta)],
+             ca.jacobian(res_markers, theta), ca.diag(ca.jacobian(theta_si, theta))],
         )  # fmt: skip
+        x_mx, p_mx = ca.MX.sym("x", x.sparsity()), ca.MX.sym("p", p.sparsity())
+        Gx, Gt, Rx, Rt, Tt = sens(x_mx, p_mx)
+        J_mx = Rt - ca.mtimes(Rx, ca.solve(Gx, ca.densify(Gt), "qr"))
+        self._laplace_fn = ca.Function(
+            "laplace_jacobian", [x_mx, p_mx], [ca.densify(J_mx), ca.densify(Tt)]
+        )
         # bounds
         lbx = -np.inf * np.ones(int(x.numel()))
         ubx = np.inf * np.ones(int(x.numel()))
@@ -488,11 +522,8 @@ class InverseProblem:
 
     def laplace(self, solved: _Solved) -> np.ndarray:
         """Gauss-Newton covariance of the SI load parameters (ax, [ay], mu, [c])."""
-        Gx, Gt, Rx, Rt, Tt = self._sens_fn(solved.x, solved.params)
-        lu = spla.splu(_to_sparse(Gx))
-        dxs = -lu.solve(_to_dense(Gt))  # (n_states, n_theta)
-        J = _to_sparse(Rx) @ dxs + _to_dense(Rt)
-        J_si = J / np.diag(_to_dense(Tt))[None, :]  # d theta_si / d theta is diagonal (1 or S)
+        J, dtheta_si = (np.asarray(v) for v in self._laplace_fn(solved.x, solved.params))
+        J_si = J / dtheta_si.ravel()[None, :]  # d theta_si / d theta is diagonal (1 or S)
         p = solved.params
         sizes = np.cumsum([0] + self._p_sizes)
         prec0 = p[sizes[10] : sizes[11]].reshape(self.n_theta, self.n_theta, order="F")
@@ -568,15 +599,12 @@ def linear_response_guess(
     p0 = model.positions(sol0, s)
     lay = model.layout
     pl = model.param_layout
-    state_fn, load_fn = _response_fns(model, n_grid)
+    response_fn = _response_fn(model, n_grid)
     mus = np.linspace(options.mu_bounds[0], options.mu_bounds[1], n_grid) * S
     A = model.interpolation_matrix(s, sol0.params)  # (K, n_points)
-    Gw, Pw = state_fn(sol0.w, sol0.params)
     params = np.repeat(sol0.params[:, None], n_grid, axis=1)
     params[pl.mu, :] = mus
-    Ga = _to_dense(load_fn(sol0.w, params))  # (nw, 2 n_grid): [ax_j, ay_j] per grid point
-    dw = -spla.splu(_to_sparse(Gw)).solve(Ga)
-    dP = (_to_sparse(Pw) @ dw).reshape(lay.n_points, 3, n_grid, 2)
+    dP = np.asarray(response_fn(sol0.w, sol0.params, params)).reshape(lay.n_points, 3, n_grid, 2)
     D = np.einsum("kp,pcjd->kcdj", A, dP) * model.equations.scales["length"]  # (K, 3, 2, grid)
     used = mask > 0
     Dm = D[used].reshape(-1, 2 * n_grid)
@@ -618,16 +646,17 @@ def linear_response_guess(
 _RESPONSE: dict[tuple[Any, ...], Any] = {}
 
 
-def _response_fns(model: CollocationModel, n_grid: int) -> tuple[Any, Any]:
-    """Functions of an N = 1 model for the linear response of the unloaded robot.
+def _response_fn(model: CollocationModel, n_grid: int) -> Any:
+    """Linear response of the unloaded robot (an N = 1 model) to unit loads on a grid.
 
-    ``state(w, params) -> (dg/dw, dP/dw)`` with ``P`` the dimensionless position of every point
-    flattened point by point (3 j + coord); ``load(w, params (P, n_grid)) -> dg/d(ax, ay)`` for
-    ``n_grid`` parameter columns at once, as an (nw, 2 n_grid) block.
+    ``response(w, params, params_grid (P, n_grid)) -> dP/d(ax_j, ay_j)``, dense
+    ``(3 n_points, 2 n_grid)``: the dimensionless position of every point (index ``3 j + coord``)
+    per unit amplitude of a Gaussian at each grid column's ``mu``. The implicit-function solve
+    ``dw = -(dg/dw)^-1 dg/da`` runs inside CasADi (sparse QR, symbolic analysis at build).
     """
     key = (model.key, n_grid)
-    fns = _RESPONSE.get(key)
-    if fns is None:
+    fn = _RESPONSE.get(key)
+    if fn is None:
         eqs = model.equations
         pl = eqs.param_layout
         P_expr = ca.reshape(eqs.states[0:3, :], -1, 1)  # column-major: index 3 j + coord
@@ -637,11 +666,16 @@ def _response_fns(model: CollocationModel, n_grid: int) -> tuple[Any, Any]:
             [eqs.w, eqs.params],
             [ca.jacobian(eqs.g, eqs.w), ca.jacobian(P_expr, eqs.w)],
         )
-        load1 = ca.Function("response_load", [eqs.w, eqs.params], [ca.jacobian(eqs.g, amps)])
-        load = load1.map(n_grid)
-        fns = (state, load)
-        _RESPONSE[key] = fns
-    return fns
+        load = ca.Function("response_load", [eqs.w, eqs.params], [ca.jacobian(eqs.g, amps)])
+        w = ca.MX.sym("w", eqs.w.sparsity())
+        prm = ca.MX.sym("params", eqs.params.sparsity())
+        grid = ca.MX.sym("params_grid", eqs.params.numel(), n_grid)
+        Gw, Pw = state(w, prm)
+        Ga = load.map(n_grid)(w, grid)  # (nw, 2 n_grid): [ax_j, ay_j] per grid column
+        dw = -ca.solve(Gw, ca.densify(Ga), "qr")
+        fn = ca.Function("response", [w, prm, grid], [ca.densify(ca.mtimes(Pw, dw))])
+        _RESPONSE[key] = fn
+    return fn
 
 
 def estimate_loads(
@@ -752,19 +786,21 @@ def estimate_loads(
     )
 
     starts: list[tuple[GaussianLoads, np.ndarray | None]] = []
+    newton_from: np.ndarray | None = None
     if guess is not None:
         if guess.n != n_loads:
             raise ConfigurationError(f"guess has {guess.n} components, n_loads = {n_loads}")
         starts.append((_clip_guess(guess, S, opts), warm_w))
     else:
-        g0, _ = linear_response_guess(robot, q, y, s, mask, n_loads, opts)
+        g0, w_unloaded = linear_response_guess(robot, q, y, s, mask, n_loads, opts)
         starts.append((g0, None))
+        newton_from = w_unloaded  # the forward solves at the guesses start from it
     best: _Solved | None = None
     tried = 0
     for attempt in range(2):
         for g, w in starts:
             tried += 1
-            res = _solve_from(prob, robot, q, g, w, p, S, opts, y, mask)
+            res = _solve_from(prob, robot, q, g, w, p, S, opts, y, mask, newton_from)
             if res is not None and (best is None or _better(res, best)):
                 best = res
             if best is not None and best.success and best.rms <= fit_tol:
@@ -817,7 +853,10 @@ def _multistart(n: int, S: float, opts: InverseOptions) -> list[GaussianLoads]:
 
 def _solve_from(prob: InverseProblem, robot: Robot, q: Configuration, g: GaussianLoads,
                 w: np.ndarray | None, p: np.ndarray, S: float, opts: InverseOptions,
-                y: np.ndarray, mask: np.ndarray) -> _Solved | None:  # fmt: skip
+                y: np.ndarray, mask: np.ndarray,
+                newton_from: np.ndarray | None = None) -> _Solved | None:  # fmt: skip
+    """Ipopt from the guess ``g``: states ``w`` if given (a forward solve at ``g``), else a
+    forward solve at ``g`` started from ``newton_from`` (unknowns of a nearby solution)."""
     model = prob.model
     if w is not None and np.shape(w) != (prob.nw,):
         log.debug(
@@ -825,8 +864,10 @@ def _solve_from(prob: InverseProblem, robot: Robot, q: Configuration, g: Gaussia
         )
         w = None
     if w is None:
+        if newton_from is not None and np.shape(newton_from) != (prob.nw,):
+            newton_from = None
         try:
-            sol = model.solve(q, g)
+            sol = model.solve(q, g, warm=newton_from)
         except SolverError:
             sol = model.solve(q, g.scaled(0.0))
         w = sol.w
