@@ -120,6 +120,40 @@ def truth_of(ds: ce.Dataset, i: int) -> dict[str, np.ndarray]:
     }
 
 
+def resultant_crb(robot: ce.Robot, q: ce.Configuration, loads: ce.GaussianLoads,
+                  s_markers: np.ndarray, s_grid: np.ndarray) -> float:  # fmt: skip
+    """Cramer-Rao bound on the RMS resultant-force error (N) from the markers alone.
+
+    ``sqrt(trace(G I^-1 G^T))`` with ``I`` the markers' Fisher information on the load
+    parameters (``solvers.inverse.marker_information``, noise ``NOISE``, N and c known) and ``G``
+    the Jacobian of the world-frame resultant at the true shape's frames: the smallest RMS error
+    any unbiased estimate from these markers can have.
+    """
+    from solvers.inverse import InverseOptions, marker_information
+
+    info = marker_information(robot, q, loads, s_markers, InverseOptions(marker_noise=NOISE))
+    R = ce.solve_shape(robot, q, loads).frames(s_grid)[:, :, :2]  # (n, 3, 2)
+    ax, ay, mu, c = (np.asarray(v, dtype=float) for v in (loads.ax, loads.ay, loads.mu, loads.c))
+    G = np.exp(-c[None, :] * (s_grid[:, None] - mu[None, :]) ** 2)  # (n, N)
+    dG = G * 2 * c[None, :] * (s_grid[:, None] - mu[None, :])
+    cols = []
+    for d in (0, 1):  # d ax_k, d ay_k
+        for k in range(loads.n):
+            cols.append(resultant_force(s_grid, R[:, :, d] * G[:, k : k + 1]))
+    for k in range(loads.n):  # d mu_k
+        f = R @ np.array([ax[k], ay[k]])  # (n, 3)
+        cols.append(resultant_force(s_grid, f * dG[:, k : k + 1]))
+    J_F = np.column_stack(cols)  # (3, 3N)
+    cov = np.linalg.pinv(info)
+    return float(np.sqrt(np.trace(J_F @ cov @ J_F.T)))
+
+
+def rms(values: list[float]) -> float:
+    a = np.asarray(values, dtype=float)
+    a = a[np.isfinite(a)]
+    return float(np.sqrt(np.mean(a**2))) if a.size else math.nan
+
+
 def run_n(
     n_peaks: int,
     ds: ce.Dataset,
@@ -137,7 +171,8 @@ def run_n(
     )
     hybrid = ce.Estimator(est.robot, "hybrid", model=est.model, n_loads=n_peaks)
     ipopt = ce.Estimator(est.robot, "ipopt", n_loads=n_peaks)
-    recs = {k: Record() for k in ("truth", "ddca", "ddca new q", "hybrid", "ipopt", "baseline")}
+    recs = {k: Record() for k in ("truth", "ddca", "ddca new q", "hybrid", "ipopt", "baseline",
+                                  "markers CRB")}  # fmt: skip
     from solvers.baseline import estimate_baseline
 
     y0, q0, s0 = ds.markers[0], ce.Configuration.from_vector(ds.q[0]), ds.s_markers[0]
@@ -154,6 +189,8 @@ def run_n(
         recs["truth"].resid.append(
             float(np.sqrt(np.mean(np.sum((y[seen] - ds.markers_clean[i][seen]) ** 2, axis=1))))
         )
+        loads = ce.GaussianLoads(*(tuple(v) for v in np.asarray(ds.loads[i]).T))
+        recs["markers CRB"].res.append(resultant_crb(est.robot, q, loads, s, ds.s_grid[i]))
         _, t_new = timed(ddca_fast.estimate, y, q, s)
         recs["ddca new q"].lat.append(t_new)
         _, t_seen = timed(ddca_fast.estimate, y, q, s)
@@ -187,6 +224,7 @@ COLUMNS = (
     "p95",
     "body mean",
     "resultant err (N)",
+    "RMS (N)",
     "centroid err (mm)",
     "residual (mm)",
     "latency median (ms)",
@@ -202,7 +240,7 @@ def fmt(v: float, digits: int = 4) -> str:
 def table_rows(recs: dict[str, Record]) -> list[list[str]]:
     rows = []
     for name, r in recs.items():
-        n = len(r.prof) if r.prof else len(r.resid) or len(r.lat)
+        n = len(r.prof) if r.prof else len(r.resid) or len(r.res) or len(r.lat)
         if n == 0 and not r.failed:
             continue
         fallback = "-"
@@ -210,12 +248,13 @@ def table_rows(recs: dict[str, Record]) -> list[list[str]]:
             fallback = f"{100 * np.mean(r.failed):.1f} %"
         rows.append(
             [
-                name + (" (fit frames)" if name == "ddca" else ""),
+                name + {"ddca": " (fit frames)", "markers CRB": " (bound)"}.get(name, ""),
                 str(max(n, len(r.failed))),
                 fmt(mean(r.prof)),
                 fmt(pct(r.prof, 95)),
                 fmt(mean(r.prof_body)),
                 fmt(mean(r.res)),
+                fmt(rms(r.res)),
                 fmt(1e3 * mean(r.cen), 3),
                 fmt(1e3 * mean(r.resid), 3),
                 fmt(1e3 * pct(r.lat, 50), 3),
@@ -275,6 +314,21 @@ def goals(all_recs: dict[int, dict[str, Record]]) -> list[list[str]]:
             f"N={N}: hybrid resultant err <= 0.5 x DDCA",
             f"{h:.5f} / {d:.5f} N = {h / d:.2f} x",
             h <= 0.5 * d,
+        )
+    for N, recs in all_recs.items():
+        # what fusing the DDCA with the markers can reach at best (Gaussian approximation, van
+        # Trees): a prior of the DDCA's RMS error a and the markers' per-sample Cramer-Rao bound
+        # b_i combine to a b_i / sqrt(a^2 + b_i^2); halving a needs b_i <= a / sqrt(3)
+        a = rms(recs["ddca"].res)
+        b = np.asarray(recs["markers CRB"].res)
+        fused = float(np.sqrt(np.mean(a**2 * b**2 / (a**2 + b**2))))
+        h = rms(recs["hybrid"].res)
+        row(
+            f"N={N}:   bound on hybrid/DDCA resultant (RMS; DDCA prior + markers' CRB)",
+            f">= {fused / a:.2f} x (hybrid {h / a:.2f} x); CRB median {np.median(b):.4f} N vs "
+            f"DDCA RMS {a:.4f} N; halving possible in {int(np.sum(b <= a / math.sqrt(3)))}"
+            f"/{b.size}",
+            None,
         )
     for N, recs in all_recs.items():
         noise, h = mean(recs["truth"].resid), mean(recs["hybrid"].resid)

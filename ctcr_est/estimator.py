@@ -71,8 +71,14 @@ class EstimatorOptions:
         largest one.
     max_missing : int
         Most missing markers the network tolerates (filled by interpolation).
-    prior_scale : float
-        Multiplies the prior covariance of the hybrid mode (1 = as learned; larger = weaker).
+    prior_scale : float or tuple of float
+        Multiplies the prior covariance of the hybrid mode (1 = as learned; larger = weaker);
+        a tuple gives one factor per number of loads N (entry N - 1; the last one for larger N).
+        Default ``(16, 1, 8)``: chosen on a validation set (scenario 2, 0.1 mm noise, seeds
+        2701..2703, 40 samples per N; not the benchmark's data) among 0.25..64 by the hybrid's
+        resultant-force error. With N = 1 the markers carry more information on the resultant
+        than the network (its Cramer-Rao bound is half the DDCA's error), so a weaker prior wins;
+        with N = 2 they carry much less and the learned covariance is best as it is.
     prior_amplitude_std, prior_mu_std : float
         Widest the hybrid prior may be: amplitudes within this many N/m, peak locations within
         this many m of the DDCA mixture (a floor on the prior precision, so overlapping
@@ -91,7 +97,7 @@ class EstimatorOptions:
     marker_noise: float = 1e-4
     peak_threshold: float = 0.2
     max_missing: int = 2
-    prior_scale: float = 1.0
+    prior_scale: float | tuple[float, ...] = (16.0, 1.0, 8.0)
     prior_amplitude_std: float = 1.0
     prior_mu_std: float = 0.02
     c: float = 1000.0
@@ -110,10 +116,19 @@ class EstimatorOptions:
             raise ConfigurationError(
                 f"cascade must be an index, 'deepest' or 'best_fit', got {self.cascade!r}"
             )
-        for name in ("marker_noise", "prior_scale", "c", "prior_amplitude_std", "prior_mu_std"):
+        for name in ("marker_noise", "c", "prior_amplitude_std", "prior_mu_std"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ConfigurationError(f"{name} must be > 0, got {v!r}")
+        scales = self.prior_scale if isinstance(self.prior_scale, tuple) else (self.prior_scale,)
+        if not scales or not all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0
+            for v in scales
+        ):
+            raise ConfigurationError(
+                f"prior_scale must be > 0 or a non-empty tuple of values > 0, got "
+                f"{self.prior_scale!r}"
+            )
         if not 0 < self.peak_threshold < 1:
             raise ConfigurationError(
                 f"peak_threshold must be in (0, 1), got {self.peak_threshold!r}"
@@ -126,6 +141,12 @@ class EstimatorOptions:
             raise ConfigurationError(
                 f"ddca_frames must be 'unloaded' or 'fit', got {self.ddca_frames!r}"
             )
+
+    def prior_scale_for(self, n_loads: int) -> float:
+        """The prior covariance factor for ``n_loads`` Gaussians (see ``prior_scale``)."""
+        if not isinstance(self.prior_scale, tuple):
+            return float(self.prior_scale)
+        return float(self.prior_scale[min(n_loads, len(self.prior_scale)) - 1])
 
 
 def fit_mixture(
@@ -647,7 +668,7 @@ class Estimator:
                 col[1::2] = by[:, k]
                 cols.append(col)
         J = np.column_stack(cols)
-        cov_f = self._profile_cov * self.options.prior_scale
+        cov_f = self._profile_cov * self.options.prior_scale_for(n)
         info = J.T @ np.linalg.solve(cov_f, J)
         # overlapping Gaussians make the profile-space information nearly singular; a floor on
         # the prior precision (amplitudes within prior_amplitude_std, locations within

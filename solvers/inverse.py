@@ -33,7 +33,7 @@ import itertools
 import logging
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import casadi as ca
@@ -42,7 +42,7 @@ import scipy.sparse as sp
 
 from ctcr_est._checks import check_markers
 from ctcr_est.configuration import Configuration
-from ctcr_est.errors import ConfigurationError, MeasurementError, SolverError
+from ctcr_est.errors import ConfigurationError, LoadError, MeasurementError, SolverError
 from ctcr_est.estimate import ForceEstimate
 from ctcr_est.loads import GaussianLoads
 from ctcr_est.robot import Robot
@@ -58,6 +58,7 @@ __all__ = [
     "profile_band",
     "profile_grid",
     "inverse_mesh",
+    "marker_information",
 ]
 
 log = logging.getLogger(__name__)
@@ -520,10 +521,16 @@ class InverseProblem:
             params=p,
         )
 
+    def residual_jacobian(self, x: np.ndarray, p: np.ndarray) -> np.ndarray:
+        """Jacobian of the weighted marker residuals ``(y_model - y) / sigma`` (3 K rows, marker
+        by marker) with respect to the SI load parameters (ax, [ay], mu, [c]), the states
+        following the loads through the model equations (implicit function theorem)."""
+        J, dtheta_si = (np.asarray(v) for v in self._laplace_fn(x, p))
+        return J / dtheta_si.ravel()[None, :]  # d theta_si / d theta is diagonal (1 or S)
+
     def laplace(self, solved: _Solved) -> np.ndarray:
         """Gauss-Newton covariance of the SI load parameters (ax, [ay], mu, [c])."""
-        J, dtheta_si = (np.asarray(v) for v in self._laplace_fn(solved.x, solved.params))
-        J_si = J / dtheta_si.ravel()[None, :]  # d theta_si / d theta is diagonal (1 or S)
+        J_si = self.residual_jacobian(solved.x, solved.params)
         p = solved.params
         sizes = np.cumsum([0] + self._p_sizes)
         prec0 = p[sizes[10] : sizes[11]].reshape(self.n_theta, self.n_theta, order="F")
@@ -817,6 +824,57 @@ def estimate_loads(
     loads = best.loads.sorted()
     out = _make_estimate(prob, robot, q, best, loads, opts, start, converged, tried)
     return out
+
+
+def marker_information(
+    robot: Robot,
+    q: Configuration,
+    loads: GaussianLoads,
+    s_markers: Any,
+    options: InverseOptions | None = None,
+) -> np.ndarray:
+    """Fisher information of the SI load parameters carried by the markers, at ``loads``.
+
+    ``J^T J`` with ``J`` the Jacobian of the marker positions divided by the marker noise
+    ``options.marker_noise`` (independent, isotropic, Gaussian), with respect to
+    ``(ax_1..N, [ay_1..N], mu_1..N)`` (``c`` fixed at ``loads.c``; ``options.c`` is ignored).
+    Its inverse is the Cramer-Rao bound on the covariance of any unbiased estimate of the
+    loads from these markers alone (no prior, no penalty): the best the optimisation can do.
+
+    Parameters
+    ----------
+    robot, q
+        Valid configuration.
+    loads : GaussianLoads
+        Where the information is evaluated (usually the truth); one shared ``c``.
+    s_markers : array_like, shape (K,)
+        Marker arc lengths (m).
+    options : InverseOptions, optional
+        Noise level, mesh and ``directions``.
+
+    Returns
+    -------
+    ndarray, shape (n_theta, n_theta)
+        In 1 / (SI units of the two parameters).
+    """
+    opts = options or InverseOptions()
+    robot.check_configuration(q)
+    S = robot.length(q)
+    s = np.asarray(s_markers, dtype=float)
+    if s.ndim != 1 or s.size < 1 or not np.all(np.isfinite(s)) or s.min() < 0 or s.max() > S:
+        raise MeasurementError(f"s_markers must be K finite arc lengths in [0, {S:.4f}] m")
+    if loads.n < 1:
+        raise LoadError("marker_information needs at least one load component")
+    if len(set(loads.c)) != 1:
+        raise LoadError(f"marker_information needs one shared c, got {loads.c}")
+    opts = replace(opts, c=float(loads.c[0]), estimate_c=False)
+    prob, weights, params0 = get_problem(robot, q, loads.n, s, opts)
+    sol = prob.model.solve(q, loads)
+    x = prob.initial_x(sol.w, sol.params, prob.theta_from_loads(loads, S))
+    y = prob.model.positions(sol, s)
+    p = prob.pack(params0, y, np.ones(len(s)), weights, None, opts.c, 0.0)
+    J = prob.residual_jacobian(x, p)
+    return J.T @ J
 
 
 def fit_tol_of(opts: InverseOptions) -> float:

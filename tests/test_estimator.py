@@ -139,3 +139,12 @@ def test_fit_mixture_recovers_a_clean_mixture():
     fit = ce.fit_mixture(s, truth.profile(s), 2)
     np.testing.assert_allclose(fit.mu, truth.mu, atol=1e-4)
     np.testing.assert_allclose(fit.ax, truth.ax, atol=1e-3)
+
+
+def test_prior_scale_per_number_of_loads():
+    o = ce.EstimatorOptions(prior_scale=(16.0, 1.0, 8.0))
+    assert [o.prior_scale_for(n) for n in (1, 2, 3, 5)] == [16.0, 1.0, 8.0, 8.0]
+    assert ce.EstimatorOptions(prior_scale=2.5).prior_scale_for(3) == 2.5
+    for bad in (0.0, -1.0, (), (1.0, float("nan")), (1.0, True), "2"):
+        with pytest.raises(ce.CtcrError, match="prior_scale"):
+            ce.EstimatorOptions(prior_scale=bad)

@@ -136,3 +136,32 @@ def test_bad_input():
         estimate_loads(ROBOT, q, y, 0)
     with pytest.raises(ConfigurationError, match="mu_bounds"):
         InverseOptions(mu_bounds=(0.5, 0.2))
+
+
+def test_marker_information_matches_finite_differences_of_shooting_markers():
+    """J^T J of marker_information against central differences of the shooting reference."""
+    from solvers.inverse import marker_information
+
+    q, loads, _, _ = _case(1, 7)
+    S = ROBOT.length(q)
+    s_m = S * np.arange(1, 13) / 12
+    sigma = 1e-4
+    info = marker_information(ROBOT, q, loads, s_m, InverseOptions(marker_noise=sigma))
+    theta = np.array([loads.ax[0], loads.ay[0], loads.mu[0]])
+    steps = np.array([2e-3, 2e-3, 2e-4])  # N/m, N/m, m
+    cols = []
+    for k in range(3):
+        sides = []
+        for sign in (1, -1):
+            t = theta.copy()
+            t[k] += sign * steps[k]
+            g = ce.GaussianLoads((t[0],), (t[1],), (t[2],), loads.c)
+            sides.append(ce.solve_shape(ROBOT, q, g, method="shooting").position(s_m))
+        cols.append(((sides[0] - sides[1]) / (2 * steps[k])).ravel() / sigma)
+    J = np.column_stack(cols)
+    ref = J.T @ J
+    assert info.shape == (3, 3)
+    scale = np.sqrt(np.outer(np.diag(ref), np.diag(ref)))
+    assert np.max(np.abs(info - ref) / scale) < 2e-3
+    with pytest.raises(ce.CtcrError, match="s_markers"):
+        marker_information(ROBOT, q, loads, [0.0, 2 * S])
