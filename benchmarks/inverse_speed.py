@@ -8,7 +8,9 @@ amplitude and +10 mm in mu (standing in for a learned guess). Baseline: single s
 Prints, side by side in one run: median and p95 time, iterations, profile error (N/m),
 resultant error (% of |F|), centroid error (mm), marker residual (um), the cold-start success
 rate (converged, residual <= 1 um, resultant within 2 %, centroid within 2 mm) and the speed-up
-over the baseline. Run: ``python benchmarks/inverse_speed.py [--cases 20] [--baseline-cases 4]``.
+over the baseline. Run:
+``python benchmarks/inverse_speed.py [--cases 20] [--baseline-cases 4] [--mesh forward]``;
+``--mesh-check`` prints the marker error of both meshes against the shooting reference.
 """
 
 from __future__ import annotations
@@ -49,6 +51,45 @@ def _metrics(est, loads, s, fw):
     )
 
 
+def mesh_check(n_cases: int = 10) -> None:
+    """Marker error of the forward default mesh and the inverse problem's mesh against the
+    shooting reference (12 markers, scenario-2 loads on the paper robot, random loads on the
+    3-tube robot)."""
+    from solvers.collocation import CollocationOptions, get_model
+    from solvers.inverse import inverse_mesh
+
+    print("| robot | mesh | points | max marker error vs shooting (um) |")
+    print("|---|---|---:|---:|")
+    for name in ("paper_2tube", "nitinol_3tube"):
+        robot = ce.load_robot(name)
+        cases = []
+        for i in range(n_cases):
+            if name == "paper_2tube":
+                sc = ce.load_scenario("scenario2").replace(n_peaks=1 + i % 3)
+                q, loads, _ = sc.sample(robot, 9000 + i)
+            else:
+                rng = np.random.default_rng(i)
+                q = ce.Configuration(
+                    alpha=tuple(rng.uniform(-np.pi, np.pi, robot.n_tubes)),
+                    beta=robot.default_configuration().beta,
+                )
+                loads = ce.GaussianLoads((rng.uniform(-0.5, 0.5),), (rng.uniform(-0.5, 0.5),),
+                                         (rng.uniform(0.3, 0.9) * robot.length(q),), (1000.0,))  # fmt: skip
+            s_m = robot.length(q) * np.arange(1, 13) / 12
+            ref = ce.solve_shape(robot, q, loads, method="shooting").position(s_m)
+            cases.append((q, loads, s_m, ref))
+        for label, mesh in (("forward default", CollocationOptions()), ("inverse", inverse_mesh())):
+            err, points = 0.0, set()
+            for q, loads, s_m, ref in cases:
+                model = get_model(robot, q, loads.n, mesh, tip_load=True)
+                sol = model.solve(q, loads)
+                err = max(err, float(np.abs(model.positions(sol, s_m) - ref).max()))
+                points.add(model.layout.n_points)
+            pts = ", ".join(str(v) for v in sorted(points))
+            print(f"| {name} | {label} (degree {mesh.degree}, >= {mesh.intervals} interval(s)/segment, "
+                  f"<= {mesh.max_interval} m) | {pts} | {1e6 * err:.3f} |")  # fmt: skip
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--cases", type=int, default=20, help="cases per N for Ipopt")
@@ -56,14 +97,37 @@ def main() -> None:
         "--baseline-cases", type=int, default=4, help="cases per N for the baseline"
     )
     parser.add_argument("--peaks", type=int, nargs="+", default=[1, 2, 3])
+    parser.add_argument(
+        "--mesh", choices=("inverse", "forward"), default="inverse",
+        help="NLP mesh: the inverse default (solvers.inverse.inverse_mesh) or the forward model's",
+    )  # fmt: skip
+    parser.add_argument(
+        "--mesh-check", action="store_true",
+        help="only print both meshes' marker error against the shooting reference",
+    )  # fmt: skip
     args = parser.parse_args()
+    if args.mesh_check:
+        mesh_check()
+        return
     robot = ce.load_robot("paper_2tube")
-    opts = InverseOptions(fit_tolerance=1e-6)  # noise-free markers: fit to the model level
+    from solvers.collocation import CollocationOptions
+
+    # noise-free markers: the "noise" is the model error (~0.3 um), so sigma = 1 um weights the
+    # misfit against the Tikhonov term as it should (sigma = 0.1 mm let the penalty outweigh
+    # sub-um misfits: 2-3 peak fits then stopped at smaller amplitudes than the truth's); fit to
+    # the goal's 1 um
+    noise = 1e-6
+    mesh = {} if args.mesh == "inverse" else {"collocation": CollocationOptions()}
+    opts = InverseOptions(marker_noise=noise, fit_tolerance=1e-6, **mesh)
     from solvers.baseline import BaselineOptions, estimate_baseline
 
-    baseline = (estimate_baseline, BaselineOptions())
+    baseline = (estimate_baseline, BaselineOptions(marker_noise=noise))
+    m = opts.collocation
     print(
-        "# inverse problem: paper_2tube, scenario 2, 12 markers, noise-free markers from shooting"
+        "# inverse problem: paper_2tube, scenario 2, 12 markers, noise-free markers from shooting "
+        f"(marker_noise {1e6 * noise:g} um, the model-error level); "
+        f"NLP mesh: {args.mesh} (Radau degree {m.degree}, >= {m.intervals} interval(s)/segment, "
+        f"<= {m.max_interval} m)"
     )
     print(f"# machine: {platform.machine()}, {os.cpu_count()} cores, python {platform.python_version()}, "
           f"OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS')}, {time.strftime('%Y-%m-%d')}")  # fmt: skip

@@ -12,6 +12,9 @@ Objective (all terms dimensionless)::
       + 1/2 lambda sum_k (ax_k^2 + ay_k^2) / a_ref^2                     Tikhonov (a_ref = 1 N/m)
       + 1/2 (theta - theta_0)^T Sigma_0^-1 (theta - theta_0)             optional prior (SI units)
 
+Ipopt minimises ``(sigma / SIGMA_REF)^2 J`` (the same minimiser), so its numbers do not depend
+on the noise level; ``sigma`` is a parameter of the built NLP, not part of it.
+
 with ``m_k = 0`` for a missing (NaN) marker. Bounds: ``mu_lo <= mu_k / S <= mu_hi`` (inside
 (0, 1)), ``|ax_k|, |ay_k| <= a_max``. The NLP is built once per (robot, segment topology, mesh,
 N, marker-interval assignment, options) and cached; ``q``, the marker data and weights, the
@@ -64,6 +67,7 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 N_PROFILE = 50
+SIGMA_REF = 1e-4  # m: the marker-noise scale of the NLP's objective (see InverseProblem)
 
 
 def inverse_mesh() -> CollocationOptions:
@@ -101,7 +105,9 @@ class InverseOptions:
     directions : {"d1d2", "d1"}
         Estimate both body components, or ``ax`` only (``ay = 0``).
     ipopt_tol : float
-        Ipopt's ``tol``.
+        Ipopt's ``tol`` on the dimensionless NLP (misfit in units of ``SIGMA_REF``): 1e-6 ends one
+        iteration earlier than 1e-8 with the same marker residual and errors to 3 digits
+        (benchmarks/inverse_speed.py).
     max_iter : int
         Ipopt's ``max_iter``.
     covariance : bool
@@ -129,7 +135,7 @@ class InverseOptions:
     estimate_c: bool = False
     c_bounds: tuple[float, float] = (100.0, 1e5)
     directions: str = "d1d2"
-    ipopt_tol: float = 1e-8
+    ipopt_tol: float = 1e-6
     max_iter: int = 200
     covariance: bool = True
     hessian: str = "exact"
@@ -238,7 +244,15 @@ class InverseProblem:
 
         # ---- decision variables
         w = ca.SX.sym("w", lay.nw)
-        P = ca.SX.sym("P", 3, lay.n_points - 1)  # positions of points 1.. (units of Ls)
+        # positions (units of Ls) are unknowns at the interval ends only; the stage positions
+        # inside an interval are explicit quadrature expressions of its start and its tangents,
+        # which keeps the KKT system ~15 % smaller with the same (local) sparsity
+        ends = [int(pts[-1]) for pts in lay.interval_points]
+        starts_ = [int(pts[0]) for pts in lay.interval_points]
+        if starts_[0] != 0 or starts_[1:] != ends[:-1]:
+            raise ConfigurationError("the inverse problem needs a Radau mesh (shared end points)")
+        self._end_points = np.array(ends, dtype=int)
+        P = ca.SX.sym("P", 3, lay.n_int)
         ax = ca.SX.sym("ax", n)
         ay = ca.SX.sym("ay", n) if options.directions == "d1d2" else ca.SX.zeros(n)
         mub = ca.SX.sym("mub", n)
@@ -249,7 +263,7 @@ class InverseProblem:
         theta = ca.vertcat(*theta_parts)
         self.n_theta = int(theta.numel())
         x = ca.vertcat(w, ca.reshape(P, -1, 1), theta)
-        self.nw, self.nP = lay.nw, 3 * (lay.n_points - 1)
+        self.nw, self.nP = lay.nw, 3 * lay.n_int
 
         # ---- parameters
         m = lay.n_tubes
@@ -265,12 +279,13 @@ class InverseProblem:
         theta0 = ca.SX.sym("theta0", self.n_theta)
         prec0 = ca.SX.sym("prec0", self.n_theta, self.n_theta)
         lam = ca.SX.sym("lam")
+        rho = ca.SX.sym("rho")  # (sigma / SIGMA_REF)^2
         p = ca.vertcat(
             alpha, beta, seg_len, c_fixed, tipF, tipM, ca.reshape(Y, -1, 1), mask,
-            ca.reshape(Wm, -1, 1), theta0, ca.reshape(prec0, -1, 1), lam,
+            ca.reshape(Wm, -1, 1), theta0, ca.reshape(prec0, -1, 1), lam, rho,
         )  # fmt: skip
         self._p_sizes = [m, m, lay.n_seg, n, 3, 3, 3 * K, K, (d + 1) * K, self.n_theta,
-                         self.n_theta**2, 1]  # fmt: skip
+                         self.n_theta**2, 1, 1]  # fmt: skip
 
         S = ca.sum1(seg_len)
         mu = mub * S
@@ -306,24 +321,32 @@ class InverseProblem:
                 / nn
             )
 
-        def pos(j: int) -> Any:
-            return ca.DM.zeros(3) if j == 0 else P[:, j - 1]
-
         A_quad = lay.quadrature
         h_int = seg_len[lay.interval_segment] / ca.DM(lay.seg_intervals[lay.interval_segment]) / Ls
+        pos_of: dict[int, Any] = {0: ca.DM.zeros(3)}
         g_pos = []
         for k in range(lay.n_int):
             pts = lay.interval_points[k]
             tangents = [tangent(int(j)) for j in pts[1:]]
+            start_pos = pos_of[int(pts[0])]
             for jj in range(d):
-                rhs = pos(int(pts[0])) + h_int[k] * sum(
-                    A_quad[jj, r] * tangents[r] for r in range(d)
-                )
-                g_pos.append(pos(int(pts[jj + 1])) - rhs)
+                quad = start_pos + h_int[k] * sum(A_quad[jj, r] * tangents[r] for r in range(d))
+                if jj < d - 1:
+                    pos_of[int(pts[jj + 1])] = quad
+                else:
+                    pos_of[int(pts[d])] = P[:, k]
+                    g_pos.append(P[:, k] - quad)
+
+        def pos(j: int) -> Any:
+            return pos_of[j]
+
         g = ca.vertcat(g_colloc, *g_pos)
 
-        # ---- objective
-        sigma = options.marker_noise
+        # ---- objective, multiplied by rho = (sigma / SIGMA_REF)^2: the misfit is always scaled
+        # by SIGMA_REF, so Ipopt sees the same numbers whatever the noise level (with sigma in
+        # the misfit, sigma = 1 um took 50-100 iterations instead of 5-10), and the noise level
+        # is a parameter, not part of the built NLP
+        sigma = SIGMA_REF
         misfit = 0
         marker_pos = []
         for k, iv in enumerate(marker_intervals):
@@ -336,7 +359,7 @@ class InverseProblem:
                                 + ([cv] if cv is not None else [])))  # fmt: skip
         dtheta = theta_si - theta0
         prior = ca.dot(dtheta, prec0 @ dtheta)
-        f = 0.5 * misfit + 0.5 * lam * amps + 0.5 * prior
+        f = 0.5 * misfit + 0.5 * rho * (lam * amps + prior)
 
         nlp = {"x": x, "p": p, "f": f, "g": g}
         ipopt_opts = {
@@ -371,10 +394,6 @@ class InverseProblem:
             )  # fmt: skip
         self.solver = ca.nlpsol("ctcr_inverse", "ipopt", nlp, nlp_opts)
         self._markers_fn = ca.Function("markers", [x, p], [ca.horzcat(*marker_pos)]) if K else None
-        # sensitivities for the Laplace covariance: states (w, P) are implicit functions of theta
-        xs = ca.vertcat(w, ca.reshape(P, -1, 1))
-        res_markers = ca.vertcat(*[ca.sqrt(mask[k]) * (marker_pos[k] - Y[:, k]) / sigma
-                                   for k in range(K)])  # fmt: skip
         # Laplace covariance: the states (w, P) are implicit functions of theta, so the marker
         # residual's Jacobian is J = R_t - R_x G_x^-1 G_t; the sparse solve runs inside CasADi
         # (QR with the symbolic analysis done here, once) so a call costs ~0.4 ms, not ~2 ms of
@@ -460,8 +479,9 @@ class InverseProblem:
         prior: tuple[np.ndarray, np.ndarray] | None,
         c: float,
         tikhonov: float,
+        marker_noise: float,
     ) -> np.ndarray:
-        """The NLP parameter vector."""
+        """The NLP parameter vector (``marker_noise``: sigma in m)."""
         pl = self.model.param_layout
         tf = colloc_params[pl.tip_force] if self.model.tip_load else np.zeros(3)
         tm = colloc_params[pl.tip_moment] if self.model.tip_load else np.zeros(3)
@@ -474,7 +494,7 @@ class InverseProblem:
             colloc_params[pl.alpha], colloc_params[pl.beta], colloc_params[pl.seg_len],
             np.full(self.n, c), tf, tm, np.nan_to_num(markers).T.reshape(-1, order="F"),
             mask, weights.reshape(-1, order="F"), theta0, prec0.reshape(-1, order="F"),
-            [tikhonov],
+            [tikhonov], [(marker_noise / SIGMA_REF) ** 2],
         ]  # fmt: skip
         return np.concatenate([np.asarray(v, dtype=float).ravel() for v in parts])
 
@@ -485,7 +505,7 @@ class InverseProblem:
         sol = CollocationSolution(
             w, params_colloc, self.model.s_points(params_colloc), 0.0, 0, 0, "", 0.0
         )
-        P = self.model.point_positions(sol)[1:] / self.Ls  # (n_points-1, 3)
+        P = self.model.point_positions(sol)[self._end_points] / self.Ls  # (n_int, 3)
         return np.concatenate([w, P.T.reshape(-1, order="F"), theta])
 
     # ------------------------------------------------------------------ solving
@@ -526,7 +546,8 @@ class InverseProblem:
         by marker) with respect to the SI load parameters (ax, [ay], mu, [c]), the states
         following the loads through the model equations (implicit function theorem)."""
         J, dtheta_si = (np.asarray(v) for v in self._laplace_fn(x, p))
-        return J / dtheta_si.ravel()[None, :]  # d theta_si / d theta is diagonal (1 or S)
+        rho = float(p[-1])  # the function divides by SIGMA_REF; sigma = SIGMA_REF sqrt(rho)
+        return J / (math.sqrt(rho) * dtheta_si.ravel()[None, :])  # d theta_si / d theta: 1 or S
 
     def laplace(self, solved: _Solved) -> np.ndarray:
         """Gauss-Newton covariance of the SI load parameters (ax, [ay], mu, [c])."""
@@ -534,7 +555,7 @@ class InverseProblem:
         p = solved.params
         sizes = np.cumsum([0] + self._p_sizes)
         prec0 = p[sizes[10] : sizes[11]].reshape(self.n_theta, self.n_theta, order="F")
-        lam = float(p[sizes[11]])
+        lam = float(p[sizes[11]])  # the penalty and prior are in units of the true sigma
         n_amp = self.n * (2 if self.options.directions == "d1d2" else 1)
         H = J_si.T @ J_si + prec0
         H[np.arange(n_amp), np.arange(n_amp)] += lam
@@ -785,7 +806,7 @@ def estimate_loads(
         prior_p = (mean, np.linalg.inv(cov))
     else:
         prior_p = None
-    p = prob.pack(params0, y, mask, weights, prior_p, opts.c, opts.tikhonov)
+    p = prob.pack(params0, y, mask, weights, prior_p, opts.c, opts.tikhonov, opts.marker_noise)
     fit_tol = (
         opts.fit_tolerance
         if opts.fit_tolerance is not None
@@ -872,7 +893,7 @@ def marker_information(
     sol = prob.model.solve(q, loads)
     x = prob.initial_x(sol.w, sol.params, prob.theta_from_loads(loads, S))
     y = prob.model.positions(sol, s)
-    p = prob.pack(params0, y, np.ones(len(s)), weights, None, opts.c, 0.0)
+    p = prob.pack(params0, y, np.ones(len(s)), weights, None, opts.c, 0.0, opts.marker_noise)
     J = prob.residual_jacobian(x, p)
     return J.T @ J
 
@@ -964,7 +985,8 @@ def _make_estimate(prob: InverseProblem, robot: Robot, q: Configuration, best: _
             band = profile_band(loads, cov, s_grid, opts)
         except (RuntimeError, ValueError, np.linalg.LinAlgError) as err:  # pragma: no cover
             log.warning("inverse: Laplace covariance failed: %s", err)
-    chi2 = 2.0 * (best.objective)  # includes the (small) penalty terms
+    # the NLP's objective is rho = (sigma / SIGMA_REF)^2 times the true one
+    chi2 = 2.0 * best.objective / float(best.params[-1])  # includes the (small) penalty terms
     return ForceEstimate(
         s=s_grid,
         f_body=f_body,

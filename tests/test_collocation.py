@@ -231,3 +231,21 @@ def test_legendre_scheme_agrees() -> None:
     model = get_model(robot, q, 1, opts)
     sol = model.solve(q, loads)
     assert np.abs(model.positions(sol, s) - ref).max() < MARKER_TOL
+
+
+@pytest.mark.parametrize(
+    ("name", "seed"),
+    [("paper_2tube", s) for s in range(4)] + [("nitinol_3tube", s) for s in range(4)],
+)
+def test_inverse_mesh_markers_match_shooting(name: str, seed: int) -> None:
+    """The inverse problem's coarser default mesh keeps the markers within 1 um too."""
+    from solvers.inverse import inverse_mesh
+
+    robot = ce.load_robot(name)
+    q, loads, tip = random_case(robot, np.random.default_rng(300 + seed))
+    s_markers = np.linspace(0.0, robot.length(q), 13)[1:]
+    ref = solve_shooting(robot, q, loads, tip, np.zeros(3)).position(s_markers)
+    model = get_model(robot, q, loads.n, inverse_mesh(), tip_load=True)
+    sol = model.solve(q, loads, tip)
+    err = float(np.abs(model.positions(sol, s_markers) - ref).max())
+    assert err <= MARKER_TOL, f"inverse-mesh markers off by {err * 1e6:.3f} um"

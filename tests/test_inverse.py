@@ -16,7 +16,9 @@ from ctcr_est.metrics import force_centroid, profile_error, resultant_force
 from solvers.inverse import InverseOptions, estimate_loads
 
 ROBOT = ce.load_robot("paper_2tube")
-NOISE_FREE = InverseOptions(fit_tolerance=1e-6)
+# noise-free markers: the model error (~0.3 um) is the noise; sigma = 1 um weights the misfit
+# against the Tikhonov penalty accordingly
+NOISE_FREE = InverseOptions(marker_noise=1e-6, fit_tolerance=1e-6)
 
 
 def _case(n_peaks: int, index: int):
@@ -165,3 +167,14 @@ def test_marker_information_matches_finite_differences_of_shooting_markers():
     assert np.max(np.abs(info - ref) / scale) < 2e-3
     with pytest.raises(ce.CtcrError, match="s_markers"):
         marker_information(ROBOT, q, loads, [0.0, 2 * S])
+
+
+def test_noise_level_is_a_parameter_of_the_cached_nlp():
+    """Two noise levels share one built NLP; each solve uses its own: with no penalty the
+    Laplace covariance scales with sigma^2 and the chi^2 with 1 / sigma^2."""
+    q, loads, _, y = _case(1, 2)
+    a = estimate_loads(ROBOT, q, y, 1, options=InverseOptions(marker_noise=1e-4, tikhonov=0.0))
+    b = estimate_loads(ROBOT, q, y, 1, options=InverseOptions(marker_noise=2e-4, tikhonov=0.0))
+    assert a.extra["nlp_build_s"] == b.extra["nlp_build_s"]  # the same cached NLP
+    np.testing.assert_allclose(b.covariance, 4.0 * a.covariance, rtol=1e-3)
+    assert b.extra["chi2"] == pytest.approx(a.extra["chi2"] / 4.0, rel=1e-3)
