@@ -54,11 +54,14 @@ class DemoResult:
         """The rows as a markdown table."""
         head = "| estimate | frames | profile error (N/m) | resultant error (mN) | centroid error (mm) | latency (ms/frame) | frames/s |"
         lines = [head, "|---|---:|---:|---:|---:|---:|---:|"]
+        def num(value: float, spec: str) -> str:  # offline rows have no latency: "-"
+            return format(value, spec) if np.isfinite(value) else "-"
+
         for r in self.rows:
             lines.append(
                 f"| {r['kind']} | {r['frames']} | {r['profile_error']:.4f} | "
                 f"{1e3 * r['resultant_error']:.2f} | {r['centroid_error']:.1f} | "
-                f"{r['latency_ms']:.3f} | {r['frames_per_s']:.0f} |"
+                f"{num(r['latency_ms'], '.3f')} | {num(r['frames_per_s'], '.0f')} |"
             )
         return "\n".join(lines)
 

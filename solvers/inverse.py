@@ -1,11 +1,13 @@
 """Gaussian-mixture force estimation from markers: one sparse NLP solved by Ipopt.
 
 Decision variables: the collocation unknowns ``w`` of :mod:`solvers.collocation`, the positions
-of every collocation point ``P`` (dimensionless, length scale ``L_1``), and the load parameters
-``theta = (ax_1..ax_N, ay_1..ay_N, mu_1..mu_N)`` (N/m, N/m, and ``mu`` as a fraction of ``S``);
-optionally ``c_1..c_N`` too. Constraints: the collocation equations and boundary conditions
-``g(w, params) = 0`` and the collocation quadrature of the positions, interval by interval
-(``P_j = P_start + h sum_r A_jr R(q_r) e3``), which keeps the KKT matrix sparse and banded.
+``P`` of the mesh-interval end points (dimensionless, length scale ``L_1``), and the load
+parameters ``theta = (ax_1..ax_N, ay_1..ay_N, mu_1..mu_N)`` (N/m, N/m, and ``mu`` as a fraction
+of ``S``); optionally ``c_1..c_N`` too. Constraints: the collocation equations and boundary
+conditions ``g(w, params) = 0`` and the collocation quadrature of the positions, interval by
+interval (``P_end = P_start + h sum_r A_dr R(q_r) e3``; the stage positions inside an interval are
+the same quadrature as expressions), which keeps the KKT matrix sparse and banded. The default
+mesh is coarser than the forward model's (:func:`inverse_mesh`).
 Objective (all terms dimensionless)::
 
     J = 1/2 sum_k m_k |p(s_k) - y_k|^2 / sigma^2                         marker misfit
