@@ -74,17 +74,18 @@ class EstimatorOptions:
     prior_scale : float or tuple of float
         Multiplies the prior covariance of the hybrid mode (1 = as learned; larger = weaker);
         a tuple gives one factor per number of loads N (entry N - 1; the last one for larger N).
-        Default ``(64, 1, 8)``: chosen on a validation set (scenario 2, 0.1 mm noise, seeds
-        2701..2703, 40 samples per N; not the benchmark's data) among 0.25..1000 by the hybrid's
-        resultant-force error. With N = 1 the markers carry more information on the resultant
-        than the network (its Cramer-Rao bound is half the DDCA's error), so a weaker prior wins;
-        with N = 2 they carry much less and the learned covariance is best as it is.
+        Default ``(16, 4, 8)``: chosen on validation sets (scenario 2, 0.1 mm noise, seeds
+        2801..2803, 200 samples per N; not the benchmark's data) among 0.25..1000 by the hybrid's
+        mean resultant-force error (0.51x / 0.87x / 0.87x the DDCA's there, against 0.57x /
+        0.91x / 0.91x with 1 and the old floor). With N = 1 the markers carry more information
+        on the resultant than the network (their Cramer-Rao bound is half the DDCA's error), so
+        a weaker prior wins.
     prior_amplitude_std, prior_mu_std : float
         Widest the hybrid prior may be: amplitudes within this many N/m, peak locations within
         this many m of the DDCA mixture (a floor on the prior precision, so overlapping
         Gaussians cannot slide along a flat valley). Defaults 3 N/m and 0.05 m, chosen on the
-        same validation set together with ``prior_scale`` (1 N/m and 0.02 m held the N = 1
-        resultant error 26 % and the N = 3 one 10 % higher).
+        same validation sets together with ``prior_scale`` (1 N/m and 0.02 m gave a 12 % higher
+        N = 1 and a 5 % higher N = 3 resultant error there).
     c : float
         Concentration (1/m^2) of the fitted Gaussians.
     ddca_frames : {"unloaded", "fit"}
@@ -99,7 +100,7 @@ class EstimatorOptions:
     marker_noise: float = 1e-4
     peak_threshold: float = 0.2
     max_missing: int = 2
-    prior_scale: float | tuple[float, ...] = (64.0, 1.0, 8.0)
+    prior_scale: float | tuple[float, ...] = (16.0, 4.0, 8.0)
     prior_amplitude_std: float = 3.0
     prior_mu_std: float = 0.05
     c: float = 1000.0
