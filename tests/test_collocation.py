@@ -17,6 +17,7 @@ from solvers.collocation import (
 from solvers.shooting import solve_shooting
 
 MARKER_TOL = 1e-6  # m: the issue's goal for the default mesh
+ROBOT_SEEDS = [("paper_2tube", s) for s in range(4)] + [("nitinol_3tube", s) for s in range(4)]
 
 
 def random_case(
@@ -62,10 +63,7 @@ def marker_error(robot: ce.Robot, q, loads, tip) -> tuple[float, float]:
     return e_shape, e_poly
 
 
-@pytest.mark.parametrize(
-    ("name", "seed"),
-    [("paper_2tube", s) for s in range(4)] + [("nitinol_3tube", s) for s in range(4)],
-)
+@pytest.mark.parametrize(("name", "seed"), ROBOT_SEEDS)
 def test_markers_match_shooting(name: str, seed: int) -> None:
     robot = ce.load_robot(name)
     q, loads, tip = random_case(robot, np.random.default_rng(100 + seed))
@@ -233,10 +231,7 @@ def test_legendre_scheme_agrees() -> None:
     assert np.abs(model.positions(sol, s) - ref).max() < MARKER_TOL
 
 
-@pytest.mark.parametrize(
-    ("name", "seed"),
-    [("paper_2tube", s) for s in range(4)] + [("nitinol_3tube", s) for s in range(4)],
-)
+@pytest.mark.parametrize(("name", "seed"), ROBOT_SEEDS)
 def test_inverse_mesh_markers_match_shooting(name: str, seed: int) -> None:
     """The inverse problem's coarser default mesh keeps the markers within 1 um too."""
     from solvers.inverse import inverse_mesh
