@@ -395,6 +395,14 @@ class InverseProblem:
                 ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"],
             )  # fmt: skip
         self.solver = ca.nlpsol("ctcr_inverse", "ipopt", nlp, nlp_opts)
+        # warm starts (a guess close to the answer) get their own instance, built on first use:
+        # a monotone barrier from mu = 1e-4 keeps Ipopt near the guess instead of pushing it
+        # to the central path (N = 2 warm: 16.8 -> 14.2 ms median, p95 37 -> 18 ms; N = 3
+        # warm 25.7 -> 21.5 ms; cold starts were slower with it, so they keep "adaptive")
+        self._nlp = nlp
+        warm_ipopt = dict(ipopt_opts, mu_strategy="monotone", mu_init=1e-4)
+        self._warm_nlp_opts = dict(nlp_opts, ipopt=warm_ipopt)
+        self._warm_solver: Any = None
         self._markers_fn = ca.Function("markers", [x, p], [ca.horzcat(*marker_pos)]) if K else None
         # Laplace covariance: the states (w, P) are implicit functions of theta, so the marker
         # residual's Jacobian is J = R_t - R_x G_x^-1 G_t; the sparse solve runs inside CasADi
@@ -511,11 +519,23 @@ class InverseProblem:
         return np.concatenate([w, P.T.reshape(-1, order="F"), theta])
 
     # ------------------------------------------------------------------ solving
+    def warm_solver(self) -> Any:
+        """The Ipopt instance for warm starts (monotone barrier from mu = 1e-4), built once."""
+        if self._warm_solver is None:
+            t0 = time.perf_counter()
+            self._warm_solver = ca.nlpsol(
+                "ctcr_inverse_warm", "ipopt", self._nlp, self._warm_nlp_opts
+            )
+            self.build_s += time.perf_counter() - t0
+        return self._warm_solver
+
     def solve(self, x0: np.ndarray, p: np.ndarray, S: float, c: float, markers: np.ndarray,
-              mask: np.ndarray) -> _Solved:  # fmt: skip
-        """Run Ipopt from ``x0``; always returns (check ``success``)."""
-        sol = self.solver(x0=x0, p=p, lbx=self.lbx, ubx=self.ubx, lbg=0.0, ubg=0.0)
-        stats = self.solver.stats()
+              mask: np.ndarray, warm: bool = False) -> _Solved:  # fmt: skip
+        """Run Ipopt from ``x0`` (``warm``: a guess near the answer); always returns (check
+        ``success``)."""
+        solver = self.warm_solver() if warm else self.solver
+        sol = solver(x0=x0, p=p, lbx=self.lbx, ubx=self.ubx, lbg=0.0, ubg=0.0)
+        stats = solver.stats()
         x = np.asarray(sol["x"]).ravel()
         theta = x[self.theta_offset :]
         loads = self.loads_from_theta(theta, S, c)
@@ -830,7 +850,9 @@ def estimate_loads(
     for attempt in range(2):
         for g, w in starts:
             tried += 1
-            res = _solve_from(prob, robot, q, g, w, p, S, opts, y, mask, newton_from)
+            # the caller's guess is a warm start; the cold start's guesses are not
+            res = _solve_from(prob, robot, q, g, w, p, S, opts, y, mask, newton_from,
+                              warm=guess is not None and attempt == 0)  # fmt: skip
             if res is not None and (best is None or _better(res, best)):
                 best = res
             if best is not None and best.success and best.rms <= fit_tol:
@@ -934,8 +956,8 @@ def _multistart(n: int, S: float, opts: InverseOptions) -> list[GaussianLoads]:
 
 def _solve_from(prob: InverseProblem, robot: Robot, q: Configuration, g: GaussianLoads,
                 w: np.ndarray | None, p: np.ndarray, S: float, opts: InverseOptions,
-                y: np.ndarray, mask: np.ndarray,
-                newton_from: np.ndarray | None = None) -> _Solved | None:  # fmt: skip
+                y: np.ndarray, mask: np.ndarray, newton_from: np.ndarray | None = None,
+                warm: bool = False) -> _Solved | None:  # fmt: skip
     """Ipopt from the guess ``g``: states ``w`` if given (a forward solve at ``g``), else a
     forward solve at ``g`` started from ``newton_from`` (unknowns of a nearby solution)."""
     model = prob.model
@@ -956,7 +978,7 @@ def _solve_from(prob: InverseProblem, robot: Robot, q: Configuration, g: Gaussia
     else:
         params = model.pack_params(q, g)
     x0 = prob.initial_x(w, params, prob.theta_from_loads(g, S))
-    res = prob.solve(x0, p, S, opts.c, y, mask)
+    res = prob.solve(x0, p, S, opts.c, y, mask, warm=warm)
     return res
 
 
