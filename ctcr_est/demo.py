@@ -54,6 +54,7 @@ class DemoResult:
         """The rows as a markdown table."""
         head = "| estimate | frames | profile error (N/m) | resultant error (mN) | centroid error (mm) | latency (ms/frame) | frames/s |"
         lines = [head, "|---|---:|---:|---:|---:|---:|---:|"]
+
         def num(value: float, spec: str) -> str:  # offline rows have no latency: "-"
             return format(value, spec) if np.isfinite(value) else "-"
 
