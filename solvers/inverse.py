@@ -43,7 +43,6 @@ from typing import Any
 
 import casadi as ca
 import numpy as np
-import scipy.sparse as sp
 
 from ctcr_est._checks import check_markers
 from ctcr_est.configuration import Configuration
@@ -585,24 +584,6 @@ class InverseProblem:
             return np.linalg.inv(H)
         except np.linalg.LinAlgError:
             return np.linalg.pinv(H)
-
-
-def _to_sparse(M: Any) -> sp.csc_matrix:
-    if sp.issparse(M):
-        return sp.csc_matrix(M)
-    if isinstance(M, ca.DM):
-        rows, cols = M.sparsity().get_triplet()
-        return sp.csc_matrix((np.asarray(M.nonzeros()), (rows, cols)), shape=M.shape)
-    return sp.csc_matrix(np.asarray(M))
-
-
-def _to_dense(M: Any) -> np.ndarray:
-    if isinstance(M, ca.DM):
-        out = np.zeros(M.shape)
-        rows, cols = M.sparsity().get_triplet()
-        out[rows, cols] = M.nonzeros()
-        return out
-    return np.asarray(M)
 
 
 _PROBLEMS: dict[tuple[Any, ...], InverseProblem] = {}
