@@ -133,17 +133,8 @@ def resultant_crb(robot: ce.Robot, q: ce.Configuration, loads: ce.GaussianLoads,
 
     info = marker_information(robot, q, loads, s_markers, InverseOptions(marker_noise=NOISE))
     R = ce.solve_shape(robot, q, loads).frames(s_grid)[:, :, :2]  # (n, 3, 2)
-    ax, ay, mu, c = (np.asarray(v, dtype=float) for v in (loads.ax, loads.ay, loads.mu, loads.c))
-    G = np.exp(-c[None, :] * (s_grid[:, None] - mu[None, :]) ** 2)  # (n, N)
-    dG = G * 2 * c[None, :] * (s_grid[:, None] - mu[None, :])
-    cols = []
-    for d in (0, 1):  # d ax_k, d ay_k
-        for k in range(loads.n):
-            cols.append(resultant_force(s_grid, R[:, :, d] * G[:, k : k + 1]))
-    for k in range(loads.n):  # d mu_k
-        f = R @ np.array([ax[k], ay[k]])  # (n, 3)
-        cols.append(resultant_force(s_grid, f * dG[:, k : k + 1]))
-    J_F = np.column_stack(cols)  # (3, 3N)
+    dF = np.einsum("nid,ndp->nip", R, loads.profile_jacobian(s_grid))  # world profile / theta
+    J_F = resultant_force(s_grid, np.moveaxis(dF, 2, 0)).T  # (3, 3N)
     cov = np.linalg.pinv(info)
     return float(np.sqrt(np.trace(J_F @ cov @ J_F.T)))
 

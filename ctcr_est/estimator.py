@@ -657,20 +657,9 @@ class Estimator:
     ) -> tuple[np.ndarray, np.ndarray]:
         """Prior (mean, covariance) on (ax, [ay], mu) from the profile-space residual covariance."""
         n = mix.n
-        ax, ay, mu, c = (np.asarray(v) for v in (mix.ax, mix.ay, mix.mu, mix.c))
-        G = np.exp(-c[None, :] * (s_grid[:, None] - mu[None, :]) ** 2)
-        dG = G * 2 * c[None, :] * (s_grid[:, None] - mu[None, :])
+        ax, ay, mu = (np.asarray(v) for v in (mix.ax, mix.ay, mix.mu))
         # Jacobian of the flattened profile [fx(s0), fy(s0), fx(s1), ...] w.r.t. theta
-        cols = []
-        Z = np.zeros_like(G)
-        blocks = [(G, Z)] + ([(Z, G)] if directions == "d1d2" else []) + [(dG * ax, dG * ay)]
-        for bx, by in blocks:
-            for k in range(n):
-                col = np.empty(2 * len(s_grid))
-                col[0::2] = bx[:, k]
-                col[1::2] = by[:, k]
-                cols.append(col)
-        J = np.column_stack(cols)
+        J = mix.profile_jacobian(s_grid, directions).reshape(2 * len(s_grid), -1)
         cov_f = self._profile_cov * self.options.prior_scale_for(n)
         info = J.T @ np.linalg.solve(cov_f, J)
         # overlapping Gaussians make the profile-space information nearly singular; a floor on

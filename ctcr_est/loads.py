@@ -95,6 +95,45 @@ class GaussianLoads:
         out[:, 1] = w @ np.asarray(self.ay)
         return out
 
+    def profile_jacobian(
+        self, s: Sequence[float] | np.ndarray, directions: str = "d1d2", with_c: bool = False
+    ) -> np.ndarray:
+        """Derivative of :meth:`profile` with respect to the load parameters.
+
+        Parameters
+        ----------
+        s : array_like, shape (n,)
+            Arc lengths (m).
+        directions : {"d1d2", "d1"}
+            Parameters ``(ax, ay, mu)`` or ``(ax, mu)`` (``ay`` held fixed).
+        with_c : bool
+            Append the ``c`` block.
+
+        Returns
+        -------
+        ndarray, shape (n, 2, P)
+            ``d (fx, fy)(s_i) / d theta_j`` with ``theta = (ax_1..N, [ay_1..N], mu_1..N,
+            [c_1..N])`` in SI units (N/m per N/m, N/m per m, N/m per 1/m^2).
+        """
+        if directions not in ("d1d2", "d1"):
+            raise LoadError(f"directions must be 'd1d2' or 'd1', got {directions!r}")
+        s_arr = np.atleast_1d(np.asarray(s, dtype=float))
+        if s_arr.ndim != 1:
+            raise LoadError(f"s must be 1-D, got shape {s_arr.shape}")
+        ax, ay, mu, c = (np.asarray(v, dtype=float) for v in (self.ax, self.ay, self.mu, self.c))
+        d = s_arr[:, None] - mu[None, :]
+        G = np.exp(-c[None, :] * d**2)  # (n, N)
+        Z = np.zeros_like(G)
+        dG_dmu = G * 2 * c[None, :] * d
+        blocks = [(G, Z)] + ([(Z, G)] if directions == "d1d2" else [])
+        blocks.append((dG_dmu * ax[None, :], dG_dmu * ay[None, :]))
+        if with_c:
+            dG_dc = -G * d**2
+            blocks.append((dG_dc * ax[None, :], dG_dc * ay[None, :]))
+        Jx = np.hstack([bx for bx, _ in blocks])
+        Jy = np.hstack([by for _, by in blocks])
+        return np.stack([Jx, Jy], axis=1)
+
     # ------------------------------------------------------------------ packing
     def to_vector(self, include_c: bool = True) -> np.ndarray:
         """Flat parameter vector ``[ax_1..ax_N, ay_1..ay_N, mu_1..mu_N(, c_1..c_N)]``."""

@@ -141,7 +141,7 @@ class InverseOptions:
     covariance: bool = True
     hessian: str = "exact"
     fit_factor: float = 3.0
-    collocation: CollocationOptions = field(default_factory=lambda: inverse_mesh())
+    collocation: CollocationOptions = field(default_factory=inverse_mesh)
 
     def __post_init__(self) -> None:
         def positive(name: str) -> None:
@@ -1020,18 +1020,8 @@ def _make_estimate(prob: InverseProblem, robot: Robot, q: Configuration, best: _
 def profile_band(loads: GaussianLoads, cov: np.ndarray, s: np.ndarray,
                   opts: InverseOptions) -> np.ndarray:  # fmt: skip
     """One-sigma band of the body-frame profile from the parameter covariance (linearised)."""
-    ax, ay, mu, c = (np.asarray(v) for v in (loads.ax, loads.ay, loads.mu, loads.c))
-    G = np.exp(-c[None, :] * (s[:, None] - mu[None, :]) ** 2)  # (S, n)
-    dG_dmu = G * 2 * c[None, :] * (s[:, None] - mu[None, :])
-    d1d2 = opts.directions == "d1d2"
-    blocks_x = [G, np.zeros_like(G)] if d1d2 else [G]
-    blocks_y = [np.zeros_like(G), G] if d1d2 else [np.zeros_like(G)]
-    Jx = np.hstack(blocks_x + [dG_dmu * ax[None, :]])
-    Jy = np.hstack(blocks_y + [dG_dmu * ay[None, :]])
-    if opts.estimate_c:
-        dG_dc = -G * (s[:, None] - mu[None, :]) ** 2
-        Jx = np.hstack([Jx, dG_dc * ax[None, :]])
-        Jy = np.hstack([Jy, dG_dc * ay[None, :]])
+    J = loads.profile_jacobian(s, opts.directions, with_c=opts.estimate_c)
+    Jx, Jy = J[:, 0, :], J[:, 1, :]
     vx = np.einsum("ij,jk,ik->i", Jx, cov, Jx)
     vy = np.einsum("ij,jk,ik->i", Jy, cov, Jy)
     return np.sqrt(np.maximum(np.column_stack([vx, vy]), 0.0))

@@ -387,3 +387,25 @@ def test_solve_info(paper_2tube: ce.Robot) -> None:
     assert info.converged and info.residual <= 1e-8
     assert info.iterations >= 1 and info.continuation_steps >= 2  # 2 rad > max_rotation_step
     assert info.elapsed_s > 0
+
+
+def test_profile_jacobian_matches_central_differences() -> None:
+    loads = ce.GaussianLoads((0.3, -0.2), (0.1, 0.4), (0.05, 0.12), (1000.0, 800.0))
+    s = np.linspace(0.0, 0.18, 50)
+    J = loads.profile_jacobian(s, with_c=True)
+    assert J.shape == (50, 2, 8)
+    v = loads.to_vector()  # (ax, ay, mu, c): the Jacobian's ordering
+    for j in range(8):
+        h = 1e-6 if j < 6 else 1e-3
+        up, down = v.copy(), v.copy()
+        up[j] += h
+        down[j] -= h
+        fd = (
+            ce.GaussianLoads.from_vector(up, 2).profile(s)
+            - ce.GaussianLoads.from_vector(down, 2).profile(s)
+        ) / (2 * h)
+        np.testing.assert_allclose(J[:, :, j], fd, atol=1e-6)
+    d1 = loads.profile_jacobian(s, directions="d1")  # (ax, mu): the ay block dropped
+    np.testing.assert_array_equal(d1, J[:, :, [0, 1, 4, 5]])
+    with pytest.raises(ce.CtcrError, match="directions"):
+        loads.profile_jacobian(s, directions="xy")
