@@ -245,6 +245,34 @@ def fit_mixture(
     return fit(max(1, min(len(significant), max_loads)))[0]
 
 
+class _AtQ:
+    """What the estimator needs at one configuration, computed once per q.
+
+    ``q`` checked for the robot, ``S`` (m), ``s_grid (50,)`` (m), the extrapolation messages,
+    and lazily: ``vector (2m,)``, the unloaded frames on the grid ``(50, 3, 3)`` and the
+    unloaded markers and frames ``(p0 (K, 3), R0 (K, 3, 3))`` at the default marker layout.
+    """
+
+    __slots__ = ("q", "S", "s_grid", "extrapolation", "vector", "frames", "reference", "_s")
+
+    def __init__(
+        self, q: Configuration, S: float, s_grid: np.ndarray, extrapolation: tuple[str, ...]
+    ) -> None:
+        s_grid.flags.writeable = False  # shared by every estimate at this q
+        self.q, self.S, self.s_grid, self.extrapolation = q, S, s_grid, extrapolation
+        self.vector: np.ndarray | None = None
+        self.frames: np.ndarray | None = None
+        self.reference: tuple[np.ndarray, np.ndarray] | None = None
+        self._s: dict[int, np.ndarray] = {}
+
+    def default_arc_lengths(self, K: int) -> np.ndarray:
+        """K marker arc lengths evenly spaced on (0, S] (m)."""
+        s = self._s.get(K)
+        if s is None:
+            s = self._s[K] = self.S * np.arange(1, K + 1) / K
+        return s
+
+
 class Estimator:
     """Force profiles from markers: ``mode`` = ``"ddca"``, ``"hybrid"`` or ``"ipopt"``.
 
@@ -309,6 +337,7 @@ class Estimator:
         self._predictor = model.predictor() if model is not None else None
         self._frames_cache: dict[tuple[float, ...], np.ndarray] = {}
         self._unloaded_cache: dict[tuple[float, ...], Any] = {}
+        self._at_q: dict[tuple[float, ...], _AtQ] = {}
         self._warned: set[str] = set()
         self._prior_cov: np.ndarray | None = None
         if model is not None:
@@ -319,8 +348,13 @@ class Estimator:
             self._profile_cov = second + 1e-6 * np.trace(second) / second.shape[0] * np.eye(
                 second.shape[0]
             )
+            self._profile_std = np.sqrt(np.clip(np.diag(self._profile_cov), 0, None)).reshape(
+                N_PROFILE, 2
+            )
+            self._profile_std.flags.writeable = False  # shared by every DDCA estimate
         else:
             self._profile_cov = None
+            self._profile_std = None
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -360,6 +394,7 @@ class Estimator:
         )
         other._frames_cache = self._frames_cache
         other._unloaded_cache = self._unloaded_cache
+        other._at_q = self._at_q
         return other
 
     # ------------------------------------------------------------------ tracker protocol
@@ -384,25 +419,54 @@ class Estimator:
         return np.eye(2 * N_PROFILE) * 1.0
 
     # ------------------------------------------------------------------ checks
-    def _check(
-        self, markers: Any, q: Any, s_markers: Any
-    ) -> tuple[np.ndarray, Configuration, np.ndarray]:
-        q = Configuration.coerce(q) if not isinstance(q, Configuration) else q
-        if q.n_tubes != self.robot.n_tubes:
-            raise ConfigurationError(
-                f"q has {q.n_tubes} tubes, robot {self.robot.name!r} has {self.robot.n_tubes}"
-            )
-        self.robot.check_configuration(q)
-        S = self.robot.length(q)
-        y, s = check_markers(markers, s_markers, S)
+    def _state(self, q: Any) -> _AtQ:
+        """The checked configuration and what depends on it alone (cached per q)."""
+        if isinstance(q, Configuration):
+            key = q.alpha + q.beta
+        else:
+            try:
+                key = tuple(float(v) for v in np.asarray(q, dtype=float).reshape(-1))
+            except (TypeError, ValueError) as err:
+                raise ConfigurationError(
+                    f"q must be a Configuration or (2m,) numbers: {err}"
+                ) from err
+        st = self._at_q.get(key)
+        if st is None:
+            qc = q if isinstance(q, Configuration) else Configuration.coerce(q)
+            if qc.n_tubes != self.robot.n_tubes:
+                raise ConfigurationError(
+                    f"q has {qc.n_tubes} tubes, robot {self.robot.name!r} has {self.robot.n_tubes}"
+                )
+            self.robot.check_configuration(qc)
+            S = self.robot.length(qc)
+            extrapolation = tuple(self._range_messages(qc)) if self.model is not None else ()
+            st = _AtQ(qc, S, np.linspace(0.0, S, N_PROFILE), extrapolation)
+            if len(self._at_q) >= 4096:
+                self._at_q.clear()
+            self._at_q[key] = st
+        for msg in st.extrapolation:
+            if msg not in self._warned:
+                self._warned.add(msg)
+                log.warning("extrapolation: %s; the learned estimate may be unreliable", msg)
+        return st
+
+    def _check(self, markers: Any, q: Any, s_markers: Any) -> tuple[np.ndarray, np.ndarray, _AtQ]:
+        st = self._state(q)
+        y = None
+        if s_markers is None and isinstance(markers, np.ndarray) and markers.ndim == 2:
+            y = markers if markers.dtype == np.float64 else markers.astype(float)
+            if y.shape[1] != 3 or not np.isfinite(y).all():
+                y = None  # the full check below names what is wrong (or keeps NaN rows)
+        if y is None:
+            y, s = check_markers(markers, s_markers, st.S)
+        else:
+            s = st.default_arc_lengths(y.shape[0])
         K = y.shape[0]
         if self.model is not None and self.mode != "ipopt" and K != self.model.n_markers:
             raise MeasurementError(
                 f"markers has {K} rows but the checkpoint was trained with K = {self.model.n_markers}"
             )
-        if self.model is not None:
-            self._check_range(q)
-        return y, q, s
+        return y, s, st
 
     def _training_ranges(self) -> dict[str, Any]:
         """alpha_range and retraction_max of the training data (from the checkpoint's scenario)."""
@@ -426,11 +490,10 @@ class Estimator:
         self._ranges = ranges
         return ranges
 
-    def _check_range(self, q: Configuration) -> None:
+    def _range_messages(self, q: Configuration) -> list[str]:
+        """Why ``q`` lies outside the checkpoint's training range (empty when inside)."""
         sc = self._training_ranges()
-        if not sc:
-            return
-        msgs = []
+        msgs: list[str] = []
         a_range = sc.get("alpha_range")
         if a_range is not None:
             lo, hi = float(a_range[0]), float(a_range[1])
@@ -444,11 +507,7 @@ class Estimator:
             for i, (b, tube) in enumerate(zip(q.beta, self.robot.tubes, strict=True)):
                 if -b > float(r_max) * tube.L + 1e-9:
                     msgs.append(f"q.beta[{i}] = {b:.4g} m retracts more than the trained {r_max} L")
-        for msg in msgs:
-            if msg not in self._warned:
-                self._warned.add(msg)
-                log.warning("extrapolation: %s; the learned estimate may be unreliable", msg)
-        self._last_extrapolation = msgs
+        return msgs
 
     def _fill_missing(self, y: np.ndarray, s: np.ndarray) -> np.ndarray:
         missing = np.isnan(y).any(axis=1)
@@ -492,42 +551,54 @@ class Estimator:
         ForceEstimate
         """
         start = time.perf_counter()
-        self._last_extrapolation: list[str] = []
-        y, q, s = self._check(markers, q, s_markers)
+        y, s, st = self._check(markers, q, s_markers)
         if self.mode == "ipopt":
             from solvers.inverse import estimate_loads
 
             est = estimate_loads(
-                self.robot, q, y, self.options.n_loads, s_markers=s, options=self.inverse_options,
-                max_loads=self.options.max_loads,
+                self.robot, st.q, y, self.options.n_loads, s_markers=s,
+                options=self.inverse_options, max_loads=self.options.max_loads,
             )  # fmt: skip
             return dataclasses.replace(est, elapsed_s=time.perf_counter() - start)
-        ddca = self._ddca(y, q, s, start, need_fit=self.mode == "hybrid")
+        ddca = self._ddca(y, st, s, start, need_fit=self.mode == "hybrid",
+                          default_layout=s_markers is None)  # fmt: skip
         if self.mode == "ddca":
             return ddca
-        return self._hybrid(ddca, y, q, s, start)
+        return self._hybrid(ddca, y, st.q, s, start)
 
     def estimate_batch(self, markers: Any, q: Any, s_markers: Any = None) -> list[ForceEstimate]:
-        """:meth:`estimate` for ``markers (n, K, 3)`` and ``q (n, 2m)`` (or one q for all)."""
+        """:meth:`estimate` for ``markers (n, K, 3)`` and ``q (n, 2m)`` (or one q for all).
+
+        In ``"ddca"`` mode (reported cascade the deepest, unloaded frames) the network runs once
+        on the whole batch: every distinct q is checked and its unloaded shape solved once, the
+        frames with missing markers are filled one by one, and the rest is vectorised. Other
+        modes call :meth:`estimate` per frame.
+        """
         mk = np.asarray(markers, dtype=float)
         if mk.ndim != 3 or mk.shape[2] != 3:
             raise MeasurementError(f"markers must have shape (n, K, 3), got {mk.shape}")
-        qq = q
-        if not isinstance(q, Configuration):
+        n = mk.shape[0]
+        if isinstance(q, Configuration):
+            qs: list[Any] = [q] * n
+        else:
             qa = np.asarray(q, dtype=float)
             if qa.ndim == 1:
-                qq = Configuration.from_vector(qa)
-            elif qa.shape != (mk.shape[0], 2 * self.robot.n_tubes):
+                qs = [qa] * n
+            elif qa.shape == (n, 2 * self.robot.n_tubes):
+                qs = list(qa)
+            else:
                 raise ConfigurationError(
-                    f"q must have shape ({mk.shape[0]}, {2 * self.robot.n_tubes}), got {qa.shape}"
+                    f"q must have shape ({n}, {2 * self.robot.n_tubes}), got {qa.shape}"
                 )
-        out = []
-        for i in range(mk.shape[0]):
-            qi = (
-                qq if isinstance(qq, Configuration) else Configuration.from_vector(np.asarray(q)[i])
-            )
-            out.append(self.estimate(mk[i], qi, s_markers))
-        return out
+        vectorised = (
+            self.mode == "ddca"
+            and s_markers is None
+            and self.options.ddca_frames == "unloaded"
+            and self._cascade_index() == self.model.n_outputs - 1
+        )
+        if not vectorised:
+            return [self.estimate(mk[i], qs[i], s_markers) for i in range(n)]
+        return self._ddca_batch(mk, qs)
 
     # ------------------------------------------------------------------ internals
     def _cascade_index(self) -> int:
@@ -552,30 +623,45 @@ class Estimator:
             self._unloaded_cache[key] = shape
         return shape
 
-    def _unloaded_frames(self, q: Configuration, s_grid: np.ndarray) -> np.ndarray:
-        key = q.alpha + q.beta
-        R = self._frames_cache.get(key)
-        if R is None:
-            R = self._unloaded(q).frames(s_grid)
-            if len(self._frames_cache) > 256:
-                self._frames_cache.clear()
-            self._frames_cache[key] = R
-        return R
+    def _frames(self, st: _AtQ) -> np.ndarray:
+        """Unloaded frames at the profile grid, (50, 3, 3), cached in the q state."""
+        if st.frames is None:
+            st.frames = self._unloaded(st.q).frames(st.s_grid)
+        return st.frames
 
-    def _ddca(self, y: np.ndarray, q: Configuration, s: np.ndarray, start: float,
-              need_fit: bool) -> ForceEstimate:  # fmt: skip
+    def _reference(self, st: _AtQ, s: np.ndarray, default_layout: bool) -> Any:
+        """Unloaded markers and frames at the markers, ``(p0 (K, 3), R0 (K, 3, 3))``, or None
+        for an encoding that needs none; cached in the q state for the default layout."""
+        if self.model is None or self.model.network.encoding != "deflection":
+            return None
+        if default_layout and st.reference is not None:
+            return st.reference
+        # the model's own unloaded kinematics (the training data's mesh), not the inverse mesh:
+        # the network must see exactly the features it was trained on
+        shape = self.model.kinematics.shape(st.q)
+        ref = (shape.position(s), shape.frames(s))
+        if default_layout:
+            st.reference = ref
+        return ref
+
+    def _ddca(self, y: np.ndarray, st: _AtQ, s: np.ndarray, start: float, need_fit: bool,
+              default_layout: bool = True) -> ForceEstimate:  # fmt: skip
         if self._predictor is None or self.model is None:  # pragma: no cover - guarded in __init__
             raise ConfigurationError("no learned model")
-        filled = self._fill_missing(y, s)
-        S = self.robot.length(q)
-        s_grid = np.linspace(0.0, S, N_PROFILE)
-        qv = q.as_vector()
+        missing = np.isnan(y[:, 0])
+        n_missing = int(missing.sum())
+        filled = self._fill_missing(y, s) if n_missing else y
+        q, s_grid = st.q, st.s_grid
+        qv = q.as_vector() if st.vector is None else st.vector
+        st.vector = qv
+        ref = self._reference(st, s, default_layout)
         sel = self.options.cascade
-        extra: dict[str, Any] = {"n_missing": int(np.isnan(y).any(axis=1).sum())}
-        if self._last_extrapolation:
-            extra["extrapolation"] = list(self._last_extrapolation)
+        extra: dict[str, Any] = {"n_missing": n_missing}
+        if st.extrapolation:
+            extra["extrapolation"] = list(st.extrapolation)
+        mix = None
         if sel == "best_fit":
-            profiles = np.asarray(self._predictor.predict_all(filled, qv), dtype=float)
+            profiles = np.asarray(self._predictor.predict_all(filled, qv, ref), dtype=float)
             best = None
             for k, prof in enumerate(profiles):
                 fit = self._forward_fit(prof, q, s_grid, y, s)
@@ -584,33 +670,25 @@ class Estimator:
             if best is None:
                 k = len(profiles) - 1
                 f_body = profiles[k]
-                residual, R, mix = float("nan"), self._unloaded_frames(q, s_grid), None
+                residual, R = float("nan"), self._frames(st)
             else:
                 k, mix, residual, R = best
                 f_body = profiles[k]
-            extra["cascade"] = int(k)
         else:
             k = self._cascade_index()
             if k == self.model.n_outputs - 1:
-                f_body = np.asarray(self._predictor(filled, qv), dtype=float)
+                f_body = self._predictor(filled, qv, ref).astype(float)
             else:
-                f_body = np.asarray(self._predictor.predict_all(filled, qv)[k], dtype=float)
-            extra["cascade"] = int(k)
-            mix = None
+                f_body = np.asarray(self._predictor.predict_all(filled, qv, ref)[k], dtype=float)
+            residual, R = float("nan"), None
             if need_fit or self.options.ddca_frames == "fit":
                 fit = self._forward_fit(f_body, q, s_grid, y, s)
                 if fit is not None:
                     mix, residual, R = fit
-                else:
-                    residual, R = float("nan"), self._unloaded_frames(q, s_grid)
-            else:
-                residual, R = float("nan"), self._unloaded_frames(q, s_grid)
-        f_world = np.einsum("kij,kj->ki", R[:, :, :2], f_body)
-        std = (
-            np.sqrt(np.clip(np.diag(self._profile_cov), 0, None)).reshape(N_PROFILE, 2)
-            if self._profile_cov is not None
-            else None
-        )
+            if R is None:
+                R = self._frames(st)
+        extra["cascade"] = int(k)
+        f_world = R[:, :, 0] * f_body[:, 0:1] + R[:, :, 1] * f_body[:, 1:2]
         if mix is not None:
             extra["mixture"] = mix
         extra["frames"] = "fitted mixture" if mix is not None else "unloaded shape"
@@ -625,9 +703,85 @@ class Estimator:
             elapsed_s=time.perf_counter() - start,
             status="learned",
             iterations=0,
-            f_body_std=std,
+            f_body_std=self._profile_std,
             extra=extra,
         )
+
+    def _ddca_batch(self, mk: np.ndarray, qs: list[Any]) -> list[ForceEstimate]:
+        """The vectorised ``"ddca"`` path of :meth:`estimate_batch`."""
+        from learn.features import UnloadedReference
+
+        start = time.perf_counter()
+        if self._predictor is None or self.model is None:  # pragma: no cover - guarded in __init__
+            raise ConfigurationError("no learned model")
+        n, K = mk.shape[0], mk.shape[1]
+        if K != self.model.n_markers:
+            raise MeasurementError(
+                f"markers has {K} rows but the checkpoint was trained with K = {self.model.n_markers}"
+            )
+        states = [self._state(qi) for qi in qs] if n else []
+        unique: dict[int, int] = {}
+        index = np.empty(n, dtype=int)
+        table: list[_AtQ] = []
+        for i, st in enumerate(states):
+            j = unique.setdefault(id(st), len(table))
+            if j == len(table):
+                table.append(st)
+            index[i] = j
+        filled = mk
+        n_missing = np.isnan(mk[:, :, 0]).sum(axis=1)
+        if n_missing.any():
+            filled = mk.copy()
+            for i in np.flatnonzero(n_missing):
+                st = states[i]
+                y, s = check_markers(mk[i], None, st.S)
+                filled[i] = self._fill_missing(y, s)
+        elif not np.isfinite(mk).all():
+            bad = np.argwhere(~np.isfinite(mk))[0]
+            check_markers(mk[bad[0]], None, states[bad[0]].S)  # raises naming the entry
+        for st in table:
+            if st.vector is None:
+                st.vector = st.q.as_vector()
+        qv = np.stack([st.vector for st in table])[index]
+        ref = None
+        if self.model.network.encoding == "deflection":
+            refs = [self._reference(st, st.default_arc_lengths(K), True) for st in table]
+            p0 = np.stack([r[0] for r in refs])[index]
+            R0 = np.stack([r[1] for r in refs])[index]
+            ref = UnloadedReference(p0, R0)
+        f_body = self._predictor.batch(filled, qv, ref).astype(float)  # (n, 50, 2)
+        f_world = np.empty(f_body.shape[:2] + (3,))
+        for j, st in enumerate(table):
+            R = self._frames(st)  # (50, 3, 3)
+            rows = slice(None) if len(table) == 1 else index == j
+            fb = f_body[rows]
+            f_world[rows] = R[:, :, 0] * fb[..., 0:1] + R[:, :, 1] * fb[..., 1:2]
+        k = self._cascade_index()
+        elapsed = (time.perf_counter() - start) / max(n, 1)
+        out = []
+        for i in range(n):
+            st = states[i]
+            extra: dict[str, Any] = {"n_missing": int(n_missing[i]), "cascade": k,
+                                     "frames": "unloaded shape"}  # fmt: skip
+            if st.extrapolation:
+                extra["extrapolation"] = list(st.extrapolation)
+            out.append(
+                ForceEstimate(
+                    s=st.s_grid,
+                    f_body=f_body[i],
+                    f_world=f_world[i],
+                    loads=None,
+                    mode="ddca",
+                    converged=True,
+                    residual=float("nan"),
+                    elapsed_s=elapsed,
+                    status="learned",
+                    iterations=0,
+                    f_body_std=self._profile_std,
+                    extra=extra,
+                )  # fmt: skip
+            )
+        return out
 
     def _forward_fit(self, f_body: np.ndarray, q: Configuration, s_grid: np.ndarray,
                      y: np.ndarray, s: np.ndarray) -> tuple[GaussianLoads, float, np.ndarray] | None:  # fmt: skip

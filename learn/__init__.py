@@ -1,6 +1,7 @@
 """Learned inverse models (torch): the DDCA cascade and the MLP baseline.
 
-Depends only on the domain types of :mod:`ctcr_est` (errors, robot, configuration).
+Depends only on the domain types of :mod:`ctcr_est` (errors, robot, configuration) and its
+unloaded kinematics (:mod:`ctcr_est.kinematics`, for the ``"deflection"`` encoding).
 
 >>> from learn import TrainingData, train_ddca, save_checkpoint, load_checkpoint
 >>> model = train_ddca([ds1, ds2], robot=robot, mode="transfer_opt")   # doctest: +SKIP
@@ -20,12 +21,16 @@ from .checkpoint import (
 )
 from .features import (
     ENCODINGS,
+    UnloadedReference,
     check_inputs,
+    deflection_features,
     encode,
     encode_q,
+    encode_q_relative,
     encoding_width,
     invariant_features,
     raw_features,
+    unloaded_reference,
 )
 from .models import DDCA, MLP, Cascade, ForceModel, NetworkOptions, Normalization, Predictor
 from .train import (
@@ -54,10 +59,13 @@ __all__ = [
     "TrainingData",
     "TrainingDivergedError",
     "TrainingOptions",
+    "UnloadedReference",
     "adapt",
     "check_inputs",
+    "deflection_features",
     "encode",
     "encode_q",
+    "encode_q_relative",
     "encoding_width",
     "extend_ddca",
     "invariant_features",
@@ -70,4 +78,5 @@ __all__ = [
     "save_checkpoint",
     "train_ddca",
     "train_mlp",
+    "unloaded_reference",
 ]

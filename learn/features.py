@@ -24,6 +24,19 @@ torch (the array type in is the array type out):
     Width ``(K - 1) + (K - 2) + 2 max(K - 3, 0) + 3 m``; needs ``K >= 3``. The torsion sign flips
     under a reflection, so the encoding is invariant to proper rigid motions only.
 
+``"deflection"``
+    The marker displacements from the unloaded robot at the same ``q``, expressed in the
+    unloaded material frames at the markers' arc lengths and in millimetres,
+    ``1e3 R0_k^T (p_k - p0_k)`` for ``k = 1..K`` (components along d1, d2, d3), followed by the
+    relative configuration encoding (:func:`encode_q_relative`). Width ``3 K + 3 m - 2``.
+    Raw positions move by centimetres with the
+    rotations and the retraction while a load moves them by a fraction of a millimetre; this
+    encoding removes the kinematics, so the network sees the load's effect alone, in the frame
+    in which the body-frame load acts. It needs the unloaded markers ``p0 (n, K, 3)`` and frames
+    ``R0 (n, K, 3, 3)`` (an :class:`UnloadedReference`), which
+    :class:`ctcr_est.kinematics.UnloadedKinematics` computes from the robot and ``q``
+    (:func:`unloaded_reference`).
+
 The configuration ``q = (alpha_1..alpha_m, beta_1..beta_m)`` is encoded as
 ``(sin alpha_1..sin alpha_m, cos alpha_1..cos alpha_m, beta_1..beta_m)`` (beta in m), which is
 continuous across the 2 pi wrap of the rotations.
@@ -36,6 +49,7 @@ job.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
@@ -44,18 +58,95 @@ import torch
 from ctcr_est.errors import ConfigurationError, MeasurementError
 
 __all__ = [
+    "DEFLECTION_SCALE",
     "ENCODINGS",
     "Encoding",
+    "UnloadedReference",
     "check_inputs",
+    "deflection_features",
     "encode",
     "encode_q",
+    "encode_q_relative",
     "encoding_width",
     "invariant_features",
     "raw_features",
+    "unloaded_reference",
 ]
 
-Encoding = Literal["raw", "invariant"]
-ENCODINGS: tuple[str, ...] = ("raw", "invariant")
+Encoding = Literal["raw", "invariant", "deflection"]
+ENCODINGS: tuple[str, ...] = ("raw", "invariant", "deflection")
+
+DEFLECTION_SCALE = 1e3
+"""Unit of the ``"deflection"`` features: millimetres per metre."""
+
+
+@dataclass(frozen=True, eq=False)
+class UnloadedReference:
+    """The unloaded robot at the markers, for the ``"deflection"`` encoding.
+
+    Attributes
+    ----------
+    p0 : np.ndarray, shape (n, K, 3)
+        Unloaded marker positions in the base frame (m).
+    R0 : np.ndarray, shape (n, K, 3, 3)
+        Unloaded material frames at the markers (columns d1, d2, d3 in the base frame).
+    """
+
+    p0: np.ndarray
+    R0: np.ndarray
+
+    def __post_init__(self) -> None:
+        p0 = np.asarray(self.p0, dtype=float)
+        R0 = np.asarray(self.R0, dtype=float)
+        if p0.ndim == 2:
+            p0 = p0[None]
+        if R0.ndim == 3:
+            R0 = R0[None]
+        if p0.ndim != 3 or p0.shape[-1] != 3:
+            raise MeasurementError(f"unloaded markers p0 must be (n, K, 3), got {p0.shape}")
+        if R0.shape != p0.shape + (3,):
+            raise MeasurementError(
+                f"unloaded frames R0 must be {p0.shape + (3,)} like p0, got {R0.shape}"
+            )
+        object.__setattr__(self, "p0", p0)
+        object.__setattr__(self, "R0", R0)
+
+    @property
+    def n(self) -> int:
+        """Number of samples."""
+        return self.p0.shape[0]
+
+    def subset(self, rows: Any) -> UnloadedReference:
+        """The reference of the samples at ``rows``."""
+        return UnloadedReference(self.p0[rows], self.R0[rows])
+
+
+def unloaded_reference(
+    robot: Any, q: Any, n_markers: int, s_markers: Any = None, kinematics: Any = None
+) -> UnloadedReference:
+    """Unloaded markers and frames at ``q`` from the forward model.
+
+    Parameters
+    ----------
+    robot : ctcr_est.Robot
+    q : array_like, shape (n, 2m) or (2m,)
+        Configurations, alpha (rad) then beta (m).
+    n_markers : int
+        ``K`` (markers evenly spaced on ``(0, S]`` unless ``s_markers`` is given).
+    s_markers : array_like, shape (n, K) or (K,), optional
+        Marker arc lengths (m).
+    kinematics : ctcr_est.kinematics.UnloadedKinematics, optional
+        A cache to reuse (one is made for ``robot`` otherwise).
+
+    Returns
+    -------
+    UnloadedReference
+    """
+    from ctcr_est.kinematics import UnloadedKinematics
+
+    kin = kinematics if kinematics is not None else UnloadedKinematics(robot)
+    p0, R0 = kin.at_markers(q, s_markers=s_markers, n_markers=n_markers)
+    return UnloadedReference(p0, R0)
 
 
 def _is_torch(x: Any) -> bool:
@@ -150,6 +241,29 @@ def encode_q(q: Any) -> Any:
     return np.concatenate([np.sin(alpha), np.cos(alpha), beta], axis=-1)
 
 
+def encode_q_relative(q: Any) -> Any:
+    """Configuration encoding of the ``"deflection"`` encoding: relative rotations and beta.
+
+    ``(sin(alpha_2 - alpha_1)..sin(alpha_m - alpha_1), cos(...), beta_1..beta_m)``: a rotation
+    of every tube by the same angle turns the whole robot about the base z axis and leaves the
+    deflections in the material frames (and the body-frame load) unchanged, so only the
+    relative rotations carry information.
+
+    Parameters
+    ----------
+    q : np.ndarray or torch.Tensor, shape (n, 2m)
+
+    Returns
+    -------
+    shape (n, 3m - 2), same array type as ``q``.
+    """
+    m = q.shape[-1] // 2
+    rel, beta = q[..., 1:m] - q[..., :1], q[..., m:]
+    if _is_torch(q):
+        return torch.cat([torch.sin(rel), torch.cos(rel), beta], dim=-1)
+    return np.concatenate([np.sin(rel), np.cos(rel), beta], axis=-1)
+
+
 def raw_features(markers: Any) -> Any:
     """Flattened marker positions, shape (n, K, 3) -> (n, 3K), in m."""
     return markers.reshape(markers.shape[0], -1)
@@ -210,12 +324,49 @@ def _norm(x: Any, t: bool) -> Any:
     return torch.linalg.vector_norm(x, dim=-1) if t else np.sqrt((x * x).sum(-1))
 
 
+def deflection_features(markers: Any, reference: UnloadedReference) -> Any:
+    """Marker displacements in the unloaded material frames (mm), see the module docstring.
+
+    Parameters
+    ----------
+    markers : np.ndarray or torch.Tensor, shape (n, K, 3)
+        Measured marker positions (m).
+    reference : UnloadedReference
+        Unloaded markers and frames of the same ``n`` samples (or of one sample, broadcast).
+
+    Returns
+    -------
+    shape (n, 3K): ``1e3 R0_k^T (p_k - p0_k)``, the components along (d1, d2, d3) per marker.
+
+    Raises
+    ------
+    MeasurementError
+        The reference has another marker count or sample count, or is not finite.
+    """
+    n, K = markers.shape[0], markers.shape[1]
+    if reference.p0.shape[1] != K or reference.n not in (1, n):
+        raise MeasurementError(
+            f"unloaded reference has (n, K) = {reference.p0.shape[:2]} but markers {(n, K)}"
+        )
+    if not (np.isfinite(reference.p0).all() and np.isfinite(reference.R0).all()):
+        raise MeasurementError("the unloaded reference holds non-finite markers or frames")
+    if _is_torch(markers):
+        p0 = torch.as_tensor(reference.p0, dtype=markers.dtype, device=markers.device)
+        R0 = torch.as_tensor(reference.R0, dtype=markers.dtype, device=markers.device)
+        d = torch.einsum("nkji,nkj->nki", R0, markers - p0)
+    else:
+        d = np.einsum("nkji,nkj->nki", reference.R0, markers - reference.p0)
+    return DEFLECTION_SCALE * d.reshape(n, 3 * K)
+
+
 def encoding_width(encoding: str, n_markers: int, n_tubes: int) -> int:
     """Number of features of ``encoding`` for ``K = n_markers`` and ``m = n_tubes``."""
     _check_encoding(encoding)
     K = n_markers
     if encoding == "raw":
         return 3 * K + 3 * n_tubes
+    if encoding == "deflection":
+        return 3 * K + 3 * n_tubes - 2
     return (K - 1) + (K - 2) + 2 * max(K - 3, 0) + 3 * n_tubes
 
 
@@ -224,7 +375,13 @@ def _check_encoding(encoding: str) -> None:
         raise ConfigurationError(f"encoding must be one of {list(ENCODINGS)}, got {encoding!r}")
 
 
-def encode(markers: Any, q: Any, encoding: str = "raw", check: bool = True) -> Any:
+def encode(
+    markers: Any,
+    q: Any,
+    encoding: str = "raw",
+    check: bool = True,
+    reference: UnloadedReference | None = None,
+) -> Any:
     """Encode markers and configurations as network inputs (not yet standardised).
 
     Parameters
@@ -233,11 +390,13 @@ def encode(markers: Any, q: Any, encoding: str = "raw", check: bool = True) -> A
         Marker positions in the base frame (m), finite.
     q : array_like or torch.Tensor, shape (2m,) or (n, 2m)
         Configurations, alpha (rad) then beta (m).
-    encoding : {"raw", "invariant"}
+    encoding : {"raw", "invariant", "deflection"}
         See the module docstring.
     check : bool
         Validate shapes and finiteness (:func:`check_inputs`); pass False only for inputs that
         were already checked.
+    reference : UnloadedReference, optional
+        The unloaded markers and frames; required for ``"deflection"``.
 
     Returns
     -------
@@ -246,8 +405,18 @@ def encode(markers: Any, q: Any, encoding: str = "raw", check: bool = True) -> A
     _check_encoding(encoding)
     if check:
         markers, q = check_inputs(markers, q)
-    geo = raw_features(markers) if encoding == "raw" else invariant_features(markers)
-    qe = encode_q(q)
+    if encoding == "deflection":
+        if reference is None:
+            raise ConfigurationError(
+                "the 'deflection' encoding needs the unloaded reference (p0, R0): "
+                "learn.features.unloaded_reference(robot, q, K)"
+            )
+        geo = deflection_features(markers, reference)
+    elif encoding == "raw":
+        geo = raw_features(markers)
+    else:
+        geo = invariant_features(markers)
+    qe = encode_q_relative(q) if encoding == "deflection" else encode_q(q)
     if _is_torch(geo):
         return torch.cat([geo, qe.to(geo.dtype)], dim=-1)
     return np.concatenate([geo, qe], axis=-1)

@@ -38,7 +38,15 @@ from ctcr_est.configuration import Configuration
 from ctcr_est.errors import ConfigurationError, MeasurementError
 from ctcr_est.robot import Robot
 
-from .features import ENCODINGS, check_inputs, encode, invariant_features
+from .features import (
+    DEFLECTION_SCALE,
+    ENCODINGS,
+    UnloadedReference,
+    check_inputs,
+    encode,
+    invariant_features,
+    unloaded_reference,
+)
 
 __all__ = [
     "DDCA",
@@ -117,7 +125,7 @@ class NetworkOptions:
     hidden : int
         Units of each hidden layer: of every DDCA cascade, and of every MLP layer (480, the
         paper's grid-search optimum).
-    encoding : {"raw", "invariant"}
+    encoding : {"raw", "invariant", "deflection"}
         Input encoding, see :mod:`learn.features`.
     target_frame : {"body", "world"}
         Train on the body-frame profile ``f_body (50, 2)`` or the world vectors
@@ -132,7 +140,7 @@ class NetworkOptions:
     """
 
     hidden: int = 480
-    encoding: Literal["raw", "invariant"] = "raw"
+    encoding: Literal["raw", "invariant", "deflection"] = "raw"
     target_frame: Literal["body", "world"] = "body"
     cascade_tol: float = 0.01
     max_cascades: int = 8
@@ -485,12 +493,47 @@ class ForceModel:
         return self
 
     # ------------------------------------------------------------------ inference
-    def encode(self, markers: Any, q: Any) -> np.ndarray:
-        """Checked, encoded and standardised inputs, shape (n, d), float64."""
-        markers, q = _coerce(markers, q, self.n_markers, self.n_tubes)
-        return self.norm.x(encode(markers, q, self.network.encoding, check=False))
+    @property
+    def kinematics(self) -> Any:
+        """The unloaded-shape cache of the ``"deflection"`` encoding (made on first use)."""
+        kin = getattr(self, "_kinematics", None)
+        if kin is None:
+            from ctcr_est.kinematics import UnloadedKinematics
 
-    def predict_all(self, markers: Any, q: Any, batch_size: int = 65536) -> np.ndarray:
+            kin = self._kinematics = UnloadedKinematics(self.robot)
+        return kin
+
+    def reference(self, q: Any, s_markers: Any = None) -> UnloadedReference:
+        """The unloaded markers and frames at configurations ``q (n, 2m)`` (cached per q).
+
+        ``s_markers (n, K)`` (m) default to the training layout, K evenly spaced on (0, S].
+        """
+        return unloaded_reference(
+            self.robot, q, self.n_markers, s_markers=s_markers, kinematics=self.kinematics
+        )
+
+    def encode(
+        self, markers: Any, q: Any, reference: UnloadedReference | None = None
+    ) -> np.ndarray:
+        """Checked, encoded and standardised inputs, shape (n, d), float64.
+
+        ``reference`` (the unloaded markers and frames, ``"deflection"`` encoding only) is
+        computed from the robot and ``q`` when not given.
+        """
+        markers, q = _coerce(markers, q, self.n_markers, self.n_tubes)
+        if self.network.encoding == "deflection" and reference is None:
+            reference = self.reference(q)
+        return self.norm.x(
+            encode(markers, q, self.network.encoding, check=False, reference=reference)
+        )
+
+    def predict_all(
+        self,
+        markers: Any,
+        q: Any,
+        batch_size: int = 65536,
+        reference: UnloadedReference | None = None,
+    ) -> np.ndarray:
         """Every output's profile.
 
         Parameters
@@ -501,6 +544,8 @@ class ForceModel:
             Configurations, alpha (rad) then beta (m).
         batch_size : int
             Samples per forward pass.
+        reference : UnloadedReference, optional
+            Unloaded markers and frames (``"deflection"`` encoding); computed when not given.
 
         Returns
         -------
@@ -508,7 +553,7 @@ class ForceModel:
             N/m; ``n_outputs`` is the number of cascades (1 for an MLP). A single sample keeps
             ``n = 1``.
         """
-        x = self.encode(markers, q)
+        x = self.encode(markers, q, reference)
         dev, dtype = self.device, self.network.torch_dtype
         outs = []
         with torch.inference_mode():
@@ -522,14 +567,20 @@ class ForceModel:
         f = self.norm.y_inverse(z)
         return f.reshape(f.shape[0], f.shape[1], self.n_s, self.n_components)
 
-    def predict(self, markers: Any, q: Any, cascade: int = -1) -> np.ndarray:
+    def predict(
+        self,
+        markers: Any,
+        q: Any,
+        cascade: int = -1,
+        reference: UnloadedReference | None = None,
+    ) -> np.ndarray:
         """Profile of one output (default the last cascade).
 
         Returns
         -------
         np.ndarray, shape (n, n_s, c) for batched input, (n_s, c) for ``markers (K, 3)``; N/m.
         """
-        out = self.predict_all(markers, q)[cascade]
+        out = self.predict_all(markers, q, reference=reference)[cascade]
         return out[0] if np.ndim(markers) == 2 else out
 
     def predictor(self) -> Predictor:
@@ -605,8 +656,31 @@ class Predictor:
                 self._layers.append((arr(lin.weight.T), arr(lin.bias)))
             self._out = (arr(net.out.weight.T), arr(net.out.bias))
         self.n_outputs = len(self._cascades) if self.kind == "ddca" else 1
+        self._model = model if self.encoding == "deflection" else None
+        self._references: dict[tuple[float, ...], tuple[np.ndarray, np.ndarray]] = {}
 
-    def _features(self, markers: Any, q: Any) -> np.ndarray:
+    def reference(self, q: Any) -> tuple[np.ndarray, np.ndarray]:
+        """Unloaded markers ``p0 (K, 3)`` (m) and frames ``R0 (K, 3, 3)`` at ``q (2m,)``.
+
+        The training layout (K evenly spaced on (0, S]); cached per ``q``, so a stream at a
+        fixed configuration solves the unloaded shape once.
+        """
+        qq = np.asarray(q.as_vector() if isinstance(q, Configuration) else q, dtype=float)
+        key = tuple(qq.tolist())
+        ref = self._references.get(key)
+        if ref is None:
+            if self._model is None:
+                raise ConfigurationError(
+                    f"the {self.encoding!r} encoding uses no unloaded reference"
+                )
+            r = self._model.reference(qq[None])
+            ref = (r.p0[0], r.R0[0])
+            if len(self._references) > 1024:
+                self._references.clear()
+            self._references[key] = ref
+        return ref
+
+    def _features(self, markers: Any, q: Any, reference: Any = None) -> np.ndarray:
         if isinstance(q, Configuration):
             q = q.as_vector()
         mk = np.asarray(markers, dtype=float)
@@ -620,9 +694,14 @@ class Predictor:
         m = self.n_tubes
         if self.encoding == "raw":
             geo = mk.reshape(-1)
+        elif self.encoding == "deflection":
+            p0, R0 = self.reference(qq) if reference is None else reference
+            d = mk - p0
+            # R0^T d per marker: (K, 3) <- sum_j R0[k, j, i] d[k, j]
+            geo = DEFLECTION_SCALE * (R0 * d[:, :, None]).sum(axis=1).reshape(-1)
         else:
             geo = invariant_features(mk[None])[0]
-        a = qq[:m]
+        a = qq[1:m] - qq[0] if self.encoding == "deflection" else qq[:m]
         x = np.concatenate([geo, np.sin(a), np.cos(a), qq[m:]]).astype(self._dtype)
         x = (x - self._x_mean) * self._x_inv_std
         # flush subnormal floats (e.g. torsion of a locally planar polyline): they make the
@@ -651,7 +730,7 @@ class Predictor:
                 outs.append(z)
         return outs
 
-    def __call__(self, markers: Any, q: Any) -> np.ndarray:
+    def __call__(self, markers: Any, q: Any, reference: Any = None) -> np.ndarray:
         """The last output's profile.
 
         Parameters
@@ -660,15 +739,61 @@ class Predictor:
             Marker positions in the base frame (m), finite.
         q : array_like or Configuration, shape (2m,)
             alpha (rad) then beta (m).
+        reference : (p0 (K, 3), R0 (K, 3, 3)), optional
+            Unloaded markers (m) and frames at ``q`` for the ``"deflection"`` encoding;
+            default :meth:`reference` (cached per q).
 
         Returns
         -------
         np.ndarray, shape (n_s, c), N/m (model dtype).
         """
-        z = self._run(self._features(markers, q), keep_all=False)[-1]
+        z = self._run(self._features(markers, q, reference), keep_all=False)[-1]
         return (z * self._y_scale + self._y_mean).reshape(self.n_s, self.n_components)
 
-    def predict_all(self, markers: Any, q: Any) -> np.ndarray:
+    def batch(
+        self, markers: np.ndarray, q: np.ndarray, reference: UnloadedReference | None = None
+    ) -> np.ndarray:
+        """The last output's profiles for a batch, as numpy matrix products.
+
+        Parameters
+        ----------
+        markers : np.ndarray, shape (n, K, 3)
+            Marker positions (m), finite (checked).
+        q : np.ndarray, shape (n, 2m)
+            Configurations, alpha (rad) then beta (m).
+        reference : UnloadedReference, optional
+            Unloaded markers and frames of every sample (``"deflection"``); computed per
+            distinct q when not given.
+
+        Returns
+        -------
+        np.ndarray, shape (n, n_s, c), N/m (model dtype).
+        """
+        mk, qq = check_inputs(markers, q, n_markers=self.n_markers, n_tubes=self.n_tubes)
+        if self.encoding == "deflection" and reference is None:
+            assert self._model is not None  # set for this encoding in __init__
+            reference = self._model.reference(qq)
+        x = encode(mk, qq, self.encoding, check=False, reference=reference).astype(self._dtype)
+        x = (x - self._x_mean) * self._x_inv_std
+        x[np.abs(x) < 1e-30] = 0.0
+        if self.kind == "mlp":
+            h = x
+            for w, b in self._layers:
+                h = np.maximum(h @ w + b, 0.0)
+            w, b = self._out
+            z = h @ w + b
+        else:
+            d, P = self._d, self._P
+            n_c = len(self._cascades)
+            buf = np.empty((x.shape[0], d + P * (n_c - 1)), dtype=self._dtype)
+            buf[:, :d] = x
+            for k, (w1, b1, w2, b2) in enumerate(self._cascades):
+                z = np.maximum(buf[:, : d + P * k] @ w1 + b1, 0.0) @ w2 + b2
+                if k + 1 < n_c:
+                    buf[:, d + P * k : d + P * (k + 1)] = z
+        return (z * self._y_scale + self._y_mean).reshape(-1, self.n_s, self.n_components)
+
+    def predict_all(self, markers: Any, q: Any, reference: Any = None) -> np.ndarray:
         """Every output's profile, shape (n_outputs, n_s, c), N/m."""
-        zs = np.stack(self._run(self._features(markers, q), keep_all=True))
+        zs = np.stack(self._run(self._features(markers, q, reference), keep_all=True))
         return (zs * self._y_scale + self._y_mean).reshape(-1, self.n_s, self.n_components)

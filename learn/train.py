@@ -56,7 +56,7 @@ from tqdm.auto import tqdm
 from ctcr_est.errors import ConfigurationError, CtcrError, MeasurementError
 from ctcr_est.robot import Robot
 
-from .features import encode
+from .features import UnloadedReference, encode, unloaded_reference
 from .models import (
     DDCA,
     MLP,
@@ -195,6 +195,10 @@ class TrainingData:
         World-frame load vectors (N/m); needed for ``network.target_frame = "world"``.
     name : str
         A label for logs and history (e.g. ``"scenario1, 2 peaks"``).
+    unloaded : learn.features.UnloadedReference, optional
+        The unloaded markers ``p0 (n, K, 3)`` and frames ``R0 (n, K, 3, 3)`` of every sample,
+        for the ``"deflection"`` encoding. Training computes them from the robot and ``q`` when
+        absent (:meth:`with_unloaded`), so a user never has to.
     """
 
     markers: np.ndarray
@@ -202,6 +206,7 @@ class TrainingData:
     f_body: np.ndarray
     f_world: np.ndarray | None = None
     name: str = ""
+    unloaded: UnloadedReference | None = None
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
@@ -228,6 +233,32 @@ class TrainingData:
                 )
             set_(self, "f_world", fw)
         set_(self, "name", str(self.name))
+        if self.unloaded is not None:
+            if not isinstance(self.unloaded, UnloadedReference):
+                raise MeasurementError(
+                    f"unloaded must be an UnloadedReference, got {type(self.unloaded).__name__}"
+                )
+            if self.unloaded.p0.shape != mk.shape:
+                raise MeasurementError(
+                    f"unloaded.p0 must have shape {mk.shape} like markers, got "
+                    f"{self.unloaded.p0.shape}"
+                )
+
+    def with_unloaded(self, robot: Robot, kinematics: Any = None) -> TrainingData:
+        """This dataset with its unloaded reference (computed from ``robot`` if absent).
+
+        Parameters
+        ----------
+        robot : Robot
+            The robot the data come from.
+        kinematics : ctcr_est.kinematics.UnloadedKinematics, optional
+            A shared cache of unloaded shapes (one solve per distinct q).
+        """
+        if self.unloaded is not None:
+            return self
+        log.info("%s: solving the unloaded shapes of %d samples", self.name or "data", self.n)
+        ref = unloaded_reference(robot, self.q, self.n_markers, kinematics=kinematics)
+        return dataclasses.replace(self, unloaded=ref)
 
     @classmethod
     def from_dataset(
@@ -257,12 +288,18 @@ class TrainingData:
             arrays["f_world"] = np.asarray(f_world, dtype=float)
         if missing not in ("error", "drop"):
             raise ConfigurationError(f"missing must be 'error' or 'drop', got {missing!r}")
+        p0 = getattr(ds, "markers_unloaded", None)
+        R0 = getattr(ds, "frames_unloaded", None)
+        unloaded = None
+        if p0 is not None and R0 is not None:
+            unloaded = UnloadedReference(np.asarray(p0, float), np.asarray(R0, float))
         if missing == "drop" and markers.ndim == 3:
             ok = np.isfinite(markers).all(axis=(1, 2))
             if not ok.all():
                 log.info("%s: dropping %d samples with missing markers", name, int((~ok).sum()))
                 arrays = {k: v[ok] for k, v in arrays.items()}
-        return cls(**arrays, name=name)
+                unloaded = unloaded.subset(ok) if unloaded is not None else None
+        return cls(**arrays, name=name, unloaded=unloaded)
 
     @property
     def n(self) -> int:
@@ -427,6 +464,18 @@ def marker_layout_dict(layout: Mapping[str, Any] | int | None, K: int) -> dict[s
     return out
 
 
+def _with_references(
+    datasets: list[TrainingData], robot: Robot, network: NetworkOptions
+) -> list[TrainingData]:
+    """Attach the unloaded reference the ``"deflection"`` encoding needs (one cache for all)."""
+    if network.encoding != "deflection":
+        return datasets
+    from ctcr_est.kinematics import UnloadedKinematics
+
+    kin = UnloadedKinematics(robot)
+    return [ds.with_unloaded(robot, kin) for ds in datasets]
+
+
 def _split(
     ds: TrainingData, frame: str, encoding: str, frac: float, gen: torch.Generator
 ) -> _Split:
@@ -434,7 +483,7 @@ def _split(
     n_va = min(max(1, int(round(frac * n))), n - 1)
     perm = torch.randperm(n, generator=gen).numpy()
     va, tr = perm[:n_va], perm[n_va:]
-    x = encode(ds.markers, ds.q, encoding, check=False)
+    x = encode(ds.markers, ds.q, encoding, check=False, reference=ds.unloaded)
     y = ds.target(frame)
     return _Split(x[tr], y[tr], x[va], y[va], ds.name)
 
@@ -641,6 +690,7 @@ def train_ddca(
     training: TrainingOptions | None = None,
     marker_layout: Mapping[str, Any] | int | None = None,
     scenario: Mapping[str, Any] | None = None,
+    cumulative: bool = False,
 ) -> ForceModel:
     """Train a DDCA cascade (see the module docstring for the modes).
 
@@ -658,6 +708,10 @@ def train_ddca(
         Marker layout description (default ``{"K": K, "rule": "uniform"}``).
     scenario : dict, optional
         Scenario description of the data (JSON-serialisable), saved in the checkpoint.
+    cumulative : bool
+        Transfer modes only: the cascades of dataset ``k`` are trained (and accepted) on the
+        union of datasets ``1..k`` instead of dataset ``k`` alone, so a cascade for more peaks
+        does not forget the fewer-peak data (the paper's protocol is ``False``).
 
     Returns
     -------
@@ -679,6 +733,8 @@ def train_ddca(
         raise ConfigurationError(
             f"mode must be 'single', 'transfer' or 'transfer_opt', got {mode!r}"
         )
+    if not isinstance(cumulative, bool):
+        raise ConfigurationError(f"cumulative must be True or False, got {cumulative!r}")
     if mode == "single" and len(items) != 1:
         raise ConfigurationError(
             f"mode='single' takes one dataset, got {len(items)}; use 'transfer' or 'transfer_opt'"
@@ -688,6 +744,7 @@ def train_ddca(
     K, m, n_s = _common_shape(items, robot)
     layout = marker_layout_dict(marker_layout, K)
     _check_scenario(scenario)
+    items = _with_references(items, robot, network)
     with _torch_context(training) as device:
         gen = torch.Generator().manual_seed(training.seed)
         splits = [
@@ -697,6 +754,8 @@ def train_ddca(
         norm = Normalization.fit(
             np.concatenate([s.x_tr for s in splits]), np.concatenate([s.y_tr for s in splits])
         )
+        if cumulative:
+            splits = _cumulative(splits)
         dtype = network.torch_dtype
         for s in splits:
             s.to_tensors(norm, device, dtype)
@@ -719,8 +778,25 @@ def train_ddca(
         history=history,
         residual_mean=res_mean,
         residual_cov=res_cov,
-        training=_meta_training(training, mode, items),
+        training={**_meta_training(training, mode, items), "cumulative": bool(cumulative)},
     )
+
+
+def _cumulative(splits: list[_Split]) -> list[_Split]:
+    """Split ``k`` replaced by the union of splits ``0..k`` (train and validation parts)."""
+    out = []
+    for k in range(len(splits)):
+        part = splits[: k + 1]
+        out.append(
+            _Split(
+                np.concatenate([p.x_tr for p in part]),
+                np.concatenate([p.y_tr for p in part]),
+                np.concatenate([p.x_va for p in part]),
+                np.concatenate([p.y_va for p in part]),
+                splits[k].name if k == 0 else f"{splits[0].name} .. {splits[k].name}",
+            )
+        )
+    return out
 
 
 def extend_ddca(
@@ -763,6 +839,7 @@ def extend_ddca(
     network = model.network
     norm = model.norm
     round_ = 1 + max((int(h.get("round", 0)) for h in model.history), default=-1)
+    items = _with_references(items, model.robot, network)
     with _torch_context(training) as device:
         gen = torch.Generator().manual_seed(training.seed)
         splits = [
@@ -834,6 +911,7 @@ def train_mlp(
     K, m, n_s = _common_shape(items, robot)
     layout = marker_layout_dict(marker_layout, K)
     _check_scenario(scenario)
+    items = _with_references(items, robot, network)
     with _torch_context(training) as device:
         gen = torch.Generator().manual_seed(training.seed)
         splits = [

@@ -1,0 +1,174 @@
+"""Unloaded kinematics: the robot's shape at a configuration with no external load.
+
+The learned models' ``"deflection"`` encoding (:mod:`learn.features`) compares measured markers
+with the unloaded robot at the same configuration ``q``. :class:`UnloadedKinematics` gives the
+unloaded marker positions ``p0 (n, K, 3)`` (m, base frame) and material frames
+``R0 (n, K, 3, 3)`` (columns d1, d2, d3 in the base frame) at the markers' arc lengths, for a
+batch of configurations:
+
+* every distinct ``q`` is solved once with the collocation model (about 1 ms) and cached, so a
+  stream at a fixed configuration costs one solve and a dataset with one ``q`` per sample costs
+  one solve per sample;
+* missing marker arc lengths (NaN, a marker that is not exposed) give NaN rows.
+
+This module is domain-level: it calls the forward model through :func:`ctcr_est.solve_shape`,
+so :mod:`learn` can use it without importing :mod:`solvers`.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import OrderedDict
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from .configuration import Configuration
+from .errors import ConfigurationError, CtcrError, MeasurementError
+from .robot import Robot
+from .shape import Shape
+
+__all__ = ["UnloadedKinematics", "default_marker_arc_lengths"]
+
+log = logging.getLogger(__name__)
+
+
+def default_marker_arc_lengths(S: Any, K: int) -> np.ndarray:
+    """The DESIGN's default marker layout: ``K`` arc lengths evenly spaced on ``(0, S]``.
+
+    Parameters
+    ----------
+    S : float or array_like, shape (n,)
+        Robot length(s) (m).
+    K : int
+        Marker count.
+
+    Returns
+    -------
+    np.ndarray, shape (K,) for a scalar ``S``, else (n, K); m.
+    """
+    frac = np.arange(1, K + 1) / K
+    S = np.asarray(S, dtype=float)
+    return S * frac if S.ndim == 0 else S[:, None] * frac[None, :]
+
+
+class UnloadedKinematics:
+    """Cached unloaded shapes of one robot (see the module docstring).
+
+    Parameters
+    ----------
+    robot : Robot
+    mesh : dict, optional
+        Collocation options (fields of ``solvers.collocation.CollocationOptions``) for the
+        unloaded solves; default the forward model's defaults.
+    cache_size : int
+        Configurations kept (least recently used are dropped first).
+    """
+
+    def __init__(
+        self, robot: Robot, mesh: Mapping[str, Any] | None = None, cache_size: int = 4096
+    ) -> None:
+        if not isinstance(robot, Robot):
+            raise ConfigurationError(f"robot must be a Robot, got {type(robot).__name__}")
+        if isinstance(cache_size, bool) or not isinstance(cache_size, int) or cache_size < 1:
+            raise ConfigurationError(f"cache_size must be an integer >= 1, got {cache_size!r}")
+        self.robot = robot
+        self.mesh = dict(mesh or {})
+        self.cache_size = cache_size
+        self._shapes: OrderedDict[tuple[float, ...], Shape] = OrderedDict()
+
+    def shape(self, q: Configuration | Any, warm: Shape | None = None) -> Shape:
+        """The unloaded shape at ``q`` (cached).
+
+        Parameters
+        ----------
+        q : Configuration or array_like, shape (2m,)
+        warm : Shape, optional
+            A nearby solution to start Newton from (ignored when ``q`` is cached).
+
+        Raises
+        ------
+        ConfigurationError
+            ``q`` is not a valid configuration of the robot.
+        SolverError
+            The collocation solve failed (after its own fallbacks).
+        """
+        from .forward import solve_shape
+
+        q = q if isinstance(q, Configuration) else Configuration.coerce(q)
+        key = q.alpha + q.beta
+        shape = self._shapes.get(key)
+        if shape is not None:
+            self._shapes.move_to_end(key)
+            return shape
+        try:
+            shape = solve_shape(self.robot, q, None, warm=warm, **self.mesh)
+        except CtcrError:
+            if warm is None:
+                raise
+            log.debug("unloaded solve warm-started from a neighbour failed; solving cold")
+            shape = solve_shape(self.robot, q, None, **self.mesh)
+        self._shapes[key] = shape
+        if len(self._shapes) > self.cache_size:
+            self._shapes.popitem(last=False)
+        return shape
+
+    def at_markers(
+        self, q: Any, s_markers: Any = None, n_markers: int | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Unloaded marker positions and material frames for a batch of configurations.
+
+        Parameters
+        ----------
+        q : array_like, shape (n, 2m) or (2m,)
+            Configurations, alpha (rad) then beta (m).
+        s_markers : array_like, shape (n, K) or (K,), optional
+            Marker arc lengths (m); NaN for a marker that is not exposed. Default: ``n_markers``
+            evenly spaced on ``(0, S(q)]``.
+        n_markers : int, optional
+            ``K`` for the default layout (required when ``s_markers`` is None).
+
+        Returns
+        -------
+        p0 : np.ndarray, shape (n, K, 3)
+            Unloaded positions (m), NaN rows where ``s_markers`` is NaN.
+        R0 : np.ndarray, shape (n, K, 3, 3)
+            Unloaded material frames (columns d1, d2, d3), NaN where ``s_markers`` is NaN.
+        """
+        qa = np.asarray(q, dtype=float)
+        if qa.ndim == 1:
+            qa = qa[None]
+        m = self.robot.n_tubes
+        if qa.ndim != 2 or qa.shape[1] != 2 * m:
+            raise MeasurementError(f"q must have shape (n, {2 * m}), got {qa.shape}")
+        n = qa.shape[0]
+        S = self.robot.lengths[0] + qa[:, m]
+        if s_markers is None:
+            if n_markers is None or n_markers < 1:
+                raise ConfigurationError("n_markers is needed when s_markers is not given")
+            s = default_marker_arc_lengths(S, int(n_markers))
+        else:
+            s = np.asarray(s_markers, dtype=float)
+            if s.ndim == 1:
+                s = np.broadcast_to(s, (n, s.shape[0]))
+            if s.ndim != 2 or s.shape[0] != n:
+                raise MeasurementError(f"s_markers must have shape ({n}, K), got {s.shape}")
+        K = s.shape[1]
+        p0 = np.full((n, K, 3), np.nan)
+        R0 = np.full((n, K, 3, 3), np.nan)
+        keys = np.unique(qa, axis=0, return_inverse=True)
+        unique_q, inverse = keys[0], np.asarray(keys[1]).reshape(-1)
+        for u in range(unique_q.shape[0]):
+            shape = self.shape(Configuration.from_vector(unique_q[u]))
+            rows = np.flatnonzero(inverse == u)
+            su = s[rows]
+            seen = np.isfinite(su)
+            if seen.any():
+                # one interpolation per configuration (a fixed-q dataset has a single one)
+                flat, where = np.unique(su[seen], return_inverse=True)
+                pu, Ru = p0[rows], R0[rows]
+                pu[seen] = shape.position(flat)[where]
+                Ru[seen] = shape.frames(flat)[where]
+                p0[rows], R0[rows] = pu, Ru
+        return p0, R0

@@ -1,0 +1,204 @@
+"""The ``"deflection"`` encoding: unloaded kinematics, features, training, prediction paths.
+
+Physical checks use the paper robot and the collocation model; the learned models are tiny
+(few epochs, 16 hidden units): what is checked is the plumbing (the library computes the unloaded
+shape itself, every prediction path agrees), not accuracy.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+import ctcr_est as ce
+from ctcr_est.errors import ConfigurationError, MeasurementError
+from ctcr_est.kinematics import UnloadedKinematics, default_marker_arc_lengths
+from learn import (
+    NetworkOptions,
+    TrainingData,
+    TrainingOptions,
+    UnloadedReference,
+    deflection_features,
+    encode,
+    encoding_width,
+    load_checkpoint,
+    read_checkpoint_metadata,
+    save_checkpoint,
+    train_ddca,
+    unloaded_reference,
+)
+
+K = 12
+
+
+@pytest.fixture(scope="module")
+def robot() -> ce.Robot:
+    return ce.load_robot("paper_2tube")
+
+
+def _markers(robot: ce.Robot, q: ce.Configuration, loads: ce.GaussianLoads | None) -> np.ndarray:
+    shape = ce.solve_shape(robot, q, loads)
+    return shape.position(default_marker_arc_lengths(robot.length(q), K))
+
+
+def test_unloaded_markers_give_zero_and_a_known_shift_its_frame_components(robot):
+    q = np.array([0.3, 1.1, -0.02, -0.01])
+    ref = unloaded_reference(robot, q, K)
+    assert ref.p0.shape == (1, K, 3) and ref.R0.shape == (1, K, 3, 3)
+    # frames are rotations
+    RtR = np.einsum("nkji,nkjl->nkil", ref.R0, ref.R0)
+    np.testing.assert_allclose(RtR, np.broadcast_to(np.eye(3), RtR.shape), atol=1e-12)
+    np.testing.assert_allclose(deflection_features(ref.p0, ref), 0.0, atol=1e-12)
+    # 0.1 mm along d1 and 0.2 mm along d2 of every marker's own frame -> (0.1, 0.2, 0) mm
+    shifted = ref.p0 + 1e-4 * ref.R0[..., 0] + 2e-4 * ref.R0[..., 1]
+    d = deflection_features(shifted, ref).reshape(K, 3)
+    np.testing.assert_allclose(d, np.tile([0.1, 0.2, 0.0], (K, 1)), atol=1e-12)
+    x = encode(shifted, q[None], "deflection", reference=ref)
+    assert x.shape == (1, encoding_width("deflection", K, 2)) == (1, 3 * K + 4)
+    rel = q[1] - q[0]
+    np.testing.assert_allclose(x[0, 3 * K :], [np.sin(rel), np.cos(rel), q[2], q[3]])
+
+
+def test_deflection_features_are_invariant_to_a_common_rotation(robot):
+    """Rotating every tube by the same angle turns the loaded robot rigidly about z (the base
+    twist and the follower load turn with it), so the features must not change. Tolerance
+    1e-5 mm: the two collocation solves are of the same discretised equations, rotated."""
+    loads = ce.GaussianLoads(ax=[0.6, -0.3], ay=[0.2, 0.4], mu=[0.07, 0.14], c=[1000.0, 1500.0])
+    feats = []
+    for phi in (0.0, 1.3, -2.5):
+        q = ce.Configuration(alpha=(0.2 + phi, 0.9 + phi), beta=(-0.01, 0.0))
+        y = _markers(robot, q, loads)
+        x = encode(
+            y, q.as_vector(), "deflection", reference=unloaded_reference(robot, q.as_vector(), K)
+        )
+        feats.append(x[0])
+    assert np.abs(feats[0][: 3 * K]).max() > 0.05  # a visible deflection (mm)
+    np.testing.assert_allclose(feats[1], feats[0], atol=1e-5)
+    np.testing.assert_allclose(feats[2], feats[0], atol=1e-5)
+
+
+def test_numpy_and_torch_features_agree(robot):
+    rng = np.random.default_rng(3)
+    q = np.array([[0.1, 0.5, 0.0, 0.0], [1.0, 0.2, -0.03, -0.01]])
+    ref = unloaded_reference(robot, q, K)
+    mk = ref.p0 + rng.normal(0.0, 1e-3, ref.p0.shape)
+    a = encode(mk, q, "deflection", reference=ref)
+    b = encode(torch.from_numpy(mk), torch.from_numpy(q), "deflection", reference=ref)
+    np.testing.assert_allclose(b.numpy(), a, rtol=1e-12, atol=1e-12)
+
+
+def test_bad_references_are_named(robot):
+    q = np.zeros((1, 4))
+    ref = unloaded_reference(robot, q, K)
+    with pytest.raises(ConfigurationError, match="unloaded reference"):
+        encode(ref.p0, q, "deflection")
+    with pytest.raises(MeasurementError, match="unloaded reference"):
+        deflection_features(ref.p0[:, :6], ref)
+    with pytest.raises(MeasurementError, match="R0"):
+        UnloadedReference(ref.p0, ref.R0[:, :6])
+    with pytest.raises(MeasurementError, match="non-finite"):
+        deflection_features(ref.p0, UnloadedReference(np.full_like(ref.p0, np.nan), ref.R0))
+
+
+def test_kinematics_caches_and_marks_unexposed_markers(robot):
+    kin = UnloadedKinematics(robot)
+    q = np.array([[0.2, 0.4, 0.0, 0.0]] * 3)
+    s = np.tile(default_marker_arc_lengths(robot.lengths[0], K), (3, 1))
+    s[1, 4] = np.nan
+    p0, R0 = kin.at_markers(q, s_markers=s)
+    assert len(kin._shapes) == 1  # one solve for three samples at one q
+    assert np.isnan(p0[1, 4]).all() and np.isnan(R0[1, 4]).all()
+    np.testing.assert_allclose(p0[0], p0[2])
+    with pytest.raises(ConfigurationError, match="n_markers"):
+        kin.at_markers(q)
+    with pytest.raises(ConfigurationError):
+        kin.at_markers(np.array([0.0, 0.0, 0.01, 0.0]), n_markers=K)  # beta > 0
+
+
+@pytest.fixture(scope="module")
+def deflection_model(robot, tmp_path_factory):
+    ds = ce.generate_dataset(robot, "scenario3", n=40, seed=5, marker_noise=1e-4)
+    td = TrainingData.from_dataset(ds, name="s3")
+    assert td.unloaded is None  # the library computes it, the user does not
+    model = train_ddca(
+        td,
+        robot=robot,
+        network=NetworkOptions(hidden=16, encoding="deflection", max_cascades=2),
+        training=TrainingOptions(max_epochs=5, progress=False, seed=1),
+    )
+    path = save_checkpoint(model, tmp_path_factory.mktemp("ckpt") / "defl.safetensors")
+    return model, path, ds
+
+
+def test_checkpoint_records_the_encoding_and_round_trips(deflection_model):
+    model, path, ds = deflection_model
+    assert read_checkpoint_metadata(path)["network"]["encoding"] == "deflection"
+    loaded = load_checkpoint(path)
+    a = model.predict(ds.markers[:5], ds.q[:5])
+    b = loaded.predict(ds.markers[:5], ds.q[:5])
+    np.testing.assert_allclose(b, a, rtol=1e-6, atol=1e-7)
+
+
+def test_every_prediction_path_agrees(deflection_model):
+    model, path, ds = deflection_model
+    est = ce.Estimator.load(path, mode="ddca")
+    ref = model.predict(ds.markers[:8], ds.q[:8])  # torch, references from the model's cache
+    single = np.stack([est.estimate(ds.markers[i], ds.q[i]).f_body for i in range(8)])
+    fast = np.stack([model.predictor()(ds.markers[i], ds.q[i]) for i in range(8)])
+    batch = est.estimate_batch(ds.markers[:8], ds.q[:8])
+    # float32 networks: 1e-5 N/m against profiles of ~0.1-1 N/m
+    np.testing.assert_allclose(single, ref, atol=1e-5)
+    np.testing.assert_allclose(fast, ref, atol=1e-5)
+    np.testing.assert_allclose(np.stack([r.f_body for r in batch]), ref, atol=1e-5)
+    for r, s in zip(batch, (est.estimate(ds.markers[i], ds.q[i]) for i in range(8)), strict=True):
+        np.testing.assert_allclose(r.f_world, s.f_world, atol=1e-5)
+        np.testing.assert_allclose(r.s, s.s)
+
+
+def test_batch_with_missing_markers_and_one_configuration(deflection_model):
+    model, path, ds = deflection_model
+    est = ce.Estimator.load(path, mode="ddca")
+    q = ds.q[3]
+    mk = np.repeat(ds.markers[3:4], 4, axis=0) + np.random.default_rng(0).normal(0, 1e-4, (4, K, 3))
+    mk[1, 5] = np.nan
+    mk[2, [0, 7]] = np.nan
+    batch = est.estimate_batch(mk, q)
+    for i in range(4):
+        one = est.estimate(mk[i], q)
+        np.testing.assert_allclose(batch[i].f_body, one.f_body, atol=1e-5)
+        assert batch[i].extra["n_missing"] == one.extra["n_missing"]
+    assert [r.extra["n_missing"] for r in batch] == [0, 1, 2, 0]
+    bad = mk.copy()
+    bad[3, 2, 1] = np.inf
+    with pytest.raises(MeasurementError):
+        est.estimate_batch(bad, q)
+
+
+def test_tracker_runs_on_a_deflection_model(deflection_model):
+    model, path, ds = deflection_model
+    est = ce.Estimator.load(path, mode="ddca")
+    tracker = ce.ForceTracker.from_estimator(est)
+    traj = ce.MarkerTrajectory(
+        times=np.arange(5) / 100.0,
+        positions=np.repeat(ds.markers[:1], 5, axis=0),
+        labels=[f"m{k}" for k in range(K)],
+    )
+    tracked = tracker.run(traj, ds.q[0])
+    assert tracked.mean.shape == (5, 50, 2) and np.isfinite(tracked.mean).all()
+    direct = est.estimate(ds.markers[0], ds.q[0]).f_body
+    np.testing.assert_allclose(tracked.mean[-1], direct, atol=0.05 * np.abs(direct).max() + 1e-6)
+
+
+def test_training_data_validates_a_given_reference(robot):
+    q = np.zeros((3, 4))
+    ref = unloaded_reference(robot, q, K)
+    f = np.zeros((3, 50, 2))
+    td = TrainingData(ref.p0, q, f, unloaded=ref)
+    assert td.with_unloaded(robot) is td
+    with pytest.raises(MeasurementError, match="unloaded"):
+        TrainingData(ref.p0, q, f, unloaded=ref.subset(slice(0, 2)))
+    with pytest.raises(MeasurementError, match="UnloadedReference"):
+        dataclasses.replace(td, unloaded=(ref.p0, ref.R0))
