@@ -148,7 +148,39 @@ def add_evaluate(sub: argparse._SubParsersAction) -> None:
         "train with the paper's protocol (60/40 train/test split) and print the table as "
         "markdown with the paper's figures beside ours.",
     )
-    p.add_argument("--table", required=True, choices=("2", "3", "peaks7", "encodings"))
+    p.add_argument("--table", required=True, choices=("2", "3", "peaks7", "encodings", "scale"))
+    p.add_argument(
+        "--scenarios",
+        default=None,
+        metavar="S1,S2",
+        help="Table III / scale: scenarios to run (default scenario1,scenario2,scenario3)",
+    )
+    p.add_argument(
+        "--peaks", default=None, metavar="N1,N2", help="Table III / scale: peak counts (default 1,2,3)"
+    )
+    p.add_argument(
+        "--encodings",
+        default=None,
+        metavar="E1,E2",
+        help="Table III / 7 peaks: input encodings, one row group each (default deflection,raw)",
+    )
+    p.add_argument(
+        "--hybrid",
+        action="store_true",
+        help="Table III: add the hybrid row (DDCA-transfer-opt as prior, then Ipopt)",
+    )
+    p.add_argument(
+        "--save-models",
+        default=None,
+        metavar="DIR",
+        help="Table III / scale: keep every cell's model as DIR/{scenario}_N{n}_{row}.safetensors",
+    )
+    p.add_argument(
+        "--sizes",
+        default=None,
+        metavar="N1,N2",
+        help="scale: samples per dataset (default 1000,5000,20000)",
+    )
     p.add_argument(
         "--noise",
         type=float,
@@ -177,6 +209,29 @@ def _run_evaluate(args: argparse.Namespace) -> int:
 
     if args.threads < 1:
         raise ConfigurationError(f"--threads must be >= 1, got {args.threads}")
+    def names(value: str | None, option: str) -> tuple[str, ...] | None:
+        if value is None:
+            return None
+        items = tuple(v.strip() for v in value.split(",") if v.strip())
+        if not items:
+            raise ConfigurationError(f"{option}: give at least one value, got {value!r}")
+        return items
+
+    def counts(value: str | None, option: str) -> tuple[int, ...] | None:
+        items = names(value, option)
+        if items is None:
+            return None
+        try:
+            return tuple(int(v) for v in items)
+        except ValueError as err:
+            raise ConfigurationError(f"{option}: integers expected, got {value!r}") from err
+
+    encodings = names(args.encodings, "--encodings")
+    from learn import ENCODINGS
+
+    for enc in encodings or ():
+        if enc not in ENCODINGS:
+            raise ConfigurationError(f"--encodings: {enc!r} is not one of {list(ENCODINGS)}")
     table = run_table(
         args.table,
         noise=args.noise,
@@ -185,6 +240,12 @@ def _run_evaluate(args: argparse.Namespace) -> int:
         data_dir=args.data,
         training=dataclasses.replace(default_training(), num_threads=args.threads),
         progress=_progress(args),
+        scenarios=names(args.scenarios, "--scenarios"),
+        peaks=counts(args.peaks, "--peaks"),
+        encodings=encodings,
+        hybrid=True if args.hybrid else None,
+        save_models=args.save_models,
+        sizes=counts(args.sizes, "--sizes"),
     )
     md = table.to_markdown()
     print(md, end="")

@@ -13,15 +13,19 @@ Protocols (``run_table(name)``):
     Table II: error of a single-mode DDCA against the number of markers ``l`` in
     {185, 37, 18, 12, 9}, scenario 1, one peak.
 ``"3"``
-    Table III: scenarios 1-3 x peaks 1-3 x {MLP, DDCA-transfer, DDCA-transfer-opt}. The cell
-    for N peaks is a model trained on the datasets with 1..N peaks only (in that order for the
-    DDCA; their union for the MLP, whose depth is N, the cascade count of DDCA-transfer) and
-    tested on the test split of the N-peak dataset.
+    Table III: scenarios 1-3 x peaks 1-3 x {MLP, DDCA-transfer, DDCA-transfer-opt}, for the
+    headline ``"deflection"`` encoding and the paper's raw one (optionally a hybrid row). The
+    cell for N peaks is a model trained on the datasets with 1..N peaks only (in that order for
+    the DDCA; their union for the MLP, whose depth is N) and tested on the test split of the
+    N-peak dataset.
 ``"peaks7"``
     DDCA-transfer-opt over 1 -> 7 peaks in scenario 1, tested on the 7-peak test split.
 ``"encodings"``
-    Raw positions vs the frame-invariant encoding (single-mode DDCA, scenario 2, one peak),
-    tested on clean test markers and on markers shifted by a constant calibration offset.
+    Raw positions vs the frame-invariant vs the deflection encoding (single-mode DDCA,
+    scenario 2, one peak), tested on clean test markers and on markers shifted by a constant
+    calibration offset.
+``"scale"``
+    The headline DDCA-transfer-opt cells of Table III with 1k / 5k / 20k samples per dataset.
 
 Other public functions: :func:`train_model` (``ctcr-est train``), :func:`train_from_config`
 (``ctcr-est train --config``), :func:`evaluate_model`, :func:`load_recorded`,
@@ -85,7 +89,7 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-TABLES: tuple[str, ...] = ("2", "3", "peaks7", "encodings")
+TABLES: tuple[str, ...] = ("2", "3", "peaks7", "encodings", "scale")
 """Names accepted by :func:`run_table` (``ctcr-est evaluate --table``)."""
 
 PAPER: dict[str, Any] = {
@@ -531,20 +535,114 @@ def table_markers(
     )
 
 
-def _ddca_cell(
-    datasets: list[Any], tests: Any, robot: Robot, mode: str, network: Any, training: Any
-) -> tuple[float, float, int, dict[str, Any]]:
-    from learn import train_ddca
+HEADLINE_ENCODING = "deflection"
+"""The learned models' input encoding of our headline rows (``learn.features``)."""
+
+METHOD_SLUGS = {"MLP": "mlp", "DDCA-transfer": "ddca-transfer", "DDCA-transfer-opt": "ddca-transfer-opt"}
+"""File-name form of each Table III method (``--save-models``)."""
+
+
+def _cumulative(encoding: str) -> bool:
+    """Whether the DDCA rows of ``encoding`` train each dataset's cascades on the union so far.
+
+    The headline rows do (our protocol, see docs/results.md); the comparison rows keep the
+    paper's protocol (each cascade sees its own dataset only).
+    """
+    return encoding == HEADLINE_ENCODING
+
+
+def _row_name(scenario: str, method: str, encoding: str) -> str:
+    suffix = "" if encoding == HEADLINE_ENCODING else f" ({encoding})"
+    return f"{Path(scenario).stem} {method}{suffix}"
+
+
+def model_file(scenario: str, n_peaks: int, method: str, encoding: str) -> str:
+    """``{scenario}_N{n}_{row}.safetensors``: ``row`` the method's slug, ``-raw`` (etc.) for the
+    comparison encodings."""
+    slug = METHOD_SLUGS.get(method, method.lower())
+    suffix = "" if encoding == HEADLINE_ENCODING else f"-{encoding}"
+    return f"{Path(scenario).stem}_N{n_peaks}_{slug}{suffix}.safetensors"
+
+
+def _train_cell(
+    method: str,
+    trains: list[Any],
+    robot: Robot,
+    n_peaks: int,
+    network: Any,
+    training: Any,
+    scenario: Mapping[str, Any],
+) -> tuple[Any, dict[str, Any]]:
+    """One Table III model (MLP on the union, or a DDCA transfer protocol) and its info."""
+    from learn import train_ddca, train_mlp
 
     t1 = time.perf_counter()
-    model = train_ddca(datasets, robot=robot, mode=mode, network=network, training=training)
-    err, sem, per = test_error(model, tests)
-    info = {
-        "cascades": model.n_cascades,
-        "cascades_per_dataset": _cascades_per_dataset(model),
-        "train_s": time.perf_counter() - t1,
-    }
-    return err, sem, per.shape[0], info
+    if method == "MLP":
+        model = train_mlp(
+            trains, robot=robot, depth=n_peaks, network=network, training=training,
+            scenario=scenario,
+        )  # fmt: skip
+        info: dict[str, Any] = {"depth": n_peaks}
+    else:
+        cumulative = _cumulative(network.encoding)
+        model = train_ddca(
+            trains, robot=robot, mode="transfer" if method == "DDCA-transfer" else "transfer_opt",
+            network=network, training=training, scenario=scenario, cumulative=cumulative,
+        )  # fmt: skip
+        info = {
+            "cascades": model.n_cascades,
+            "cascades_per_dataset": _cascades_per_dataset(model),
+            "cumulative": cumulative,
+        }
+    info["train_s"] = time.perf_counter() - t1
+    return model, info
+
+
+def hybrid_test_error(
+    model: Any, ds: Any, n_loads: int, noise: float
+) -> tuple[float, float, np.ndarray, dict[str, Any]]:
+    """The hybrid estimator (``model`` as warm start and prior, then Ipopt) on a test split.
+
+    Parameters
+    ----------
+    model : learn.ForceModel
+    ds : TrainingData or Dataset
+        ``markers (n, K, 3)`` m, ``q (n, 2m)``, ``f_body (n, 50, 2)`` N/m.
+    n_loads : int
+        Gaussians of the refinement (the test split's peak count).
+    noise : float
+        The markers' noise (m); 0 weights the misfit at the model-error level, 1 um.
+
+    Returns
+    -------
+    mean, sem : float
+        Mean profile error (N/m) and its standard error.
+    per_sample : ndarray, shape (n,)
+    info : dict
+        ``fallbacks`` (estimates that kept the DDCA profile), ``median_ms``.
+    """
+    from .estimator import Estimator, EstimatorOptions
+
+    directions = "d1" if not np.any(np.asarray(ds.f_body)[..., 1]) else "d1d2"
+    sigma = noise if noise > 0 else 1e-6
+    from solvers.inverse import InverseOptions
+
+    est = Estimator(
+        model.robot, "hybrid", model=model,
+        options=EstimatorOptions(n_loads=n_loads, marker_noise=sigma, max_loads=max(3, n_loads)),
+        inverse_options=InverseOptions(marker_noise=sigma, directions=directions, ipopt_tol=1e-6,
+                                       max_iter=50),
+    )  # fmt: skip
+    per, times, fallbacks = [], [], 0
+    for i in range(len(ds.q)):
+        r = est.estimate(np.asarray(ds.markers[i]), np.asarray(ds.q[i]))
+        per.append(float(profile_error(r.f_body, np.asarray(ds.f_body[i]))))
+        times.append(r.elapsed_s)
+        fallbacks += int(not r.converged)
+    arr = np.asarray(per)
+    sem = float(arr.std(ddof=1) / math.sqrt(len(arr))) if len(arr) > 1 else float("nan")
+    info = {"fallbacks": fallbacks, "median_ms": 1e3 * float(np.median(times)), "n_loads": n_loads}
+    return float(arr.mean()), sem, arr, info
 
 
 def table_scenarios(
@@ -552,6 +650,9 @@ def table_scenarios(
     scenarios: Sequence[str] = ("scenario1", "scenario2", "scenario3"),
     peaks: Sequence[int] = (1, 2, 3),
     methods: Sequence[str] = ("MLP", "DDCA-transfer", "DDCA-transfer-opt"),
+    encodings: Sequence[str] = (HEADLINE_ENCODING, "raw"),
+    hybrid: bool = False,
+    save_models: str | os.PathLike[str] | None = None,
     noise: float = 0.0,
     n: int = 1000,
     workers: int = 1,
@@ -560,12 +661,15 @@ def table_scenarios(
     training: Any = None,
     progress: bool = False,
 ) -> ResultTable:
-    """Table III: scenarios x peak counts x {MLP, DDCA-transfer, DDCA-transfer-opt}.
+    """Table III: scenarios x peak counts x {MLP, DDCA-transfer, DDCA-transfer-opt} x encodings.
 
     The cell for ``N`` peaks is a model trained from scratch on the training splits of the
     datasets with 1..N peaks (DDCA: in that order, :func:`learn.train_ddca` with
     ``mode="transfer"`` or ``"transfer_opt"``; MLP: their union, depth N, as the paper's
-    "layer depth equal to the force peaks") and tested on the N-peak test split.
+    "layer depth equal to the force peaks") and tested on the N-peak test split. Rows of the
+    headline encoding (:data:`HEADLINE_ENCODING`) train each dataset's cascades on the union of
+    the datasets so far (``cumulative=True``); the rows of other encodings (named
+    ``"<scenario> <method> (<encoding>)"``) keep the paper's protocol.
 
     Parameters
     ----------
@@ -574,24 +678,43 @@ def table_scenarios(
         Peak counts (ascending); every count up to ``max(peaks)`` is generated.
     methods : sequence of str
         Any of "MLP", "DDCA-transfer", "DDCA-transfer-opt".
+    encodings : sequence of str
+        Input encodings, one row group each (the first is usually the headline one).
+    hybrid : bool
+        Add a row ``"<scenario> hybrid"``: the headline DDCA-transfer-opt as warm start and prior
+        of Ipopt (N Gaussians, the test split's peak count), on the same test split.
+    save_models : path, optional
+        Keep every cell's model as ``DIR/{scenario}_N{n}_{row}.safetensors``
+        (:func:`model_file`), loadable with :meth:`ctcr_est.Estimator.load`.
     noise, n, workers, data_dir, network, training, progress
         As in :func:`table_markers`.
 
     Returns
     -------
     ResultTable
-        Rows ``"<scenario> <method>"``, columns ``"N = 1"`` ...
+        Rows ``"<scenario> <method>[ (<encoding>)]"``, columns ``"N = 1"`` ...
     """
-    from learn import train_mlp
+    from learn import save_checkpoint
 
     t0 = time.perf_counter()
-    bad = sorted(set(methods) - {"MLP", "DDCA-transfer", "DDCA-transfer-opt"})
+    bad = sorted(set(methods) - set(METHOD_SLUGS))
     if bad:
-        raise ConfigurationError(f"methods: unknown {bad}")
+        raise ConfigurationError(f"methods: unknown {bad}; known: {list(METHOD_SLUGS)}")
+    if not encodings:
+        raise ConfigurationError("encodings: name at least one")
+    if hybrid and "DDCA-transfer-opt" not in methods:
+        raise ConfigurationError("hybrid: needs the DDCA-transfer-opt row (its prior)")
+    if sorted(set(peaks)) != list(peaks) or not peaks or min(peaks) < 1:
+        raise ConfigurationError(f"peaks must be ascending counts >= 1, got {list(peaks)}")
     network, training = _options(network, training, False)
     robot = load_robot("paper_2tube")
+    out_dir = Path(save_models) if save_models is not None else None
+    if out_dir is not None:
+        out_dir.mkdir(parents=True, exist_ok=True)
     cells = []
-    bar = _bar(len(scenarios) * len(peaks) * len(methods), "table III", progress)
+    n_cells = len(scenarios) * len(peaks) * (len(methods) * len(encodings) + int(hybrid))
+    bar = _bar(n_cells, "table III", progress)
+    rows: list[str] = []
     for sc in scenarios:
         splits = {}
         for N in range(1, max(peaks) + 1):
@@ -599,35 +722,39 @@ def table_scenarios(
             tr, te = ds.split(0.6, seed=0)
             splits[N] = (_td(tr, f"{sc} N={N}"), _td(te, f"{sc} N={N} test"))
         paper = PAPER["table3"].get(Path(sc).stem, {})
+        for enc in encodings:
+            rows += [_row_name(sc, m, enc) for m in methods]
+        if hybrid:
+            rows.append(f"{Path(sc).stem} hybrid")
         for N in peaks:
             trains = [splits[k][0] for k in range(1, N + 1)]
             test = splits[N][1]
-            for method in methods:
-                if method == "MLP":
-                    t1 = time.perf_counter()
-                    model = train_mlp(
-                        trains, robot=robot, depth=N, network=network, training=training
-                    )
+            description = {"scenario": Path(sc).stem, "n_peaks": list(range(1, N + 1)),
+                           "n": n, "noise": noise}  # fmt: skip
+            for enc in encodings:
+                net = dataclasses.replace(network, encoding=enc)
+                for method in methods:
+                    model, info = _train_cell(method, trains, robot, N, net, training, description)
                     err, sem, per = test_error(model, test)
-                    info = {"depth": N, "train_s": time.perf_counter() - t1}
-                    n_test = per.shape[0]
-                else:
-                    mode = "transfer" if method == "DDCA-transfer" else "transfer_opt"
-                    err, sem, n_test, info = _ddca_cell(
-                        trains, test, robot, mode, network, training
-                    )
-                ref = paper.get(method)
+                    ref = paper.get(method) if enc == HEADLINE_ENCODING or enc == "raw" else None
+                    cells.append(
+                        Cell(_row_name(sc, method, enc), f"N = {N}", err, sem, per.shape[0],
+                             None if ref is None else ref[N - 1], info)
+                    )  # fmt: skip
+                    if out_dir is not None:
+                        save_checkpoint(model, out_dir / model_file(sc, N, method, enc))
+                    if hybrid and enc == HEADLINE_ENCODING and method == "DDCA-transfer-opt":
+                        prior_model = model
+                    bar.update(1)
+            if hybrid:
+                t1 = time.perf_counter()
+                err, sem, per, info = hybrid_test_error(prior_model, test, N, noise)
+                info["test_s"] = time.perf_counter() - t1
+                ref = paper.get("DDCA-transfer-opt")
                 cells.append(
-                    Cell(
-                        f"{Path(sc).stem} {method}",
-                        f"N = {N}",
-                        err,
-                        sem,
-                        n_test,
-                        None if ref is None else ref[N - 1],
-                        info,
-                    )
-                )
+                    Cell(f"{Path(sc).stem} hybrid", f"N = {N}", err, sem, per.shape[0],
+                         None if ref is None else ref[N - 1], info)
+                )  # fmt: skip
                 bar.update(1)
     bar.close()
     caption = (
@@ -637,23 +764,35 @@ def table_scenarios(
         "DDCA-transfer-opt: cascades per dataset until the validation error improves by less "
         f"than {network.cascade_tol} N/m (at most {network.max_cascades}); MLP: the union of the "
         f"1..N-peak training splits, N hidden layers (the paper's 'layer depth equal to the force "
-        f"peaks', the cascade count of DDCA-transfer). Hidden {network.hidden}, raw encoding, "
-        "forces along d1, 12 markers evenly spaced on (0, S] (so none is missing in scenario 3)."
-    )
+        f"peaks'). Hidden {network.hidden}. Rows without a suffix: the {HEADLINE_ENCODING!r} "
+        "encoding, each dataset's cascades trained on the union of the datasets so far; rows "
+        "with '(raw)' etc.: that encoding with the paper's protocol (each cascade on its own "
+        "dataset). Forces along d1, 12 markers evenly spaced on (0, S] (none missing in "
+        "scenario 3)."
+        + (" 'hybrid': the headline DDCA-transfer-opt as warm start and prior of Ipopt with N "
+           "Gaussians (the test split's peak count), the paper's figure for DDCA-transfer-opt "
+           "beside it." if hybrid else "")
+    )  # fmt: skip
     return ResultTable(
         "3",
         "Table III: scenarios 1-3, 1-3 peaks",
         caption,
-        tuple(f"{Path(sc).stem} {m}" for sc in scenarios for m in methods),
+        tuple(rows),
         tuple(f"N = {N}" for N in peaks),
         tuple(cells),
-        _settings(noise, n, {"network": network.to_dict(), "training": training.to_dict()}, t0),
-    )
+        _settings(
+            noise, n,
+            {"network": network.to_dict(), "training": training.to_dict(),
+             "encodings": list(encodings), "hybrid": hybrid},
+            t0,
+        ),
+    )  # fmt: skip
 
 
 def table_peaks7(
     *,
     max_peaks: int = 7,
+    encodings: Sequence[str] = (HEADLINE_ENCODING, "raw"),
     noise: float = 0.0,
     n: int = 1000,
     workers: int = 1,
@@ -664,11 +803,14 @@ def table_peaks7(
 ) -> ResultTable:
     """The 7-peak experiment: DDCA-transfer-opt over 1 -> 7 peaks in scenario 1.
 
+    One row per encoding (the headline one with each dataset's cascades trained on the union of
+    the datasets so far, the others with the paper's protocol).
+
     Returns
     -------
     ResultTable
-        One cell: the error on the ``max_peaks``-peak test split (paper: 0.097 N/m); the info
-        holds the error on every earlier peak count's test split too.
+        One cell per encoding: the error on the ``max_peaks``-peak test split (paper: 0.097
+        N/m); the info holds the error on every earlier peak count's test split too.
     """
     from learn import train_ddca
 
@@ -676,7 +818,7 @@ def table_peaks7(
     network, training = _options(network, training, False)
     robot = load_robot("paper_2tube")
     trains, tests = [], []
-    bar = _bar(max_peaks + 1, "7 peaks", progress)
+    bar = _bar(max_peaks + len(encodings), "7 peaks", progress)
     for N in range(1, max_peaks + 1):
         ds = dataset_for(
             DatasetSpec("scenario1", N, n, noise, _seed("scenario1", N)), robot, data_dir, workers
@@ -685,39 +827,114 @@ def table_peaks7(
         trains.append(_td(tr, f"scenario1 N={N}"))
         tests.append(_td(te, f"scenario1 N={N} test"))
         bar.update(1)
-    t1 = time.perf_counter()
-    model = train_ddca(trains, robot=robot, mode="transfer_opt", network=network, training=training)
-    bar.update(1)
+    cells = []
+    rows = []
+    for enc in encodings:
+        t1 = time.perf_counter()
+        model = train_ddca(
+            trains, robot=robot, mode="transfer_opt", training=training,
+            network=dataclasses.replace(network, encoding=enc), cumulative=_cumulative(enc),
+        )  # fmt: skip
+        bar.update(1)
+        err, sem, per = test_error(model, tests[-1])
+        per_peak = {f"N = {k + 1}": test_error(model, t)[0] for k, t in enumerate(tests)}
+        row = "DDCA-transfer-opt" + ("" if enc == HEADLINE_ENCODING else f" ({enc})")
+        rows.append(row)
+        cells.append(
+            Cell(
+                row,
+                f"N = {max_peaks}",
+                err,
+                sem,
+                per.shape[0],
+                PAPER["peaks7"] if max_peaks == 7 else None,
+                {
+                    "cascades": model.n_cascades,
+                    "cascades_per_dataset": _cascades_per_dataset(model),
+                    "cumulative": _cumulative(enc),
+                    "train_s": time.perf_counter() - t1,
+                    "error_per_peak_count": per_peak,
+                },
+            )
+        )
     bar.close()
-    err, sem, per = test_error(model, tests[-1])
-    per_peak = {f"N = {k + 1}": test_error(model, t)[0] for k, t in enumerate(tests)}
-    cell = Cell(
-        "DDCA-transfer-opt",
-        f"N = {max_peaks}",
-        err,
-        sem,
-        per.shape[0],
-        PAPER["peaks7"] if max_peaks == 7 else None,
-        {
-            "cascades": model.n_cascades,
-            "cascades_per_dataset": _cascades_per_dataset(model),
-            "train_s": time.perf_counter() - t1,
-            "error_per_peak_count": per_peak,
-        },
-    )
+    counts = "; ".join(f"{c.row}: {c.info['cascades_per_dataset']}" for c in cells)
     caption = (
         f"Protocol: scenario 1, datasets with 1..{max_peaks} peaks of {n} samples, split 60/40; "
         f"one DDCA-transfer-opt trained over 1 -> {max_peaks} peaks, tested on the "
-        f"{max_peaks}-peak test split. Cascades per dataset: {cell.info['cascades_per_dataset']}."
+        f"{max_peaks}-peak test split; the row without a suffix uses the {HEADLINE_ENCODING!r} "
+        "encoding with each dataset's cascades trained on the union so far, '(raw)' the "
+        f"paper's encoding and protocol. Cascades per dataset: {counts}."
     )
     return ResultTable(
         "peaks7",
         f"{max_peaks}-peak experiment (scenario 1)",
         caption,
-        ("DDCA-transfer-opt",),
+        tuple(rows),
         (f"N = {max_peaks}",),
-        (cell,),
-        _settings(noise, n, {"network": network.to_dict(), "training": training.to_dict()}, t0),
+        tuple(cells),
+        _settings(noise, n, {"network": network.to_dict(), "training": training.to_dict(),
+                             "encodings": list(encodings)}, t0),  # fmt: skip
+    )
+
+
+def table_scale(
+    *,
+    sizes: Sequence[int] = (1000, 5000, 20000),
+    scenarios: Sequence[str] = ("scenario1", "scenario2", "scenario3"),
+    peaks: Sequence[int] = (1, 2, 3),
+    noise: float = 0.0,
+    n: int = 1000,
+    workers: int = 1,
+    data_dir: str | os.PathLike[str] | None = None,
+    network: Any = None,
+    training: Any = None,
+    progress: bool = False,
+    save_models: str | os.PathLike[str] | None = None,
+) -> ResultTable:
+    """Data scale: the headline DDCA-transfer-opt cells of Table III with more samples.
+
+    For every size, the datasets hold ``size`` samples (split 60/40 as in Table III; the size
+    ``n`` argument is ignored); same seeds as Table III, so the 1000-sample row is its
+    DDCA-transfer-opt row. The paper's (1000-sample) figure stands beside every cell.
+
+    Returns
+    -------
+    ResultTable
+        Rows ``"<scenario> n = <size>"``, columns ``"N = 1"`` ...
+    """
+    t0 = time.perf_counter()
+    if not sizes or any(isinstance(v, bool) or not isinstance(v, int) or v < 10 for v in sizes):
+        raise ConfigurationError(f"sizes must be integers >= 10, got {list(sizes)}")
+    cells, rows = [], []
+    for sc in scenarios:
+        for size in sizes:
+            sub = table_scenarios(
+                scenarios=(sc,), peaks=peaks, methods=("DDCA-transfer-opt",),
+                encodings=(HEADLINE_ENCODING,), noise=noise, n=size, workers=workers,
+                data_dir=data_dir, network=network, training=training, progress=progress,
+                save_models=None if save_models is None else Path(save_models) / f"n{size}",
+            )  # fmt: skip
+            row = f"{Path(sc).stem} n = {size}"
+            rows.append(row)
+            for c in sub.cells:
+                cells.append(dataclasses.replace(c, row=row, info={**c.info, "n": size}))
+    network, training = _options(network, training, False)
+    caption = (
+        "Data scale: the headline DDCA-transfer-opt of Table III (the "
+        f"{HEADLINE_ENCODING!r} encoding, cascades on the union of the datasets so far) with "
+        f"{', '.join(str(v) for v in sizes)} samples per dataset, split 60/40, same seeds; the "
+        "paper's 1000-sample figure in parentheses."
+    )
+    return ResultTable(
+        "scale",
+        "Data scale: DDCA-transfer-opt against samples per dataset",
+        caption,
+        tuple(rows),
+        tuple(f"N = {N}" for N in peaks),
+        tuple(cells),
+        _settings(noise, int(max(sizes)), {"sizes": list(sizes), "network": network.to_dict(),
+                                           "training": training.to_dict()}, t0),  # fmt: skip
     )
 
 
@@ -732,7 +949,7 @@ def table_encodings(
     training: Any = None,
     progress: bool = False,
 ) -> ResultTable:
-    """Raw vs frame-invariant encoding, with and without a calibration offset on the test markers.
+    """Raw vs frame-invariant vs deflection encoding, with and without a calibration offset.
 
     Single-mode DDCA, scenario 2, one peak; the offset (m, base frame) is added to every test
     marker (training data stay clean of it).
@@ -740,7 +957,7 @@ def table_encodings(
     Returns
     -------
     ResultTable
-        Rows "raw", "invariant"; columns "test as recorded", "test + offset".
+        Rows "raw", "invariant", "deflection"; columns "test as recorded", "test + offset".
     """
     from learn import train_ddca
 
@@ -757,8 +974,8 @@ def table_encodings(
     shifted = dataclasses.replace(te, markers=te.markers + off)
     cells = []
     cols = ("test as recorded", f"test + {np.linalg.norm(off) * 1e3:g} mm offset")
-    bar = _bar(2, "encodings", progress)
-    for enc in ("raw", "invariant"):
+    bar = _bar(3, "encodings", progress)
+    for enc in ("raw", "invariant", HEADLINE_ENCODING):
         t1 = time.perf_counter()
         net = dataclasses.replace(network, encoding=enc)
         model = train_ddca(
@@ -783,9 +1000,9 @@ def table_encodings(
     )
     return ResultTable(
         "encodings",
-        "Input encodings: raw positions vs frame-invariant features",
+        "Input encodings: raw positions, frame-invariant features, deflections",
         caption,
-        ("raw", "invariant"),
+        ("raw", "invariant", HEADLINE_ENCODING),
         cols,
         tuple(cells),
         _settings(
@@ -811,12 +1028,13 @@ def run_table(
     network: Any = None,
     training: Any = None,
     progress: bool = False,
+    **options: Any,
 ) -> ResultTable:
     """Run the protocol ``name`` (one of :data:`TABLES`); see the module docstring.
 
     Parameters
     ----------
-    name : {"2", "3", "peaks7", "encodings"}
+    name : {"2", "3", "peaks7", "encodings", "scale"}
     noise : float
         Marker noise standard deviation (m) of every dataset (0.1 mm: ``1e-4``).
     n : int
@@ -829,19 +1047,33 @@ def run_table(
         Defaults: the paper's (hidden 480, Table I), one torch thread.
     progress : bool
         tqdm bars on stderr.
+    **options
+        Further keyword arguments of the table's function (e.g. ``scenarios``, ``peaks``,
+        ``encodings``, ``hybrid``, ``save_models`` for Table III, ``sizes`` for ``"scale"``);
+        one it does not take raises :class:`ConfigurationError`.
 
     Returns
     -------
     ResultTable
     """
+    import inspect
+
     funcs: dict[str, Callable[..., ResultTable]] = {
         "2": table_markers,
         "3": table_scenarios,
         "peaks7": table_peaks7,
         "encodings": table_encodings,
+        "scale": table_scale,
     }
     if name not in funcs:
         raise ConfigurationError(f"table must be one of {TABLES}, got {name!r}")
+    accepted = set(inspect.signature(funcs[name]).parameters)
+    unknown = sorted(k for k, v in options.items() if v is not None and k not in accepted)
+    if unknown:
+        raise ConfigurationError(
+            f"table {name!r} does not take {unknown}; it takes {sorted(accepted)}"
+        )
+    extra = {k: v for k, v in options.items() if v is not None}
     if not (isinstance(noise, (int, float)) and math.isfinite(noise) and noise >= 0):
         raise ConfigurationError(f"noise must be >= 0 m, got {noise!r}")
     if isinstance(n, bool) or not isinstance(n, int) or n < 10:
@@ -854,6 +1086,7 @@ def run_table(
         network=network,
         training=training,
         progress=progress,
+        **extra,
     )
 
 

@@ -43,7 +43,7 @@ from ctcr_est._io import atomic_write_bytes
 from ctcr_est.errors import CheckpointMismatchError, ConfigurationError, CtcrError, DataFileError
 from ctcr_est.robot import Robot
 
-from .models import DDCA, MLP, Cascade, ForceModel, NetworkOptions, Normalization
+from .models import DDCA, MLP, Cascade, ForceModel, LinearCascade, NetworkOptions, Normalization
 
 __all__ = [
     "FORMAT",
@@ -91,6 +91,8 @@ def _architecture(model: ForceModel) -> dict[str, Any]:
     }
     if isinstance(net, DDCA):
         arch["n_cascades"] = net.n_cascades
+        if net.linear is not None:
+            arch["linear_cascade"] = {"n_geo": net.linear.n_geo, "n_features": net.linear.n_features}
         layers = [c.hidden for c in net.cascades if isinstance(c, Cascade)]
         arch["hidden_sizes"] = [lin.out_features for lin in layers]
         arch["cascade_inputs"] = [lin.in_features for lin in layers]
@@ -362,8 +364,11 @@ def _build(arch: Mapping[str, Any], network: NetworkOptions) -> DDCA | MLP:
     hidden = [int(h) for h in arch["hidden_sizes"]]
     if arch["kind"] == "ddca":
         net = DDCA(d, P, network.hidden)
-        for k, h in enumerate(hidden):
-            c = Cascade(net.cascade_input_width(k), h, P).to(dtype)
+        linear = arch.get("linear_cascade")
+        if linear is not None:
+            net.append(LinearCascade(d, int(linear["n_geo"]), P).to(dtype))
+        for h in hidden:
+            c = Cascade(net.cascade_input_width(net.n_cascades), h, P).to(dtype)
             net.append(c)
         return net.to(dtype)
     if arch["kind"] == "mlp":

@@ -52,6 +52,7 @@ __all__ = [
     "DDCA",
     "MLP",
     "Cascade",
+    "LinearCascade",
     "ForceModel",
     "Normalization",
     "NetworkOptions",
@@ -137,6 +138,12 @@ class NetworkOptions:
         The most cascades trained per dataset in ``"single"`` and ``"transfer_opt"`` modes.
     dtype : {"float32", "float64"}
         Parameter dtype.
+    linear_cascade : bool
+        DDCA only: start with a closed-form :class:`LinearCascade` (ridge regression on the
+        standardised input and its marker x configuration products, on every training dataset,
+        its penalty chosen on the validation splits); the shallow ReLU cascades then learn what
+        is not linear. The load-to-deflection map of a CTCR is nearly linear for moderate loads,
+        which a ReLU network learns only slowly from a few hundred samples.
     """
 
     hidden: int = 480
@@ -145,6 +152,7 @@ class NetworkOptions:
     cascade_tol: float = 0.01
     max_cascades: int = 8
     dtype: Literal["float32", "float64"] = "float32"
+    linear_cascade: bool = False
 
     def __post_init__(self) -> None:
         check_option_types(self, "network")
@@ -210,6 +218,51 @@ class Cascade(nn.Module):
         glorot_init_(self.out, generator)
 
 
+class LinearCascade(nn.Module):
+    """A closed-form first learner: ``z = W [x, vec(x_geo x_q^T)] + b``.
+
+    The standardised input ``x (batch, d)`` splits into its geometry part ``x_geo`` (the first
+    ``n_geo`` entries: the marker features) and its configuration part ``x_q`` (the rest). The
+    features are ``x`` and every product ``x_geo[i] * x_q[j]``, so the learner is linear in the
+    markers with a map that varies linearly with the configuration encoding. Fitted by ridge
+    regression (:func:`learn.train.fit_linear_cascade`), never by gradient steps.
+
+    Parameters
+    ----------
+    n_inputs : int
+        ``d``.
+    n_geo : int
+        Geometry entries of the input, ``0 <= n_geo <= d``.
+    n_outputs : int
+        ``P``.
+    """
+
+    def __init__(self, n_inputs: int, n_geo: int, n_outputs: int) -> None:
+        super().__init__()
+        if not 0 <= n_geo <= n_inputs:
+            raise ConfigurationError(f"n_geo must be in [0, {n_inputs}], got {n_geo}")
+        self.n_inputs = int(n_inputs)
+        self.n_geo = int(n_geo)
+        self.n_features = self.n_inputs + self.n_geo * (self.n_inputs - self.n_geo)
+        self.out = nn.Linear(self.n_features, n_outputs)
+
+    def features(self, x: torch.Tensor) -> torch.Tensor:
+        """``x (batch, d) -> (batch, n_features)``."""
+        g, q = x[:, : self.n_geo], x[:, self.n_geo :]
+        return torch.cat([x, (g[:, :, None] * q[:, None, :]).reshape(x.shape[0], -1)], dim=-1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """``x (batch, d) -> (batch, P)``."""
+        return self.out(self.features(x))
+
+
+def _input_width(cascade: nn.Module) -> int:
+    if isinstance(cascade, LinearCascade):
+        return cascade.n_inputs
+    assert isinstance(cascade, Cascade)  # internal invariant: only learners are appended
+    return cascade.hidden.in_features
+
+
 class DDCA(nn.Module):
     """Deep direct cascade architecture: a growing list of frozen shallow learners.
 
@@ -248,24 +301,35 @@ class DDCA(nn.Module):
             c = c.to(device=p.device, dtype=p.dtype)
         return c
 
-    def append(self, cascade: Cascade) -> None:
-        """Append a trained cascade and freeze it (``requires_grad = False``)."""
+    def append(self, cascade: Cascade | LinearCascade) -> None:
+        """Append a trained cascade and freeze it (``requires_grad = False``).
+
+        A :class:`LinearCascade` may only come first.
+        """
         expected = self.cascade_input_width(self.n_cascades)
-        if cascade.hidden.in_features != expected or cascade.out.out_features != self.n_outputs:
+        if isinstance(cascade, LinearCascade) and self.n_cascades:
+            raise ConfigurationError("a linear cascade can only be the first cascade")
+        width = _input_width(cascade)
+        if width != expected or cascade.out.out_features != self.n_outputs:
             raise ConfigurationError(
                 f"cascade {self.n_cascades} must map {expected} -> {self.n_outputs}, got "
-                f"{cascade.hidden.in_features} -> {cascade.out.out_features}"
+                f"{width} -> {cascade.out.out_features}"
             )
         for p in cascade.parameters():
             p.requires_grad_(False)
         self.cascades.append(cascade)
 
-    def pop(self) -> Cascade:
+    def pop(self) -> nn.Module:
         """Remove and return the last cascade."""
         c = self.cascades[-1]
         del self.cascades[-1]
-        assert isinstance(c, Cascade)  # only Cascades are appended
         return c
+
+    @property
+    def linear(self) -> LinearCascade | None:
+        """The closed-form first cascade, if the DDCA has one."""
+        first = self.cascades[0] if self.cascades else None
+        return first if isinstance(first, LinearCascade) else None
 
     def cascade_inputs(self, x: torch.Tensor, n: int | None = None) -> torch.Tensor:
         """The input of cascade ``n`` (default: the next one): ``(x, z_1, ..., z_n)`` concatenated."""
@@ -643,9 +707,13 @@ class Predictor:
         net = model.net
         self._cascades: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
         self._layers: list[tuple[np.ndarray, np.ndarray]] = []
+        self._linear: tuple[int, np.ndarray, np.ndarray] | None = None
         if isinstance(net, DDCA):
             self.kind = "ddca"
             for c in net.cascades:
+                if isinstance(c, LinearCascade):
+                    self._linear = (c.n_geo, arr(c.out.weight.T), arr(c.out.bias))
+                    continue
                 assert isinstance(c, Cascade)
                 w1, b1 = arr(c.hidden.weight.T), arr(c.hidden.bias)
                 self._cascades.append((w1, b1, arr(c.out.weight.T), arr(c.out.bias)))
@@ -655,7 +723,8 @@ class Predictor:
                 assert isinstance(lin, nn.Linear)
                 self._layers.append((arr(lin.weight.T), arr(lin.bias)))
             self._out = (arr(net.out.weight.T), arr(net.out.bias))
-        self.n_outputs = len(self._cascades) if self.kind == "ddca" else 1
+        n_linear = int(self._linear is not None)
+        self.n_outputs = len(self._cascades) + n_linear if self.kind == "ddca" else 1
         self._model = model if self.encoding == "deflection" else None
         self._references: dict[tuple[float, ...], tuple[np.ndarray, np.ndarray]] = {}
 
@@ -717,11 +786,21 @@ class Predictor:
             w, b = self._out
             return [h @ w + b]
         d, P = self._d, self._P
-        n = len(self._cascades)
+        n = self.n_outputs
         buf = np.empty(d + P * (n - 1), dtype=self._dtype)
         buf[:d] = x
         outs = []
-        for k, (w1, b1, w2, b2) in enumerate(self._cascades):
+        k0 = 0
+        if self._linear is not None:
+            ng, w, b = self._linear
+            z = np.concatenate([x, np.outer(x[:ng], x[ng:]).reshape(-1)]) @ w + b
+            if n > 1:
+                buf[d : d + P] = z
+            if keep_all or n == 1:
+                outs.append(z)
+            k0 = 1
+        for j, (w1, b1, w2, b2) in enumerate(self._cascades):
+            k = j + k0
             h = np.maximum(buf[: d + P * k] @ w1 + b1, 0.0)
             z = h @ w2 + b2
             if k + 1 < n:
@@ -784,10 +863,19 @@ class Predictor:
             z = h @ w + b
         else:
             d, P = self._d, self._P
-            n_c = len(self._cascades)
+            n_c = self.n_outputs
             buf = np.empty((x.shape[0], d + P * (n_c - 1)), dtype=self._dtype)
             buf[:, :d] = x
-            for k, (w1, b1, w2, b2) in enumerate(self._cascades):
+            k0 = 0
+            if self._linear is not None:
+                ng, w, b = self._linear
+                prod = (x[:, :ng, None] * x[:, None, ng:]).reshape(x.shape[0], -1)
+                z = np.concatenate([x, prod], axis=1) @ w + b
+                if n_c > 1:
+                    buf[:, d : d + P] = z
+                k0 = 1
+            for j, (w1, b1, w2, b2) in enumerate(self._cascades):
+                k = j + k0
                 z = np.maximum(buf[:, : d + P * k] @ w1 + b1, 0.0) @ w2 + b2
                 if k + 1 < n_c:
                     buf[:, d + P * k : d + P * (k + 1)] = z

@@ -61,6 +61,7 @@ from .models import (
     DDCA,
     MLP,
     ForceModel,
+    LinearCascade,
     NetworkOptions,
     Normalization,
     check_option_types,
@@ -639,7 +640,11 @@ def _grow(
             h = _fit(cascade, in_tr, split.ty_tr, in_va, split.ty_va, training, gen, desc)
             net.append(cascade)
             err, rms = _errors(net, split, norm, n_s)
-            keep = j == 0 or (prev is not None and err < prev)
+            # DDCA-transfer keeps its one cascade per dataset; otherwise a cascade stays only
+            # when it lowers the validation error (the network's first one always does)
+            keep = (
+                prev is None or err < prev or (j == 0 and mode == "transfer")
+            )
             log.info(
                 "%s: validation error %.4g N/m (rms %.4g), previous %s, %s",
                 desc,
@@ -670,6 +675,80 @@ def _grow(
             if converged:
                 break
     return history
+
+
+def n_geometry_features(network: NetworkOptions, n_inputs: int, n_tubes: int) -> int:
+    """How many leading entries of the encoded input describe the markers (the rest: q)."""
+    n_q = 3 * n_tubes - 2 if network.encoding == "deflection" else 3 * n_tubes
+    return n_inputs - n_q
+
+
+LINEAR_PENALTIES = tuple(10.0**k for k in range(-10, 3))
+"""Ridge penalties tried for the linear cascade, relative to the mean feature power."""
+
+
+def fit_linear_cascade(
+    splits: list[_Split], norm: Normalization, n_geo: int, n_s: int
+) -> tuple[LinearCascade, dict[str, Any]]:
+    """Ridge regression of the standardised profile on the linear cascade's features.
+
+    Fitted on the union of the splits' training parts (float64, one eigendecomposition); the
+    penalty ``lambda = t * trace(Phi^T Phi) / F`` with ``t`` in :data:`LINEAR_PENALTIES`
+    minimising the profile error (N/m) on the union of the validation parts.
+
+    Returns
+    -------
+    LinearCascade
+        On the CPU, float64 (the caller casts it).
+    dict
+        History entry: ``kind = "linear"``, the chosen penalty, validation error and RMS.
+    """
+    assert all(s.tx_tr is not None and s.tx_va is not None for s in splits)
+    d = splits[0].tx_tr.shape[1]  # type: ignore[union-attr]
+    P = splits[0].ty_tr.shape[1]  # type: ignore[union-attr]
+    lin = LinearCascade(d, n_geo, P).double()
+
+    def stack(name: str) -> torch.Tensor:
+        return torch.cat([getattr(s, name).detach().cpu().double() for s in splits])
+
+    with torch.no_grad():
+        phi_tr, phi_va = lin.features(stack("tx_tr")), lin.features(stack("tx_va"))
+    y_tr, y_va = stack("ty_tr"), stack("ty_va")
+    mean_phi, mean_y = phi_tr.mean(0), y_tr.mean(0)
+    A, B = phi_tr - mean_phi, y_tr - mean_y
+    gram = A.T @ A
+    evals, evecs = torch.linalg.eigh(gram)
+    rhs = evecs.T @ (A.T @ B)
+    scale = float(torch.trace(gram)) / gram.shape[0]
+    target = np.concatenate([s.y_va for s in splits]).reshape(-1, n_s, P // n_s)
+    best: tuple[float, float, float, torch.Tensor] | None = None
+    for t in LINEAR_PENALTIES:
+        lam = t * max(scale, 1e-300)
+        W = evecs @ (rhs / (evals.clamp(min=0.0) + lam)[:, None])  # (F, P)
+        z = (phi_va - mean_phi) @ W + mean_y
+        pred = norm.y_inverse(z.numpy()).reshape(target.shape)
+        err = profile_error(pred, target)
+        if best is None or err < best[0]:
+            best = (err, profile_rms(pred, target), t, W)
+    assert best is not None
+    err, rms, t, W = best
+    with torch.no_grad():
+        lin.out.weight.copy_(W.T)
+        lin.out.bias.copy_(mean_y - mean_phi @ W)
+    log.info("linear cascade: validation error %.4g N/m (rms %.4g), penalty %.0e", err, rms, t)
+    entry = {
+        "kind": "linear",
+        "cascade": 0,
+        "round": 0,
+        "dataset": None,
+        "dataset_name": "all",
+        "kept": True,
+        "val_error": err,
+        "val_rms": rms,
+        "penalty": t,
+        "n_features": lin.n_features,
+    }
+    return lin, entry
 
 
 def _meta_training(training: TrainingOptions, mode: str, datasets: list[TrainingData]) -> dict:
@@ -754,14 +833,23 @@ def train_ddca(
         norm = Normalization.fit(
             np.concatenate([s.x_tr for s in splits]), np.concatenate([s.y_tr for s in splits])
         )
-        if cumulative:
-            splits = _cumulative(splits)
         dtype = network.torch_dtype
         for s in splits:
             s.to_tensors(norm, device, dtype)
+        originals = splits
+        if cumulative:
+            splits = _cumulative(splits)
+            for s in splits:
+                s.to_tensors(norm, device, dtype)
         net = DDCA(norm.x_mean.shape[0], splits[0].y_tr.shape[1], network.hidden)
         net.to(device=device, dtype=dtype)
-        history = _grow(net, splits, norm, mode, network, training, gen, n_s, 0)
+        history: list[dict[str, Any]] = []
+        if network.linear_cascade:
+            n_geo = n_geometry_features(network, net.n_inputs, m)
+            lin, entry = fit_linear_cascade(originals, norm, n_geo, n_s)
+            net.append(lin.to(device=device, dtype=dtype))
+            history.append(entry)
+        history += _grow(net, splits, norm, mode, network, training, gen, n_s, 0)
         res_mean, res_cov = _residual_stats(net, splits[-1], norm)
     net.cpu()
     return ForceModel(

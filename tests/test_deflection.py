@@ -120,26 +120,55 @@ def test_kinematics_caches_and_marks_unexposed_markers(robot):
 
 @pytest.fixture(scope="module")
 def deflection_model(robot, tmp_path_factory):
+    """Linear cascade + one ReLU cascade per dataset (transfer): every kind of learner."""
     ds = ce.generate_dataset(robot, "scenario3", n=40, seed=5, marker_noise=1e-4)
     td = TrainingData.from_dataset(ds, name="s3")
     assert td.unloaded is None  # the library computes it, the user does not
+    halves = [dataclasses.replace(td, **{k: getattr(td, k)[rows] for k in ("markers", "q", "f_body")},
+                                  f_world=None) for rows in (slice(0, 20), slice(20, 40))]  # fmt: skip
     model = train_ddca(
-        td,
+        halves,
         robot=robot,
-        network=NetworkOptions(hidden=16, encoding="deflection", max_cascades=2),
+        mode="transfer",
+        network=NetworkOptions(hidden=16, encoding="deflection", linear_cascade=True),
         training=TrainingOptions(max_epochs=5, progress=False, seed=1),
     )
+    assert model.n_cascades == 3 and model.net.linear is not None
     path = save_checkpoint(model, tmp_path_factory.mktemp("ckpt") / "defl.safetensors")
     return model, path, ds
 
 
 def test_checkpoint_records_the_encoding_and_round_trips(deflection_model):
     model, path, ds = deflection_model
-    assert read_checkpoint_metadata(path)["network"]["encoding"] == "deflection"
+    meta = read_checkpoint_metadata(path)
+    assert meta["network"]["encoding"] == "deflection" and meta["network"]["linear_cascade"]
+    assert meta["architecture"]["linear_cascade"]["n_geo"] == 3 * K
     loaded = load_checkpoint(path)
-    a = model.predict(ds.markers[:5], ds.q[:5])
-    b = loaded.predict(ds.markers[:5], ds.q[:5])
+    a = model.predict_all(ds.markers[:5], ds.q[:5])
+    b = loaded.predict_all(ds.markers[:5], ds.q[:5])
     np.testing.assert_allclose(b, a, rtol=1e-6, atol=1e-7)
+
+
+def test_linear_cascade_is_the_ridge_solution_it_claims(robot):
+    """Noise-free linear data (profile = a fixed linear map of the deflections): the linear
+    cascade alone must reproduce it to the float32 round-off of the network."""
+    rng = np.random.default_rng(0)
+    q = np.tile([0.3, 0.8, 0.0, 0.0], (120, 1))
+    ref = unloaded_reference(robot, q[:1], K)
+    ref = UnloadedReference(np.repeat(ref.p0, 120, 0), np.repeat(ref.R0, 120, 0))
+    d = rng.normal(0.0, 1e-3, (120, K, 3))
+    mk = ref.p0 + d
+    A = rng.normal(size=(3 * K, 100))
+    f = (1e3 * np.einsum("nkji,nkj->nki", ref.R0, d).reshape(120, -1) @ A / 30).reshape(120, 50, 2)
+    td = TrainingData(mk, q, f, unloaded=ref)
+    model = train_ddca(
+        td, robot=robot,
+        network=NetworkOptions(hidden=8, encoding="deflection", linear_cascade=True, max_cascades=1),
+        training=TrainingOptions(max_epochs=3, progress=False),
+    )  # fmt: skip
+    pred = model.predict_all(mk, q, reference=ref)[0]
+    assert np.abs(pred - f).max() < 1e-3 * np.abs(f).max()
+    assert model.history[0]["kind"] == "linear"
 
 
 def test_every_prediction_path_agrees(deflection_model):

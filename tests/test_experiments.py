@@ -72,19 +72,77 @@ def test_table_scenarios_protocol(tmp_path) -> None:
         network=TINY_NET,
         training=TINY_TRAIN,
     )
-    assert len(t.cells) == 2 * 3
-    assert t.rows == ("scenario1 MLP", "scenario1 DDCA-transfer", "scenario1 DDCA-transfer-opt")
+    assert len(t.cells) == 2 * 3 * 2
+    assert t.rows == (
+        "scenario1 MLP",
+        "scenario1 DDCA-transfer",
+        "scenario1 DDCA-transfer-opt",
+        "scenario1 MLP (raw)",
+        "scenario1 DDCA-transfer (raw)",
+        "scenario1 DDCA-transfer-opt (raw)",
+    )
     for c in t.cells:
         assert c.n_test == 12 and math.isfinite(c.error) and c.error > 0
     assert t.cell("scenario1 DDCA-transfer-opt", "N = 2").paper == 0.041
+    assert t.cell("scenario1 DDCA-transfer-opt (raw)", "N = 2").paper == 0.041
     # DDCA-transfer has exactly one cascade per dataset, the MLP depth N
     assert t.cell("scenario1 DDCA-transfer", "N = 2").info["cascades_per_dataset"] == [1, 1]
     assert t.cell("scenario1 MLP", "N = 2").info["depth"] == 2
+    # headline rows train on the union so far, the raw rows keep the paper's protocol
+    assert t.cell("scenario1 DDCA-transfer", "N = 2").info["cumulative"] is True
+    assert t.cell("scenario1 DDCA-transfer (raw)", "N = 2").info["cumulative"] is False
     # the datasets were cached and are reused
     assert len(list(tmp_path.iterdir())) == 2
     # figures of the table (Table III as grouped bars)
     pngs = ex.plot_result_table(t, tmp_path / "plots")
     assert len(pngs) == 1 and pngs[0].stat().st_size > 10_000
+
+
+def test_table_scenarios_hybrid_row_and_saved_models(tmp_path) -> None:
+    models = tmp_path / "models"
+    t = ex.table_scenarios(
+        scenarios=("scenario3",),
+        peaks=(1,),
+        methods=("DDCA-transfer-opt",),
+        encodings=("deflection",),
+        hybrid=True,
+        save_models=models,
+        n=20,
+        data_dir=tmp_path,
+        network=TINY_NET,
+        training=TINY_TRAIN,
+    )
+    assert t.rows == ("scenario3 DDCA-transfer-opt", "scenario3 hybrid")
+    ddca = t.cell("scenario3 DDCA-transfer-opt", "N = 1")
+    hyb = t.cell("scenario3 hybrid", "N = 1")
+    assert hyb.n_test == 8 and hyb.info["n_loads"] == 1 and math.isfinite(hyb.error)
+    # noise-free markers: Ipopt from the learned prior beats the (barely trained) network
+    assert hyb.error < ddca.error
+    path = models / "scenario3_N1_ddca-transfer-opt.safetensors"
+    assert sorted(p.name for p in models.iterdir()) == [path.name]
+    est = ce.Estimator.load(path, mode="ddca")
+    assert est.model.network.encoding == "deflection"
+
+
+def test_cli_evaluate_subset_saves_each_cells_model(tmp_path, capsys, monkeypatch) -> None:
+    monkeypatch.setattr(ex, "default_training", lambda: TINY_TRAIN)
+    monkeypatch.setattr(ex, "_options", lambda net, tr, progress: (TINY_NET, TINY_TRAIN))
+    rc = _run(
+        ["evaluate", "--table", "3", "--scenarios", "scenario3", "--peaks", "1", "--n", "20",
+         "--workers", "1", "--data", str(tmp_path / "data"), "--save-models", str(tmp_path / "m")]
+    )  # fmt: skip
+    assert rc == 0
+    names = sorted(p.name for p in (tmp_path / "m").iterdir())
+    assert names == sorted(
+        f"scenario3_N1_{row}.safetensors"
+        for row in ("mlp", "ddca-transfer", "ddca-transfer-opt", "mlp-raw", "ddca-transfer-raw",
+                    "ddca-transfer-opt-raw")
+    )  # fmt: skip
+    assert "scenario3 DDCA-transfer-opt (raw)" in capsys.readouterr().out
+    with pytest.raises(ce.ConfigurationError, match="encodings"):
+        _run(["evaluate", "--table", "3", "--encodings", "pixels"])
+    with pytest.raises(ce.ConfigurationError, match="does not take"):
+        _run(["evaluate", "--table", "2", "--hybrid"])
 
 
 def test_table_peaks_and_markers_and_encodings(tmp_path) -> None:
@@ -101,6 +159,7 @@ def test_table_peaks_and_markers_and_encodings(tmp_path) -> None:
     )
     raw = [te.cell("raw", c).error for c in te.columns]
     inv = [te.cell("invariant", c).error for c in te.columns]
+    assert te.rows == ("raw", "invariant", "deflection")
     # a constant shift changes nothing in the invariant encoding, everything in the raw one
     assert inv[0] == pytest.approx(inv[1], rel=1e-9)
     assert raw[0] != pytest.approx(raw[1], rel=1e-3)
