@@ -7,7 +7,11 @@ is timed
 * batch 1, input validation included (shape and finiteness of markers (K, 3) and q (2m,)):
   ``ForceModel.predict`` (torch eager, ``inference_mode``) and ``Predictor.__call__`` (the frozen
   weights as numpy matrix products); also the invariant encoding through the numpy path;
-* batched throughput (samples/s) of ``ForceModel.predict_all`` at batch 256 and 4096.
+* batched throughput (samples/s) of ``ForceModel.predict_all`` at batch 256 and 4096;
+* end to end, ``Estimator.estimate`` in ddca mode at a constant q (every check, the unloaded
+  reference from the per-q cache, world-frame profile, the result object) for the raw model and
+  for a ``"deflection"`` model with a linear first cascade and three ReLU cascades, and
+  ``Estimator.estimate_batch`` (vectorised) against a loop of ``estimate`` on 4096 frames.
 
 Prints figures, never pass/fail. Run: ``python benchmarks/ddca_latency.py [--repeats 3000]``.
 """
@@ -105,6 +109,54 @@ def main() -> None:
         reps = max(5, 20000 // batch)
         us = timed(lambda m=x_mk, c=x_q, b=batch: model.predict_all(m, c, batch_size=b), reps)
         print(f"| predict_all (all cascades) | {batch} | {batch / (np.median(us) * 1e-6):,.0f} |")
+    end_to_end(model, args.repeats)
+
+
+def build_deflection() -> ForceModel:
+    """Linear cascade + 3 ReLU cascades on markers near the unloaded robot at random q."""
+    from learn import unloaded_reference
+
+    robot = ce.load_robot("paper_2tube")
+    sets = []
+    for k in range(3):
+        rng = np.random.default_rng(k)
+        q = np.concatenate([rng.uniform(0, 1.5, (32, 2)), np.zeros((32, 2))], 1)
+        ref = unloaded_reference(robot, q, K)
+        mk = ref.p0 + rng.normal(0.0, 5e-4, ref.p0.shape)
+        sets.append(TrainingData(mk, q, rng.normal(size=(32, 50, 2)) * 0.1, unloaded=ref))
+    return train_ddca(
+        sets,
+        robot=robot,
+        mode="transfer",
+        network=NetworkOptions(hidden=480, encoding="deflection", linear_cascade=True),
+        training=TrainingOptions(max_epochs=2, progress=False, num_threads=1),
+    )
+
+
+def end_to_end(raw: ForceModel, repeats: int) -> None:
+    robot = ce.load_robot("paper_2tube")
+    q = ce.Configuration(alpha=(0.3, 0.9), beta=(0.0, 0.0))
+    loads = ce.GaussianLoads(ax=[0.5], ay=[0.0], mu=[0.12], c=[1000.0])
+    mk = ce.solve_shape(robot, q, loads).position(robot.length(q) * np.arange(1, K + 1) / K)
+    defl = build_deflection()
+    print("\n| Estimator.estimate, mode ddca, constant q, K = 12 | cascades | median (ms) | p95 (ms) |")
+    print("|---|---:|---:|---:|")
+    ests = {}
+    for name, model in (("raw, 3 ReLU cascades", raw), ("deflection, linear + 3 ReLU", defl)):
+        est = ce.Estimator(robot, "ddca", model=model)
+        ests[name] = est
+        us = timed(lambda e=est: e.estimate(mk, q), repeats)
+        print(f"| {name} | {model.n_cascades} | {np.median(us) / 1e3:.4f} | "
+              f"{np.percentile(us, 95) / 1e3:.4f} |")  # fmt: skip
+    batch = np.repeat(mk[None], 4096, 0) + np.random.default_rng(0).normal(0, 1e-4, (4096, K, 3))
+    print("\n| 4096 frames, constant q, deflection model | s | samples/s | ratio |")
+    print("|---|---:|---:|---:|")
+    est = ests["deflection, linear + 3 ReLU"]
+    loop = timed(lambda: [est.estimate(b, q) for b in batch], 3)
+    vec = timed(lambda: est.estimate_batch(batch, q), 5)
+    for name, us in (("loop of estimate (baseline)", loop), ("estimate_batch (vectorised)", vec)):
+        sec = float(np.median(us)) * 1e-6
+        print(f"| {name} | {sec:.3f} | {4096 / sec:,.0f} | {np.median(loop) / np.median(us):.1f}x |")
 
 
 if __name__ == "__main__":

@@ -66,7 +66,7 @@ def add_train(sub: argparse._SubParsersAction) -> None:
         metavar="TOML",
         help="training TOML (configs/training/*.toml): datasets, options, output",
     )
-    p.add_argument("--encoding", choices=("raw", "invariant", "deflection"), default=None)
+    p.add_argument("--encoding", choices=("raw", "invariant", "deflection", "response"), default=None)
     p.add_argument("--device", choices=("cpu", "cuda", "auto"), default=None)
     p.add_argument(
         "--out", default=None, metavar="CKPT", help="checkpoint path (required without --config)"

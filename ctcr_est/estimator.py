@@ -250,7 +250,8 @@ class _AtQ:
 
     ``q`` checked for the robot, ``S`` (m), ``s_grid (50,)`` (m), the extrapolation messages,
     and lazily: ``vector (2m,)``, the unloaded frames on the grid ``(50, 3, 3)`` and the
-    unloaded markers and frames ``(p0 (K, 3), R0 (K, 3, 3))`` at the default marker layout.
+    unloaded markers, frames and response operator ``(p0 (K, 3), R0 (K, 3, 3), M or None)`` at
+    the default marker layout.
     """
 
     __slots__ = ("q", "S", "s_grid", "extrapolation", "vector", "frames", "reference", "_s")
@@ -262,7 +263,7 @@ class _AtQ:
         self.q, self.S, self.s_grid, self.extrapolation = q, S, s_grid, extrapolation
         self.vector: np.ndarray | None = None
         self.frames: np.ndarray | None = None
-        self.reference: tuple[np.ndarray, np.ndarray] | None = None
+        self.reference: tuple[Any, ...] | None = None
         self._s: dict[int, np.ndarray] = {}
 
     def default_arc_lengths(self, K: int) -> np.ndarray:
@@ -630,16 +631,23 @@ class Estimator:
         return st.frames
 
     def _reference(self, st: _AtQ, s: np.ndarray, default_layout: bool) -> Any:
-        """Unloaded markers and frames at the markers, ``(p0 (K, 3), R0 (K, 3, 3))``, or None
-        for an encoding that needs none; cached in the q state for the default layout."""
-        if self.model is None or self.model.network.encoding != "deflection":
+        """Unloaded markers, frames and response operator at the markers, ``(p0 (K, 3),
+        R0 (K, 3, 3), M or None)``, or None for an encoding that needs none; cached in the q
+        state for the default layout."""
+        from learn.features import NEEDS_REFERENCE, RESPONSE
+
+        if self.model is None or self.model.network.encoding not in NEEDS_REFERENCE:
             return None
         if default_layout and st.reference is not None:
             return st.reference
         # the model's own unloaded kinematics (the training data's mesh), not the inverse mesh:
         # the network must see exactly the features it was trained on
-        shape = self.model.kinematics.shape(st.q)
-        ref = (shape.position(s), shape.frames(s))
+        kin = self.model.kinematics
+        shape = kin.shape(st.q)
+        M = None
+        if self.model.network.encoding == "response":
+            M = kin.response_operator(st.q, s, **RESPONSE)
+        ref = (shape.position(s), shape.frames(s), M)
         if default_layout:
             st.reference = ref
         return ref
@@ -744,11 +752,12 @@ class Estimator:
                 st.vector = st.q.as_vector()
         qv = np.stack([st.vector for st in table])[index]
         ref = None
-        if self.model.network.encoding == "deflection":
-            refs = [self._reference(st, st.default_arc_lengths(K), True) for st in table]
+        refs = [self._reference(st, st.default_arc_lengths(K), True) for st in table]
+        if refs and refs[0] is not None:
             p0 = np.stack([r[0] for r in refs])[index]
             R0 = np.stack([r[1] for r in refs])[index]
-            ref = UnloadedReference(p0, R0)
+            M = np.stack([r[2] for r in refs])[index] if refs[0][2] is not None else None
+            ref = UnloadedReference(p0, R0, M)
         f_body = self._predictor.batch(filled, qv, ref).astype(float)  # (n, 50, 2)
         f_world = np.empty(f_body.shape[:2] + (3,))
         for j, st in enumerate(table):

@@ -535,8 +535,12 @@ def table_markers(
     )
 
 
-HEADLINE_ENCODING = "deflection"
+HEADLINE_ENCODING = "response"
 """The learned models' input encoding of our headline rows (``learn.features``)."""
+
+OUR_ENCODINGS = ("deflection", "response")
+"""Encodings trained with our recipe (linear first cascade, cumulative transfer); the others
+(``raw``, ``invariant``) keep the paper's recipe."""
 
 METHOD_SLUGS = {"MLP": "mlp", "DDCA-transfer": "ddca-transfer", "DDCA-transfer-opt": "ddca-transfer-opt"}
 """File-name form of each Table III method (``--save-models``)."""
@@ -545,10 +549,21 @@ METHOD_SLUGS = {"MLP": "mlp", "DDCA-transfer": "ddca-transfer", "DDCA-transfer-o
 def _cumulative(encoding: str) -> bool:
     """Whether the DDCA rows of ``encoding`` train each dataset's cascades on the union so far.
 
-    The headline rows do (our protocol, see docs/results.md); the comparison rows keep the
+    Our encodings do (our protocol, see docs/results.md); the paper's encodings keep the
     paper's protocol (each cascade sees its own dataset only).
     """
-    return encoding == HEADLINE_ENCODING
+    return encoding in OUR_ENCODINGS
+
+
+ENCODING_ROWS = ("raw", "invariant", "deflection", "response")
+"""Rows of the encodings table."""
+
+
+def _network_for(network: Any, encoding: str) -> Any:
+    """The network options of a row group: our encodings add the linear first cascade."""
+    return dataclasses.replace(
+        network, encoding=encoding, linear_cascade=encoding in OUR_ENCODINGS
+    )
 
 
 def _row_name(scenario: str, method: str, encoding: str) -> str:
@@ -681,8 +696,8 @@ def table_scenarios(
     encodings : sequence of str
         Input encodings, one row group each (the first is usually the headline one).
     hybrid : bool
-        Add a row ``"<scenario> hybrid"``: the headline DDCA-transfer-opt as warm start and prior
-        of Ipopt (N Gaussians, the test split's peak count), on the same test split.
+        Add a row ``"<scenario> hybrid"``: the first encoding's DDCA-transfer-opt as warm start
+        and prior of Ipopt (N Gaussians, the test split's peak count), on the same test split.
     save_models : path, optional
         Keep every cell's model as ``DIR/{scenario}_N{n}_{row}.safetensors``
         (:func:`model_file`), loadable with :meth:`ctcr_est.Estimator.load`.
@@ -732,18 +747,18 @@ def table_scenarios(
             description = {"scenario": Path(sc).stem, "n_peaks": list(range(1, N + 1)),
                            "n": n, "noise": noise}  # fmt: skip
             for enc in encodings:
-                net = dataclasses.replace(network, encoding=enc)
+                net = _network_for(network, enc)
                 for method in methods:
                     model, info = _train_cell(method, trains, robot, N, net, training, description)
                     err, sem, per = test_error(model, test)
-                    ref = paper.get(method) if enc == HEADLINE_ENCODING or enc == "raw" else None
+                    ref = paper.get(method)
                     cells.append(
                         Cell(_row_name(sc, method, enc), f"N = {N}", err, sem, per.shape[0],
                              None if ref is None else ref[N - 1], info)
                     )  # fmt: skip
                     if out_dir is not None:
                         save_checkpoint(model, out_dir / model_file(sc, N, method, enc))
-                    if hybrid and enc == HEADLINE_ENCODING and method == "DDCA-transfer-opt":
+                    if hybrid and enc == encodings[0] and method == "DDCA-transfer-opt":
                         prior_model = model
                     bar.update(1)
             if hybrid:
@@ -765,7 +780,8 @@ def table_scenarios(
         f"than {network.cascade_tol} N/m (at most {network.max_cascades}); MLP: the union of the "
         f"1..N-peak training splits, N hidden layers (the paper's 'layer depth equal to the force "
         f"peaks'). Hidden {network.hidden}. Rows without a suffix: the {HEADLINE_ENCODING!r} "
-        "encoding, each dataset's cascades trained on the union of the datasets so far; rows "
+        "encoding, the DDCA starting with a closed-form linear cascade and each dataset's "
+        "cascades trained on the union of the datasets so far; rows "
         "with '(raw)' etc.: that encoding with the paper's protocol (each cascade on its own "
         "dataset). Forces along d1, 12 markers evenly spaced on (0, S] (none missing in "
         "scenario 3)."
@@ -833,7 +849,7 @@ def table_peaks7(
         t1 = time.perf_counter()
         model = train_ddca(
             trains, robot=robot, mode="transfer_opt", training=training,
-            network=dataclasses.replace(network, encoding=enc), cumulative=_cumulative(enc),
+            network=_network_for(network, enc), cumulative=_cumulative(enc),
         )  # fmt: skip
         bar.update(1)
         err, sem, per = test_error(model, tests[-1])
@@ -863,7 +879,8 @@ def table_peaks7(
         f"Protocol: scenario 1, datasets with 1..{max_peaks} peaks of {n} samples, split 60/40; "
         f"one DDCA-transfer-opt trained over 1 -> {max_peaks} peaks, tested on the "
         f"{max_peaks}-peak test split; the row without a suffix uses the {HEADLINE_ENCODING!r} "
-        "encoding with each dataset's cascades trained on the union so far, '(raw)' the "
+        "encoding, a linear first cascade and each dataset's cascades trained on the union so "
+        "far, '(raw)' the "
         f"paper's encoding and protocol. Cascades per dataset: {counts}."
     )
     return ResultTable(
@@ -922,7 +939,8 @@ def table_scale(
     network, training = _options(network, training, False)
     caption = (
         "Data scale: the headline DDCA-transfer-opt of Table III (the "
-        f"{HEADLINE_ENCODING!r} encoding, cascades on the union of the datasets so far) with "
+        f"{HEADLINE_ENCODING!r} encoding, a linear first cascade, cascades on the union of the "
+        "datasets so far) with "
         f"{', '.join(str(v) for v in sizes)} samples per dataset, split 60/40, same seeds; the "
         "paper's 1000-sample figure in parentheses."
     )
@@ -957,7 +975,8 @@ def table_encodings(
     Returns
     -------
     ResultTable
-        Rows "raw", "invariant", "deflection"; columns "test as recorded", "test + offset".
+        Rows "raw", "invariant", "deflection", "response" (ours with the linear first
+        cascade); columns "test as recorded", "test + offset".
     """
     from learn import train_ddca
 
@@ -974,10 +993,10 @@ def table_encodings(
     shifted = dataclasses.replace(te, markers=te.markers + off)
     cells = []
     cols = ("test as recorded", f"test + {np.linalg.norm(off) * 1e3:g} mm offset")
-    bar = _bar(3, "encodings", progress)
-    for enc in ("raw", "invariant", HEADLINE_ENCODING):
+    bar = _bar(len(ENCODING_ROWS), "encodings", progress)
+    for enc in ENCODING_ROWS:
         t1 = time.perf_counter()
-        net = dataclasses.replace(network, encoding=enc)
+        net = _network_for(network, enc)
         model = train_ddca(
             _td(tr, f"scenario2 N=1 {enc}"),
             robot=robot,
@@ -1002,7 +1021,7 @@ def table_encodings(
         "encodings",
         "Input encodings: raw positions, frame-invariant features, deflections",
         caption,
-        ("raw", "invariant", HEADLINE_ENCODING),
+        ENCODING_ROWS,
         cols,
         tuple(cells),
         _settings(

@@ -11,8 +11,13 @@ batch of configurations:
   one solve per sample;
 * missing marker arc lengths (NaN, a marker that is not exposed) give NaN rows.
 
-This module is domain-level: it calls the forward model through :func:`ctcr_est.solve_shape`,
-so :mod:`learn` can use it without importing :mod:`solvers`.
+:meth:`UnloadedKinematics.response_operator` adds the robot's linear response at ``q``: the
+regularised least-squares map from marker displacements to the amplitudes of a dictionary of
+body-frame Gaussians (the ``"response"`` encoding's physics features).
+
+This module is domain-level: it calls the forward model through :func:`ctcr_est.solve_shape`
+(and the collocation model's linear response through ``solvers``), so :mod:`learn` can use it
+without importing :mod:`solvers`.
 """
 
 from __future__ import annotations
@@ -77,6 +82,7 @@ class UnloadedKinematics:
         self.mesh = dict(mesh or {})
         self.cache_size = cache_size
         self._shapes: OrderedDict[tuple[float, ...], Shape] = OrderedDict()
+        self._operators: OrderedDict[tuple[Any, ...], np.ndarray] = OrderedDict()
 
     def shape(self, q: Configuration | Any, warm: Shape | None = None) -> Shape:
         """The unloaded shape at ``q`` (cached).
@@ -114,9 +120,67 @@ class UnloadedKinematics:
             self._shapes.popitem(last=False)
         return shape
 
+    def response_operator(
+        self,
+        q: Configuration | Any,
+        s_markers: np.ndarray,
+        n_grid: int = 24,
+        c: float = 1000.0,
+        penalties: tuple[float, ...] = (1e-3,),
+    ) -> np.ndarray:
+        """Regularised inverses of the unloaded robot's linear response at ``q`` (cached).
+
+        With ``D (3K, 2G)`` the displacement of the markers (m, base frame, flattened (K, 3))
+        per unit amplitude (N/m) of ``G = n_grid`` body-frame Gaussians of concentration ``c``
+        centred evenly on ``[0.01 S, 0.99 S]``, along d1 (columns ``0..G-1``) and d2 (``G..``),
+        the operator for one penalty is ``M = (D^T D + lambda I)^-1 D^T`` with
+        ``lambda = (penalty * ||D||_2)^2``; the operators of every penalty are stacked.
+
+        Parameters
+        ----------
+        q : Configuration or array_like, shape (2m,)
+        s_markers : np.ndarray, shape (K,)
+            Marker arc lengths (m), all in ``(0, S]``.
+        n_grid, c, penalties
+            The dictionary and the relative ridge penalties.
+
+        Returns
+        -------
+        np.ndarray, shape (2G * len(penalties), 3K)
+            Maps marker displacements (m) to dictionary amplitudes (N/m).
+        """
+        from solvers.collocation import CollocationOptions
+        from solvers.inverse import unloaded_response
+
+        q = q if isinstance(q, Configuration) else Configuration.coerce(q)
+        s = np.asarray(s_markers, dtype=float)
+        pen = tuple(float(v) for v in penalties)
+        key = (q.alpha + q.beta, tuple(s.tolist()), int(n_grid), float(c), pen)
+        M = self._operators.get(key)
+        if M is not None:
+            self._operators.move_to_end(key)
+            return M
+        S = self.robot.length(q)
+        mus = np.linspace(0.01, 0.99, int(n_grid)) * S
+        _, D, _ = unloaded_response(self.robot, q, s, mus, c, CollocationOptions(**self.mesh))
+        Dm = D.reshape(3 * s.shape[0], 2 * int(n_grid))
+        U, sv, Vt = np.linalg.svd(Dm, full_matrices=False)
+        # (D^T D + lam I)^-1 D^T = V diag(s / (s^2 + lam)) U^T, one SVD for every penalty
+        M = np.concatenate(
+            [(Vt.T * (sv / (sv**2 + (p * sv[0]) ** 2))) @ U.T for p in pen], axis=0
+        )
+        self._operators[key] = M
+        if len(self._operators) > self.cache_size:
+            self._operators.popitem(last=False)
+        return M
+
     def at_markers(
-        self, q: Any, s_markers: Any = None, n_markers: int | None = None
-    ) -> tuple[np.ndarray, np.ndarray]:
+        self,
+        q: Any,
+        s_markers: Any = None,
+        n_markers: int | None = None,
+        response: Mapping[str, Any] | None = None,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         """Unloaded marker positions and material frames for a batch of configurations.
 
         Parameters
@@ -129,12 +193,18 @@ class UnloadedKinematics:
         n_markers : int, optional
             ``K`` for the default layout (required when ``s_markers`` is None).
 
+        response : dict, optional
+            Also return :meth:`response_operator` per sample, with these keyword arguments
+            (``n_grid``, ``c``, ``penalties``); every marker must then be exposed.
+
         Returns
         -------
         p0 : np.ndarray, shape (n, K, 3)
             Unloaded positions (m), NaN rows where ``s_markers`` is NaN.
         R0 : np.ndarray, shape (n, K, 3, 3)
             Unloaded material frames (columns d1, d2, d3), NaN where ``s_markers`` is NaN.
+        M : np.ndarray, shape (n, 2G, 3K), float32, or None
+            The stacked response operators (None unless ``response`` is given).
         """
         qa = np.asarray(q, dtype=float)
         if qa.ndim == 1:
@@ -157,6 +227,14 @@ class UnloadedKinematics:
         K = s.shape[1]
         p0 = np.full((n, K, 3), np.nan)
         R0 = np.full((n, K, 3, 3), np.nan)
+        ops = None
+        if response is not None:
+            if not np.isfinite(s).all():
+                raise MeasurementError(
+                    "the linear-response features need every marker exposed (finite s_markers)"
+                )
+            n_rows = 2 * int(response.get("n_grid", 24)) * len(response.get("penalties", (1e-3,)))
+            ops = np.empty((n, n_rows, 3 * K), dtype=np.float32)
         keys = np.unique(qa, axis=0, return_inverse=True)
         unique_q, inverse = keys[0], np.asarray(keys[1]).reshape(-1)
         for u in range(unique_q.shape[0]):
@@ -171,4 +249,8 @@ class UnloadedKinematics:
                 pu[seen] = shape.position(flat)[where]
                 Ru[seen] = shape.frames(flat)[where]
                 p0[rows], R0[rows] = pu, Ru
-        return p0, R0
+            if ops is not None:
+                qc = Configuration.from_vector(unique_q[u])
+                for i in rows:
+                    ops[i] = self.response_operator(qc, s[i], **response)
+        return p0, R0, ops

@@ -21,6 +21,7 @@ from .checkpoint import (
 )
 from .features import (
     ENCODINGS,
+    RESPONSE,
     UnloadedReference,
     check_inputs,
     deflection_features,
@@ -30,6 +31,7 @@ from .features import (
     encoding_width,
     invariant_features,
     raw_features,
+    response_features,
     unloaded_reference,
 )
 from .models import DDCA, MLP, Cascade, ForceModel, NetworkOptions, Normalization, Predictor
@@ -49,6 +51,7 @@ __all__ = [
     "DDCA",
     "ENCODINGS",
     "FORMAT",
+    "RESPONSE",
     "FORMAT_VERSION",
     "MLP",
     "Cascade",
@@ -75,6 +78,7 @@ __all__ = [
     "profile_rms",
     "raw_features",
     "read_checkpoint_metadata",
+    "response_features",
     "save_checkpoint",
     "train_ddca",
     "train_mlp",

@@ -37,6 +37,17 @@ torch (the array type in is the array type out):
     :class:`ctcr_est.kinematics.UnloadedKinematics` computes from the robot and ``q``
     (:func:`unloaded_reference`).
 
+``"response"``
+    The ``"deflection"`` features followed by physics features: the regularised
+    least-squares amplitudes (N/m) of a dictionary of body-frame Gaussians that explain the
+    marker displacements through the unloaded robot's *linear response* at ``q``
+    (:meth:`ctcr_est.kinematics.UnloadedKinematics.response_operator`; :data:`RESPONSE`: 24
+    Gaussians per direction, c = 1000 1/m^2, two relative ridge penalties, one suited to clean
+    and one to noisy markers), then the relative configuration encoding. Width
+    ``3 K + 96 + 3 m - 2``. The load-to-deflection map is nearly linear, and its dependence on
+    q (rotations, retraction, where the outer tube ends) is exactly what the linear response
+    carries, so the network no longer has to learn it from a few hundred samples.
+
 The configuration ``q = (alpha_1..alpha_m, beta_1..beta_m)`` is encoded as
 ``(sin alpha_1..sin alpha_m, cos alpha_1..cos alpha_m, beta_1..beta_m)`` (beta in m), which is
 continuous across the 2 pi wrap of the rotations.
@@ -60,6 +71,9 @@ from ctcr_est.errors import ConfigurationError, MeasurementError
 __all__ = [
     "DEFLECTION_SCALE",
     "ENCODINGS",
+    "NEEDS_REFERENCE",
+    "RESPONSE",
+    "RESPONSE_WIDTH",
     "Encoding",
     "UnloadedReference",
     "check_inputs",
@@ -70,11 +84,23 @@ __all__ = [
     "encoding_width",
     "invariant_features",
     "raw_features",
+    "response_features",
     "unloaded_reference",
 ]
 
-Encoding = Literal["raw", "invariant", "deflection"]
-ENCODINGS: tuple[str, ...] = ("raw", "invariant", "deflection")
+Encoding = Literal["raw", "invariant", "deflection", "response"]
+ENCODINGS: tuple[str, ...] = ("raw", "invariant", "deflection", "response")
+
+RESPONSE: dict[str, Any] = {"n_grid": 24, "c": 1000.0, "penalties": (1e-4, 1e-2)}
+"""The ``"response"`` encoding's dictionary (Gaussians per direction, their concentration in
+1/m^2) and relative ridge penalties (chosen on validation data: the smaller suits clean
+markers, the larger 0.1 mm noise)."""
+
+RESPONSE_WIDTH = 2 * RESPONSE["n_grid"] * len(RESPONSE["penalties"])
+"""Number of linear-response features."""
+
+NEEDS_REFERENCE = ("deflection", "response")
+"""Encodings computed against the unloaded robot (an :class:`UnloadedReference`)."""
 
 DEFLECTION_SCALE = 1e3
 """Unit of the ``"deflection"`` features: millimetres per metre."""
@@ -90,10 +116,14 @@ class UnloadedReference:
         Unloaded marker positions in the base frame (m).
     R0 : np.ndarray, shape (n, K, 3, 3)
         Unloaded material frames at the markers (columns d1, d2, d3 in the base frame).
+    response : np.ndarray, shape (n, RESPONSE_WIDTH, 3K), optional
+        The linear-response operators (``"response"`` encoding): marker displacements (m,
+        flattened (K, 3)) to dictionary amplitudes (N/m).
     """
 
     p0: np.ndarray
     R0: np.ndarray
+    response: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         p0 = np.asarray(self.p0, dtype=float)
@@ -110,6 +140,16 @@ class UnloadedReference:
             )
         object.__setattr__(self, "p0", p0)
         object.__setattr__(self, "R0", R0)
+        if self.response is not None:
+            M = np.asarray(self.response)
+            if M.ndim == 2:
+                M = M[None]
+            if M.ndim != 3 or M.shape[0] != p0.shape[0] or M.shape[2] != 3 * p0.shape[1]:
+                raise MeasurementError(
+                    f"response operators must be (n, rows, 3K) = ({p0.shape[0]}, rows, "
+                    f"{3 * p0.shape[1]}), got {M.shape}"
+                )
+            object.__setattr__(self, "response", M)
 
     @property
     def n(self) -> int:
@@ -118,11 +158,28 @@ class UnloadedReference:
 
     def subset(self, rows: Any) -> UnloadedReference:
         """The reference of the samples at ``rows``."""
-        return UnloadedReference(self.p0[rows], self.R0[rows])
+        M = None if self.response is None else self.response[rows]
+        return UnloadedReference(self.p0[rows], self.R0[rows], M)
+
+    @staticmethod
+    def concatenate(parts: list[UnloadedReference]) -> UnloadedReference:
+        """Join the references of several datasets (all with or all without operators)."""
+        with_ops = [p.response is not None for p in parts]
+        if any(with_ops) and not all(with_ops):
+            raise MeasurementError("cannot join references with and without response operators")
+        M = np.concatenate([p.response for p in parts]) if all(with_ops) else None  # type: ignore[misc]
+        return UnloadedReference(
+            np.concatenate([p.p0 for p in parts]), np.concatenate([p.R0 for p in parts]), M
+        )
 
 
 def unloaded_reference(
-    robot: Any, q: Any, n_markers: int, s_markers: Any = None, kinematics: Any = None
+    robot: Any,
+    q: Any,
+    n_markers: int,
+    s_markers: Any = None,
+    kinematics: Any = None,
+    response: bool = False,
 ) -> UnloadedReference:
     """Unloaded markers and frames at ``q`` from the forward model.
 
@@ -137,6 +194,8 @@ def unloaded_reference(
         Marker arc lengths (m).
     kinematics : ctcr_est.kinematics.UnloadedKinematics, optional
         A cache to reuse (one is made for ``robot`` otherwise).
+    response : bool
+        Also the linear-response operators of the ``"response"`` encoding (:data:`RESPONSE`).
 
     Returns
     -------
@@ -145,8 +204,10 @@ def unloaded_reference(
     from ctcr_est.kinematics import UnloadedKinematics
 
     kin = kinematics if kinematics is not None else UnloadedKinematics(robot)
-    p0, R0 = kin.at_markers(q, s_markers=s_markers, n_markers=n_markers)
-    return UnloadedReference(p0, R0)
+    p0, R0, M = kin.at_markers(
+        q, s_markers=s_markers, n_markers=n_markers, response=RESPONSE if response else None
+    )
+    return UnloadedReference(p0, R0, M)
 
 
 def _is_torch(x: Any) -> bool:
@@ -359,6 +420,36 @@ def deflection_features(markers: Any, reference: UnloadedReference) -> Any:
     return DEFLECTION_SCALE * d.reshape(n, 3 * K)
 
 
+def response_features(markers: Any, reference: UnloadedReference) -> Any:
+    """Linear-response amplitudes (N/m) explaining the marker displacements.
+
+    Parameters
+    ----------
+    markers : np.ndarray or torch.Tensor, shape (n, K, 3)
+        Measured marker positions (m).
+    reference : UnloadedReference
+        With ``response`` operators ``(n or 1, RESPONSE_WIDTH, 3K)``.
+
+    Returns
+    -------
+    shape (n, RESPONSE_WIDTH)
+    """
+    if reference.response is None:
+        raise ConfigurationError(
+            "the 'response' encoding needs the linear-response operators: "
+            "learn.features.unloaded_reference(robot, q, K, response=True)"
+        )
+    n = markers.shape[0]
+    if _is_torch(markers):
+        M = torch.as_tensor(reference.response, dtype=markers.dtype, device=markers.device)
+        p0 = torch.as_tensor(reference.p0, dtype=markers.dtype, device=markers.device)
+        d = (markers - p0).reshape(n, -1)
+        return torch.einsum("nrk,nk->nr", M.expand(n, -1, -1), d)
+    d = (markers - reference.p0).reshape(n, -1)
+    M = np.broadcast_to(reference.response, (n,) + reference.response.shape[1:])
+    return np.einsum("nrk,nk->nr", M, d)
+
+
 def encoding_width(encoding: str, n_markers: int, n_tubes: int) -> int:
     """Number of features of ``encoding`` for ``K = n_markers`` and ``m = n_tubes``."""
     _check_encoding(encoding)
@@ -367,6 +458,8 @@ def encoding_width(encoding: str, n_markers: int, n_tubes: int) -> int:
         return 3 * K + 3 * n_tubes
     if encoding == "deflection":
         return 3 * K + 3 * n_tubes - 2
+    if encoding == "response":
+        return 3 * K + RESPONSE_WIDTH + 3 * n_tubes - 2
     return (K - 1) + (K - 2) + 2 * max(K - 3, 0) + 3 * n_tubes
 
 
@@ -390,13 +483,14 @@ def encode(
         Marker positions in the base frame (m), finite.
     q : array_like or torch.Tensor, shape (2m,) or (n, 2m)
         Configurations, alpha (rad) then beta (m).
-    encoding : {"raw", "invariant", "deflection"}
+    encoding : {"raw", "invariant", "deflection", "response"}
         See the module docstring.
     check : bool
         Validate shapes and finiteness (:func:`check_inputs`); pass False only for inputs that
         were already checked.
     reference : UnloadedReference, optional
-        The unloaded markers and frames; required for ``"deflection"``.
+        The unloaded markers and frames (and the response operators); required for
+        ``"deflection"`` and ``"response"``.
 
     Returns
     -------
@@ -405,18 +499,22 @@ def encode(
     _check_encoding(encoding)
     if check:
         markers, q = check_inputs(markers, q)
-    if encoding == "deflection":
+    if encoding in NEEDS_REFERENCE:
         if reference is None:
             raise ConfigurationError(
-                "the 'deflection' encoding needs the unloaded reference (p0, R0): "
+                f"the {encoding!r} encoding needs the unloaded reference (p0, R0): "
                 "learn.features.unloaded_reference(robot, q, K)"
             )
         geo = deflection_features(markers, reference)
+        if encoding == "response":
+            extra = response_features(markers, reference)
+            cat = torch.cat if _is_torch(geo) else np.concatenate
+            geo = cat([geo, extra.to(geo.dtype) if _is_torch(extra) else extra], -1)
     elif encoding == "raw":
         geo = raw_features(markers)
     else:
         geo = invariant_features(markers)
-    qe = encode_q_relative(q) if encoding == "deflection" else encode_q(q)
+    qe = encode_q_relative(q) if encoding in NEEDS_REFERENCE else encode_q(q)
     if _is_torch(geo):
         return torch.cat([geo, qe.to(geo.dtype)], dim=-1)
     return np.concatenate([geo, qe], axis=-1)

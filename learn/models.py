@@ -41,6 +41,7 @@ from ctcr_est.robot import Robot
 from .features import (
     DEFLECTION_SCALE,
     ENCODINGS,
+    NEEDS_REFERENCE,
     UnloadedReference,
     check_inputs,
     encode,
@@ -126,7 +127,7 @@ class NetworkOptions:
     hidden : int
         Units of each hidden layer: of every DDCA cascade, and of every MLP layer (480, the
         paper's grid-search optimum).
-    encoding : {"raw", "invariant", "deflection"}
+    encoding : {"raw", "invariant", "deflection", "response"}
         Input encoding, see :mod:`learn.features`.
     target_frame : {"body", "world"}
         Train on the body-frame profile ``f_body (50, 2)`` or the world vectors
@@ -147,7 +148,7 @@ class NetworkOptions:
     """
 
     hidden: int = 480
-    encoding: Literal["raw", "invariant", "deflection"] = "raw"
+    encoding: Literal["raw", "invariant", "deflection", "response"] = "raw"
     target_frame: Literal["body", "world"] = "body"
     cascade_tol: float = 0.01
     max_cascades: int = 8
@@ -559,7 +560,8 @@ class ForceModel:
     # ------------------------------------------------------------------ inference
     @property
     def kinematics(self) -> Any:
-        """The unloaded-shape cache of the ``"deflection"`` encoding (made on first use)."""
+        """The unloaded-shape cache of the ``"deflection"``/``"response"`` encodings (made on
+        first use)."""
         kin = getattr(self, "_kinematics", None)
         if kin is None:
             from ctcr_est.kinematics import UnloadedKinematics
@@ -573,19 +575,20 @@ class ForceModel:
         ``s_markers (n, K)`` (m) default to the training layout, K evenly spaced on (0, S].
         """
         return unloaded_reference(
-            self.robot, q, self.n_markers, s_markers=s_markers, kinematics=self.kinematics
-        )
+            self.robot, q, self.n_markers, s_markers=s_markers, kinematics=self.kinematics,
+            response=self.network.encoding == "response",
+        )  # fmt: skip
 
     def encode(
         self, markers: Any, q: Any, reference: UnloadedReference | None = None
     ) -> np.ndarray:
         """Checked, encoded and standardised inputs, shape (n, d), float64.
 
-        ``reference`` (the unloaded markers and frames, ``"deflection"`` encoding only) is
-        computed from the robot and ``q`` when not given.
+        ``reference`` (the unloaded markers and frames, ``"deflection"`` and ``"response"``
+        encodings only) is computed from the robot and ``q`` when not given.
         """
         markers, q = _coerce(markers, q, self.n_markers, self.n_tubes)
-        if self.network.encoding == "deflection" and reference is None:
+        if self.network.encoding in NEEDS_REFERENCE and reference is None:
             reference = self.reference(q)
         return self.norm.x(
             encode(markers, q, self.network.encoding, check=False, reference=reference)
@@ -609,7 +612,8 @@ class ForceModel:
         batch_size : int
             Samples per forward pass.
         reference : UnloadedReference, optional
-            Unloaded markers and frames (``"deflection"`` encoding); computed when not given.
+            Unloaded markers and frames (``"deflection"``/``"response"``); computed when not
+            given.
 
         Returns
         -------
@@ -725,11 +729,12 @@ class Predictor:
             self._out = (arr(net.out.weight.T), arr(net.out.bias))
         n_linear = int(self._linear is not None)
         self.n_outputs = len(self._cascades) + n_linear if self.kind == "ddca" else 1
-        self._model = model if self.encoding == "deflection" else None
-        self._references: dict[tuple[float, ...], tuple[np.ndarray, np.ndarray]] = {}
+        self._model = model if self.encoding in NEEDS_REFERENCE else None
+        self._references: dict[tuple[float, ...], tuple[Any, ...]] = {}
 
-    def reference(self, q: Any) -> tuple[np.ndarray, np.ndarray]:
-        """Unloaded markers ``p0 (K, 3)`` (m) and frames ``R0 (K, 3, 3)`` at ``q (2m,)``.
+    def reference(self, q: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """Unloaded markers ``p0 (K, 3)`` (m), frames ``R0 (K, 3, 3)`` and, for the
+        ``"response"`` encoding, the response operator ``M (RESPONSE_WIDTH, 3K)`` at ``q (2m,)``.
 
         The training layout (K evenly spaced on (0, S]); cached per ``q``, so a stream at a
         fixed configuration solves the unloaded shape once.
@@ -743,7 +748,7 @@ class Predictor:
                     f"the {self.encoding!r} encoding uses no unloaded reference"
                 )
             r = self._model.reference(qq[None])
-            ref = (r.p0[0], r.R0[0])
+            ref = (r.p0[0], r.R0[0], None if r.response is None else r.response[0])
             if len(self._references) > 1024:
                 self._references.clear()
             self._references[key] = ref
@@ -763,14 +768,16 @@ class Predictor:
         m = self.n_tubes
         if self.encoding == "raw":
             geo = mk.reshape(-1)
-        elif self.encoding == "deflection":
-            p0, R0 = self.reference(qq) if reference is None else reference
+        elif self.encoding in NEEDS_REFERENCE:
+            p0, R0, M = self.reference(qq) if reference is None else reference
             d = mk - p0
             # R0^T d per marker: (K, 3) <- sum_j R0[k, j, i] d[k, j]
             geo = DEFLECTION_SCALE * (R0 * d[:, :, None]).sum(axis=1).reshape(-1)
+            if self.encoding == "response":
+                geo = np.concatenate([geo, M @ d.reshape(-1)])
         else:
             geo = invariant_features(mk[None])[0]
-        a = qq[1:m] - qq[0] if self.encoding == "deflection" else qq[:m]
+        a = qq[1:m] - qq[0] if self.encoding in NEEDS_REFERENCE else qq[:m]
         x = np.concatenate([geo, np.sin(a), np.cos(a), qq[m:]]).astype(self._dtype)
         x = (x - self._x_mean) * self._x_inv_std
         # flush subnormal floats (e.g. torsion of a locally planar polyline): they make the
@@ -818,9 +825,9 @@ class Predictor:
             Marker positions in the base frame (m), finite.
         q : array_like or Configuration, shape (2m,)
             alpha (rad) then beta (m).
-        reference : (p0 (K, 3), R0 (K, 3, 3)), optional
-            Unloaded markers (m) and frames at ``q`` for the ``"deflection"`` encoding;
-            default :meth:`reference` (cached per q).
+        reference : (p0 (K, 3), R0 (K, 3, 3), M (RESPONSE_WIDTH, 3K) or None), optional
+            Unloaded markers (m), frames and response operator at ``q`` (the
+            ``"deflection"``/``"response"`` encodings); default :meth:`reference` (cached per q).
 
         Returns
         -------
@@ -841,16 +848,16 @@ class Predictor:
         q : np.ndarray, shape (n, 2m)
             Configurations, alpha (rad) then beta (m).
         reference : UnloadedReference, optional
-            Unloaded markers and frames of every sample (``"deflection"``); computed per
-            distinct q when not given.
+            Unloaded markers and frames of every sample (``"deflection"``/``"response"``);
+            computed per distinct q when not given.
 
         Returns
         -------
         np.ndarray, shape (n, n_s, c), N/m (model dtype).
         """
         mk, qq = check_inputs(markers, q, n_markers=self.n_markers, n_tubes=self.n_tubes)
-        if self.encoding == "deflection" and reference is None:
-            assert self._model is not None  # set for this encoding in __init__
+        if self.encoding in NEEDS_REFERENCE and reference is None:
+            assert self._model is not None  # set for these encodings in __init__
             reference = self._model.reference(qq)
         x = encode(mk, qq, self.encoding, check=False, reference=reference).astype(self._dtype)
         x = (x - self._x_mean) * self._x_inv_std

@@ -56,7 +56,7 @@ from tqdm.auto import tqdm
 from ctcr_est.errors import ConfigurationError, CtcrError, MeasurementError
 from ctcr_est.robot import Robot
 
-from .features import UnloadedReference, encode, unloaded_reference
+from .features import NEEDS_REFERENCE, UnloadedReference, encode, unloaded_reference
 from .models import (
     DDCA,
     MLP,
@@ -198,7 +198,8 @@ class TrainingData:
         A label for logs and history (e.g. ``"scenario1, 2 peaks"``).
     unloaded : learn.features.UnloadedReference, optional
         The unloaded markers ``p0 (n, K, 3)`` and frames ``R0 (n, K, 3, 3)`` of every sample,
-        for the ``"deflection"`` encoding. Training computes them from the robot and ``q`` when
+        (and response operators) for the ``"deflection"`` and ``"response"`` encodings.
+        Training computes them from the robot and ``q`` when
         absent (:meth:`with_unloaded`), so a user never has to.
     """
 
@@ -245,7 +246,9 @@ class TrainingData:
                     f"{self.unloaded.p0.shape}"
                 )
 
-    def with_unloaded(self, robot: Robot, kinematics: Any = None) -> TrainingData:
+    def with_unloaded(
+        self, robot: Robot, kinematics: Any = None, response: bool = False
+    ) -> TrainingData:
         """This dataset with its unloaded reference (computed from ``robot`` if absent).
 
         Parameters
@@ -254,11 +257,15 @@ class TrainingData:
             The robot the data come from.
         kinematics : ctcr_est.kinematics.UnloadedKinematics, optional
             A shared cache of unloaded shapes (one solve per distinct q).
+        response : bool
+            The reference must also hold the linear-response operators (``"response"``).
         """
-        if self.unloaded is not None:
+        if self.unloaded is not None and (not response or self.unloaded.response is not None):
             return self
         log.info("%s: solving the unloaded shapes of %d samples", self.name or "data", self.n)
-        ref = unloaded_reference(robot, self.q, self.n_markers, kinematics=kinematics)
+        ref = unloaded_reference(
+            robot, self.q, self.n_markers, kinematics=kinematics, response=response
+        )
         return dataclasses.replace(self, unloaded=ref)
 
     @classmethod
@@ -468,13 +475,14 @@ def marker_layout_dict(layout: Mapping[str, Any] | int | None, K: int) -> dict[s
 def _with_references(
     datasets: list[TrainingData], robot: Robot, network: NetworkOptions
 ) -> list[TrainingData]:
-    """Attach the unloaded reference the ``"deflection"`` encoding needs (one cache for all)."""
-    if network.encoding != "deflection":
+    """Attach the unloaded reference the encoding needs (one cache for all datasets)."""
+    if network.encoding not in NEEDS_REFERENCE:
         return datasets
     from ctcr_est.kinematics import UnloadedKinematics
 
     kin = UnloadedKinematics(robot)
-    return [ds.with_unloaded(robot, kin) for ds in datasets]
+    response = network.encoding == "response"
+    return [ds.with_unloaded(robot, kin, response) for ds in datasets]
 
 
 def _split(
@@ -679,7 +687,7 @@ def _grow(
 
 def n_geometry_features(network: NetworkOptions, n_inputs: int, n_tubes: int) -> int:
     """How many leading entries of the encoded input describe the markers (the rest: q)."""
-    n_q = 3 * n_tubes - 2 if network.encoding == "deflection" else 3 * n_tubes
+    n_q = 3 * n_tubes - 2 if network.encoding in NEEDS_REFERENCE else 3 * n_tubes
     return n_inputs - n_q
 
 

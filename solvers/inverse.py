@@ -59,6 +59,7 @@ __all__ = [
     "estimate_loads",
     "get_problem",
     "linear_response_guess",
+    "unloaded_response",
     "profile_band",
     "profile_grid",
     "inverse_mesh",
@@ -615,6 +616,61 @@ def get_problem(
 # ---------------------------------------------------------------------------------------------
 # public entry point
 # ---------------------------------------------------------------------------------------------
+def unloaded_response(
+    robot: Robot,
+    q: Configuration,
+    s_markers: np.ndarray,
+    mus: np.ndarray,
+    c: float,
+    collocation: CollocationOptions | None = None,
+) -> tuple[np.ndarray, np.ndarray, Any]:
+    """Unloaded markers and their linear response to a dictionary of body-frame Gaussians.
+
+    One unloaded collocation solve (the N = 1 model with a tip load, at zero load) and one
+    implicit-function solve of its Jacobian inside CasADi.
+
+    Parameters
+    ----------
+    robot : Robot
+    q : Configuration
+    s_markers : np.ndarray, shape (K,)
+        Marker arc lengths (m), in ``(0, S]``.
+    mus : np.ndarray, shape (G,)
+        Dictionary centres (m), in ``(0, S)``.
+    c : float
+        Concentration of every dictionary Gaussian (1/m^2).
+    collocation : CollocationOptions, optional
+        The mesh (default :func:`inverse_mesh`).
+
+    Returns
+    -------
+    p0 : np.ndarray, shape (K, 3)
+        Unloaded marker positions (m).
+    D : np.ndarray, shape (K, 3, 2, G)
+        ``D[k, :, d, j]``: displacement of marker ``k`` (m, base frame) per unit amplitude
+        (N/m) of the Gaussian at ``mus[j]`` along body direction ``d`` (0: d1, 1: d2).
+    w : the unloaded collocation unknowns (a warm start for the N = 1 model).
+    """
+    mesh = collocation if collocation is not None else inverse_mesh()
+    mus = np.asarray(mus, dtype=float)
+    model = get_model(robot, q, 1, mesh, tip_load=True)
+    S = robot.length(q)
+    zero = GaussianLoads((0.0,), (0.0,), (0.5 * S,), (float(c),))
+    sol0 = model.solve(q, zero)
+    p0 = model.positions(sol0, s_markers)
+    lay = model.layout
+    pl = model.param_layout
+    n_grid = mus.shape[0]
+    response_fn = _response_fn(model, n_grid)
+    A = model.interpolation_matrix(s_markers, sol0.params)  # (K, n_points)
+    params = np.repeat(sol0.params[:, None], n_grid, axis=1)
+    params[pl.mu, :] = mus
+    params[pl.c, :] = float(c)
+    dP = np.asarray(response_fn(sol0.w, sol0.params, params)).reshape(lay.n_points, 3, n_grid, 2)
+    D = np.einsum("kp,pcjd->kcdj", A, dP) * model.equations.scales["length"]  # (K, 3, 2, grid)
+    return p0, D, sol0.w
+
+
 def linear_response_guess(
     robot: Robot, q: Configuration, y: np.ndarray, s: np.ndarray, mask: np.ndarray,
     n_loads: int, options: InverseOptions, n_grid: int = 24,
@@ -623,20 +679,9 @@ def linear_response_guess(
 
     Returns the N-component guess and the unloaded collocation unknowns ``w`` of the N = 1 model.
     """
-    model = get_model(robot, q, 1, options.collocation, tip_load=True)
     S = robot.length(q)
-    zero = GaussianLoads((0.0,), (0.0,), (0.5 * S,), (options.c,))
-    sol0 = model.solve(q, zero)
-    p0 = model.positions(sol0, s)
-    lay = model.layout
-    pl = model.param_layout
-    response_fn = _response_fn(model, n_grid)
     mus = np.linspace(options.mu_bounds[0], options.mu_bounds[1], n_grid) * S
-    A = model.interpolation_matrix(s, sol0.params)  # (K, n_points)
-    params = np.repeat(sol0.params[:, None], n_grid, axis=1)
-    params[pl.mu, :] = mus
-    dP = np.asarray(response_fn(sol0.w, sol0.params, params)).reshape(lay.n_points, 3, n_grid, 2)
-    D = np.einsum("kp,pcjd->kcdj", A, dP) * model.equations.scales["length"]  # (K, 3, 2, grid)
+    p0, D, w0 = unloaded_response(robot, q, s, mus, options.c, options.collocation)
     used = mask > 0
     Dm = D[used].reshape(-1, 2 * n_grid)
     r = (y[used] - p0[used]).reshape(-1)
@@ -671,7 +716,7 @@ def linear_response_guess(
     amps = np.clip(amps, -0.9 * options.amplitude_max, 0.9 * options.amplitude_max)
     guess = GaussianLoads(tuple(amps[:, 0]), tuple(amps[:, 1]), tuple(centres_arr),
                           (options.c,) * n_loads)  # fmt: skip
-    return guess, sol0.w
+    return guess, w0
 
 
 _RESPONSE: dict[tuple[Any, ...], Any] = {}

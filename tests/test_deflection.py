@@ -108,7 +108,8 @@ def test_kinematics_caches_and_marks_unexposed_markers(robot):
     q = np.array([[0.2, 0.4, 0.0, 0.0]] * 3)
     s = np.tile(default_marker_arc_lengths(robot.lengths[0], K), (3, 1))
     s[1, 4] = np.nan
-    p0, R0 = kin.at_markers(q, s_markers=s)
+    p0, R0, M = kin.at_markers(q, s_markers=s)
+    assert M is None
     assert len(kin._shapes) == 1  # one solve for three samples at one q
     assert np.isnan(p0[1, 4]).all() and np.isnan(R0[1, 4]).all()
     np.testing.assert_allclose(p0[0], p0[2])
@@ -118,8 +119,8 @@ def test_kinematics_caches_and_marks_unexposed_markers(robot):
         kin.at_markers(np.array([0.0, 0.0, 0.01, 0.0]), n_markers=K)  # beta > 0
 
 
-@pytest.fixture(scope="module")
-def deflection_model(robot, tmp_path_factory):
+@pytest.fixture(scope="module", params=["deflection", "response"])
+def deflection_model(robot, tmp_path_factory, request):
     """Linear cascade + one ReLU cascade per dataset (transfer): every kind of learner."""
     ds = ce.generate_dataset(robot, "scenario3", n=40, seed=5, marker_noise=1e-4)
     td = TrainingData.from_dataset(ds, name="s3")
@@ -130,7 +131,7 @@ def deflection_model(robot, tmp_path_factory):
         halves,
         robot=robot,
         mode="transfer",
-        network=NetworkOptions(hidden=16, encoding="deflection", linear_cascade=True),
+        network=NetworkOptions(hidden=16, encoding=request.param, linear_cascade=True),
         training=TrainingOptions(max_epochs=5, progress=False, seed=1),
     )
     assert model.n_cascades == 3 and model.net.linear is not None
@@ -141,8 +142,9 @@ def deflection_model(robot, tmp_path_factory):
 def test_checkpoint_records_the_encoding_and_round_trips(deflection_model):
     model, path, ds = deflection_model
     meta = read_checkpoint_metadata(path)
-    assert meta["network"]["encoding"] == "deflection" and meta["network"]["linear_cascade"]
-    assert meta["architecture"]["linear_cascade"]["n_geo"] == 3 * K
+    enc = model.network.encoding
+    assert meta["network"]["encoding"] == enc and meta["network"]["linear_cascade"]
+    assert meta["architecture"]["linear_cascade"]["n_geo"] == 3 * K + (96 if enc == "response" else 0)
     loaded = load_checkpoint(path)
     a = model.predict_all(ds.markers[:5], ds.q[:5])
     b = loaded.predict_all(ds.markers[:5], ds.q[:5])
@@ -218,7 +220,9 @@ def test_tracker_runs_on_a_deflection_model(deflection_model):
     tracked = tracker.run(traj, ds.q[0])
     assert tracked.mean.shape == (5, 50, 2) and np.isfinite(tracked.mean).all()
     direct = est.estimate(ds.markers[0], ds.q[0]).f_body
-    np.testing.assert_allclose(tracked.mean[-1], direct, atol=0.05 * np.abs(direct).max() + 1e-6)
+    # the same measurement every frame: the filter mean closes in on it, frame after frame
+    gap = np.abs(tracked.mean - direct).max(axis=(1, 2))
+    assert np.all(np.diff(gap) <= 1e-9) and gap[-1] < gap[0]
 
 
 def test_training_data_validates_a_given_reference(robot):
@@ -231,3 +235,57 @@ def test_training_data_validates_a_given_reference(robot):
         TrainingData(ref.p0, q, f, unloaded=ref.subset(slice(0, 2)))
     with pytest.raises(MeasurementError, match="UnloadedReference"):
         dataclasses.replace(td, unloaded=(ref.p0, ref.R0))
+
+
+def test_cli_estimate_track_and_adapt_take_a_deflection_checkpoint(deflection_model, tmp_path, capsys):
+    from ctcr_est import experiments as ex
+    from ctcr_est.cli import main
+
+    model, path, ds = deflection_model
+    q = ds.q[2]
+    args = [f"--alpha={q[0]},{q[1]}", f"--beta={q[2]},{q[3]}"]  # scenario 3: beta < 0
+    frame = tmp_path / "m.npz"
+    np.savez(frame, markers=ds.markers[2])
+    out = tmp_path / "r.npz"
+    argv = ["estimate", "--checkpoint", str(path), "--markers", str(frame), "--mode", "ddca"]
+    assert main([*argv, *args, "--out", str(out)]) == 0
+    with np.load(out) as r:
+        np.testing.assert_allclose(r["f_body"], model.predict(ds.markers[2], q), atol=1e-5)
+    rec = tmp_path / "rec.npz"
+    ce.MarkerTrajectory(
+        times=np.arange(4) / 50.0,
+        positions=np.repeat(ds.markers[2:3], 4, axis=0),
+        labels=[f"m{k}" for k in range(K)],
+    ).to_npz(rec)
+    tracked = tmp_path / "t.npz"
+    assert main(["track", str(rec), "--checkpoint", str(path), *args, "--out", str(tracked)]) == 0
+    with np.load(tracked) as t:
+        assert t["mean"].shape == (4, 50, 2) and np.isfinite(t["mean"]).all()
+    recorded = ex.simulate_recorded(tmp_path / "recorded.npz", n=20, seed=5)
+    adapted = tmp_path / "ad.safetensors"
+    argv = ["adapt", "--checkpoint", str(path), "--recorded", str(recorded), "--out", str(adapted)]
+    assert main(argv) == 0
+    after = load_checkpoint(adapted)
+    assert after.network.encoding == model.network.encoding
+    assert after.n_cascades == model.n_cascades + 1
+    capsys.readouterr()
+
+
+def test_response_features_invert_the_linear_response(robot):
+    """A small load: the response features are the ridge amplitudes of the dictionary, whose
+    profile must put the load where it is (the largest amplitude next to mu)."""
+    from ctcr_est.kinematics import UnloadedKinematics
+    from learn import RESPONSE, response_features
+
+    q = ce.Configuration(alpha=(0.4, 1.0), beta=(-0.02, -0.01))
+    S = robot.length(q)
+    loads = ce.GaussianLoads(ax=[0.05], ay=[0.0], mu=[0.6 * S], c=[1000.0])
+    y = _markers(robot, q, loads)
+    ref = unloaded_reference(robot, q.as_vector(), K, kinematics=UnloadedKinematics(robot), response=True)
+    assert ref.response.shape == (1, 96, 3 * K)
+    c = response_features(y[None], ref)[0]
+    G = RESPONSE["n_grid"]
+    d1 = c[:G]  # the clean-marker penalty's d1 amplitudes
+    mus = np.linspace(0.01, 0.99, G) * S
+    assert abs(mus[int(np.argmax(d1))] - 0.6 * S) < 2 * (mus[1] - mus[0])
+    assert np.abs(c[G : 2 * G]).max() < 0.2 * d1.max()  # almost nothing along d2

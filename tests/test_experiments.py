@@ -104,7 +104,7 @@ def test_table_scenarios_hybrid_row_and_saved_models(tmp_path) -> None:
         scenarios=("scenario3",),
         peaks=(1,),
         methods=("DDCA-transfer-opt",),
-        encodings=("deflection",),
+        encodings=("response",),
         hybrid=True,
         save_models=models,
         n=20,
@@ -121,7 +121,7 @@ def test_table_scenarios_hybrid_row_and_saved_models(tmp_path) -> None:
     path = models / "scenario3_N1_ddca-transfer-opt.safetensors"
     assert sorted(p.name for p in models.iterdir()) == [path.name]
     est = ce.Estimator.load(path, mode="ddca")
-    assert est.model.network.encoding == "deflection"
+    assert est.model.network.encoding == "response"
 
 
 def test_cli_evaluate_subset_saves_each_cells_model(tmp_path, capsys, monkeypatch) -> None:
@@ -159,7 +159,7 @@ def test_table_peaks_and_markers_and_encodings(tmp_path) -> None:
     )
     raw = [te.cell("raw", c).error for c in te.columns]
     inv = [te.cell("invariant", c).error for c in te.columns]
-    assert te.rows == ("raw", "invariant", "deflection")
+    assert te.rows == ("raw", "invariant", "deflection", "response")
     # a constant shift changes nothing in the invariant encoding, everything in the raw one
     assert inv[0] == pytest.approx(inv[1], rel=1e-9)
     assert raw[0] != pytest.approx(raw[1], rel=1e-3)
