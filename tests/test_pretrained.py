@@ -32,7 +32,8 @@ def test_shipped_checkpoint_loads_for_the_paper_robot() -> None:
     # the config that reproduces it: datasets and options as stored
     trained_on = [(d["scenario"], d["n_peaks"], d["seed"]) for d in model.scenario["datasets"]]
     assert trained_on == [(Path(s.scenario).stem, s.n_peaks, s.seed) for s in cfg.datasets]
-    assert meta["network"] == cfg.network.to_dict()
+    # options added since the checkpoint was written take their (compatible) defaults
+    assert learn.NetworkOptions.from_dict(meta["network"]) == cfg.network
     assert [t["n"] for t in meta["training"]["test"]] == [s.n for s in cfg.tests]
 
 
