@@ -10,7 +10,9 @@ is timed
 * batched throughput (samples/s) of ``ForceModel.predict_all`` at batch 256 and 4096;
 * end to end, ``Estimator.estimate`` in ddca mode at a constant q (every check, the unloaded
   reference from the per-q cache, world-frame profile, the result object) for the raw model and
-  for a ``"deflection"`` model with a linear first cascade and three ReLU cascades, and
+  for ``"deflection"`` and ``"response"`` models with a linear first cascade and three ReLU
+  cascades; the same at a q not seen before (the unloaded solve and, for ``"response"``, the
+  linear-response operator included); and
   ``Estimator.estimate_batch`` (vectorised) against a loop of ``estimate`` on 4096 frames.
 
 Prints figures, never pass/fail. Run: ``python benchmarks/ddca_latency.py [--repeats 3000]``.
@@ -76,6 +78,12 @@ def timed(fn: Callable[[], object], repeats: int) -> np.ndarray:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--repeats", type=int, default=3000)
+    parser.add_argument(
+        "--checkpoint",
+        action="append",
+        default=[],
+        help="also time this trained checkpoint end to end (repeatable)",
+    )
     args = parser.parse_args()
     torch.set_num_threads(1)
     print(f"# DDCA latency, 3 cascades x 480 units, K = {K}, m = 2, one thread")
@@ -109,10 +117,10 @@ def main() -> None:
         reps = max(5, 20000 // batch)
         us = timed(lambda m=x_mk, c=x_q, b=batch: model.predict_all(m, c, batch_size=b), reps)
         print(f"| predict_all (all cascades) | {batch} | {batch / (np.median(us) * 1e-6):,.0f} |")
-    end_to_end(model, args.repeats)
+    end_to_end(model, args.repeats, args.checkpoint)
 
 
-def build_deflection() -> ForceModel:
+def build_deflection(encoding: str) -> ForceModel:
     """Linear cascade + 3 ReLU cascades on markers near the unloaded robot at random q."""
     from learn import unloaded_reference
 
@@ -121,42 +129,70 @@ def build_deflection() -> ForceModel:
     for k in range(3):
         rng = np.random.default_rng(k)
         q = np.concatenate([rng.uniform(0, 1.5, (32, 2)), np.zeros((32, 2))], 1)
-        ref = unloaded_reference(robot, q, K)
+        ref = unloaded_reference(robot, q, K, response=encoding == "response")
         mk = ref.p0 + rng.normal(0.0, 5e-4, ref.p0.shape)
         sets.append(TrainingData(mk, q, rng.normal(size=(32, 50, 2)) * 0.1, unloaded=ref))
     return train_ddca(
         sets,
         robot=robot,
         mode="transfer",
-        network=NetworkOptions(hidden=480, encoding="deflection", linear_cascade=True),
+        network=NetworkOptions(hidden=480, encoding=encoding, linear_cascade=True),
         training=TrainingOptions(max_epochs=2, progress=False, num_threads=1),
     )
 
 
-def end_to_end(raw: ForceModel, repeats: int) -> None:
+def end_to_end(raw: ForceModel, repeats: int, checkpoints: list[str]) -> None:
     robot = ce.load_robot("paper_2tube")
     q = ce.Configuration(alpha=(0.3, 0.9), beta=(0.0, 0.0))
     loads = ce.GaussianLoads(ax=[0.5], ay=[0.0], mu=[0.12], c=[1000.0])
     mk = ce.solve_shape(robot, q, loads).position(robot.length(q) * np.arange(1, K + 1) / K)
-    defl = build_deflection()
-    print("\n| Estimator.estimate, mode ddca, constant q, K = 12 | cascades | median (ms) | p95 (ms) |")
+    models = {
+        "raw, 3 ReLU cascades": raw,
+        "deflection, linear + 3 ReLU": build_deflection("deflection"),
+        "response, linear + 3 ReLU": build_deflection("response"),
+    }
+    from learn import load_checkpoint
+
+    for path in checkpoints:
+        ckpt = load_checkpoint(path, robot=robot)
+        models[f"{os.path.basename(path)} ({ckpt.network.encoding})"] = ckpt
+    print(
+        "\n| Estimator.estimate, mode ddca, constant q, K = 12 | cascades | median (ms) | p95 (ms) |"
+    )
     print("|---|---:|---:|---:|")
     ests = {}
-    for name, model in (("raw, 3 ReLU cascades", raw), ("deflection, linear + 3 ReLU", defl)):
+    for name, model in models.items():
         est = ce.Estimator(robot, "ddca", model=model)
         ests[name] = est
         us = timed(lambda e=est: e.estimate(mk, q), repeats)
         print(f"| {name} | {model.n_cascades} | {np.median(us) / 1e3:.4f} | "
               f"{np.percentile(us, 95) / 1e3:.4f} |")  # fmt: skip
+    rng = np.random.default_rng(1)
+    fresh = [ce.Configuration(alpha=tuple(rng.uniform(0, 1.5, 2)), beta=(0.0, 0.0))
+             for _ in range(60)]  # fmt: skip
+    print(
+        "\n| Estimator.estimate at a q not seen before (unloaded solve + features) | median (ms) |"
+    )
+    print("|---|---:|")
+    for name, est in ests.items():
+        it = iter(fresh)
+        us = timed(lambda e=est, i=it: e.estimate(mk, next(i)), 30)[-30:]
+        print(f"| {name} | {np.median(us) / 1e3:.3f} |")
+        fresh = [ce.Configuration(alpha=tuple(rng.uniform(0, 1.5, 2)), beta=(0.0, 0.0))
+                 for _ in range(60)]  # fmt: skip
     batch = np.repeat(mk[None], 4096, 0) + np.random.default_rng(0).normal(0, 1e-4, (4096, K, 3))
-    print("\n| 4096 frames, constant q, deflection model | s | samples/s | ratio |")
+    print("\n| 4096 frames, constant q | s | samples/s | ratio to the loop |")
     print("|---|---:|---:|---:|")
-    est = ests["deflection, linear + 3 ReLU"]
-    loop = timed(lambda: [est.estimate(b, q) for b in batch], 3)
-    vec = timed(lambda: est.estimate_batch(batch, q), 5)
-    for name, us in (("loop of estimate (baseline)", loop), ("estimate_batch (vectorised)", vec)):
-        sec = float(np.median(us)) * 1e-6
-        print(f"| {name} | {sec:.3f} | {4096 / sec:,.0f} | {np.median(loop) / np.median(us):.1f}x |")
+    for name in [
+        n for n in ests if n != "raw, 3 ReLU cascades" and n != "deflection, linear + 3 ReLU"
+    ]:
+        est = ests[name]
+        loop = timed(lambda e=est: [e.estimate(b, q) for b in batch], 3)
+        vec = timed(lambda e=est: e.estimate_batch(batch, q), 5)
+        for how, us in (("loop of estimate", loop), ("estimate_batch", vec)):
+            sec = float(np.median(us)) * 1e-6
+            print(f"| {name}: {how} | {sec:.3f} | {4096 / sec:,.0f} | "
+                  f"{np.median(loop) / np.median(us):.1f}x |")  # fmt: skip
 
 
 if __name__ == "__main__":

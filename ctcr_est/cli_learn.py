@@ -66,7 +66,22 @@ def add_train(sub: argparse._SubParsersAction) -> None:
         metavar="TOML",
         help="training TOML (configs/training/*.toml): datasets, options, output",
     )
-    p.add_argument("--encoding", choices=("raw", "invariant", "deflection", "response"), default=None)
+    p.add_argument(
+        "--encoding",
+        choices=("raw", "invariant", "deflection", "response"),
+        default=None,
+        help="input encoding (default raw, the paper's; response is our best, docs/results.md)",
+    )
+    p.add_argument(
+        "--linear-cascade",
+        action="store_true",
+        help="DDCA: start with a closed-form linear cascade (our recipe)",
+    )
+    p.add_argument(
+        "--cumulative",
+        action="store_true",
+        help="DDCA transfer modes: each dataset's cascades on the union of the datasets so far",
+    )
     p.add_argument("--device", choices=("cpu", "cuda", "auto"), default=None)
     p.add_argument(
         "--out", default=None, metavar="CKPT", help="checkpoint path (required without --config)"
@@ -87,6 +102,10 @@ def _run_train(args: argparse.Namespace) -> int:
             value = getattr(args, key)
             if value is not None:
                 overrides[key] = value
+        if args.linear_cascade:
+            overrides["linear_cascade"] = True
+        if args.cumulative:
+            overrides["cumulative"] = True
         if args.transfer and args.mode is None and cfg.model == "ddca":
             overrides["mode"] = "transfer"
         if args.dataset:
@@ -99,7 +118,9 @@ def _run_train(args: argparse.Namespace) -> int:
             raise ConfigurationError("--dataset: give at least one dataset folder (or --config)")
         if args.out is None:
             raise ConfigurationError("--out: a checkpoint path is required without --config")
-        network = NetworkOptions(encoding=args.encoding or "raw")
+        network = NetworkOptions(
+            encoding=args.encoding or "raw", linear_cascade=bool(args.linear_cascade)
+        )
         training = TrainingOptions(device=args.device or "cpu", progress=progress)
         res = train_model(
             args.dataset,
@@ -109,6 +130,7 @@ def _run_train(args: argparse.Namespace) -> int:
             network=network,
             training=training,
             out=args.out,
+            cumulative=bool(args.cumulative),
         )
     m = res.model
     rows = [
@@ -156,7 +178,10 @@ def add_evaluate(sub: argparse._SubParsersAction) -> None:
         help="Table III / scale: scenarios to run (default scenario1,scenario2,scenario3)",
     )
     p.add_argument(
-        "--peaks", default=None, metavar="N1,N2", help="Table III / scale: peak counts (default 1,2,3)"
+        "--peaks",
+        default=None,
+        metavar="N1,N2",
+        help="Table III / scale: peak counts (default 1,2,3)",
     )
     p.add_argument(
         "--encodings",
@@ -209,6 +234,7 @@ def _run_evaluate(args: argparse.Namespace) -> int:
 
     if args.threads < 1:
         raise ConfigurationError(f"--threads must be >= 1, got {args.threads}")
+
     def names(value: str | None, option: str) -> tuple[str, ...] | None:
         if value is None:
             return None

@@ -754,9 +754,11 @@ class Estimator:
         ref = None
         refs = [self._reference(st, st.default_arc_lengths(K), True) for st in table]
         if refs and refs[0] is not None:
-            p0 = np.stack([r[0] for r in refs])[index]
-            R0 = np.stack([r[1] for r in refs])[index]
-            M = np.stack([r[2] for r in refs])[index] if refs[0][2] is not None else None
+            # one configuration: a single reference row broadcasts over the batch
+            sel = np.zeros(1, dtype=int) if len(table) == 1 else index
+            p0 = np.stack([r[0] for r in refs])[sel]
+            R0 = np.stack([r[1] for r in refs])[sel]
+            M = np.stack([r[2] for r in refs])[sel] if refs[0][2] is not None else None
             ref = UnloadedReference(p0, R0, M)
         f_body = self._predictor.batch(filled, qv, ref).astype(float)  # (n, 50, 2)
         f_world = np.empty(f_body.shape[:2] + (3,))

@@ -542,7 +542,11 @@ OUR_ENCODINGS = ("deflection", "response")
 """Encodings trained with our recipe (linear first cascade, cumulative transfer); the others
 (``raw``, ``invariant``) keep the paper's recipe."""
 
-METHOD_SLUGS = {"MLP": "mlp", "DDCA-transfer": "ddca-transfer", "DDCA-transfer-opt": "ddca-transfer-opt"}
+METHOD_SLUGS = {
+    "MLP": "mlp",
+    "DDCA-transfer": "ddca-transfer",
+    "DDCA-transfer-opt": "ddca-transfer-opt",
+}
 """File-name form of each Table III method (``--save-models``)."""
 
 
@@ -561,9 +565,7 @@ ENCODING_ROWS = ("raw", "invariant", "deflection", "response")
 
 def _network_for(network: Any, encoding: str) -> Any:
     """The network options of a row group: our encodings add the linear first cascade."""
-    return dataclasses.replace(
-        network, encoding=encoding, linear_cascade=encoding in OUR_ENCODINGS
-    )
+    return dataclasses.replace(network, encoding=encoding, linear_cascade=encoding in OUR_ENCODINGS)
 
 
 def _row_name(scenario: str, method: str, encoding: str) -> str:
@@ -890,8 +892,16 @@ def table_peaks7(
         tuple(rows),
         (f"N = {max_peaks}",),
         tuple(cells),
-        _settings(noise, n, {"network": network.to_dict(), "training": training.to_dict(),
-                             "encodings": list(encodings)}, t0),  # fmt: skip
+        _settings(
+            noise,
+            n,
+            {
+                "network": network.to_dict(),
+                "training": training.to_dict(),
+                "encodings": list(encodings),
+            },
+            t0,
+        ),  # fmt: skip
     )
 
 
@@ -951,8 +961,12 @@ def table_scale(
         tuple(rows),
         tuple(f"N = {N}" for N in peaks),
         tuple(cells),
-        _settings(noise, int(max(sizes)), {"sizes": list(sizes), "network": network.to_dict(),
-                                           "training": training.to_dict()}, t0),  # fmt: skip
+        _settings(
+            noise,
+            int(max(sizes)),
+            {"sizes": list(sizes), "network": network.to_dict(), "training": training.to_dict()},
+            t0,
+        ),  # fmt: skip
     )
 
 
@@ -1135,6 +1149,9 @@ class TrainConfig:
         MLP depth (default: the number of datasets).
     workers : int
         Generation processes.
+    cumulative : bool
+        DDCA transfer modes: each dataset's cascades trained on the union of the datasets so
+        far (``learn.train_ddca(cumulative=True)``).
     """
 
     robot: str = "paper_2tube"
@@ -1148,9 +1165,13 @@ class TrainConfig:
     data_dir: str | None = None
     mlp_depth: int | None = None
     workers: int = 1
+    cumulative: bool = False
 
     def __post_init__(self) -> None:
         from learn import NetworkOptions, TrainingOptions
+
+        if not isinstance(self.cumulative, bool):
+            raise ConfigurationError(f"cumulative must be true or false, got {self.cumulative!r}")
 
         if self.model not in ("ddca", "mlp"):
             raise ConfigurationError(f"model must be 'ddca' or 'mlp', got {self.model!r}")
@@ -1173,6 +1194,7 @@ class TrainConfig:
             "mode": self.mode,
             "out": self.out,
             "workers": self.workers,
+            "cumulative": self.cumulative,
         }
         if self.data_dir is not None:
             out["data_dir"] = self.data_dir
@@ -1191,7 +1213,7 @@ def _spec_dict(spec: DatasetSpec) -> dict[str, Any]:
 
 _CONFIG_KEYS = {
     "robot", "model", "mode", "dataset", "test", "network", "training", "out", "data_dir",
-    "mlp_depth", "workers", "description",
+    "mlp_depth", "workers", "description", "cumulative",
 }  # fmt: skip
 
 
@@ -1298,6 +1320,7 @@ def train_model(
     mlp_depth: int | None = None,
     out: str | os.PathLike[str] | None = None,
     config: Mapping[str, Any] | None = None,
+    cumulative: bool = False,
 ) -> TrainResult:
     """Train a DDCA or MLP on datasets and write the checkpoint with its resolved configuration.
 
@@ -1322,6 +1345,8 @@ def train_model(
         Checkpoint path; the resolved configuration goes to ``<out>.config.json``.
     config : dict, optional
         Extra configuration to record (e.g. the training TOML, resolved).
+    cumulative : bool
+        DDCA transfer modes: each dataset's cascades on the union of the datasets so far.
 
     Returns
     -------
@@ -1383,6 +1408,7 @@ def train_model(
             training=training,
             marker_layout=layout,
             scenario=scenario,
+            cumulative=cumulative and mode != "single",
         )
     else:
         depth = mlp_depth if mlp_depth is not None else len(items)
@@ -1401,6 +1427,7 @@ def train_model(
     resolved = {
         "model": model,
         "mode": mode if model == "ddca" else "union",
+        "cumulative": bool(cumulative) if model == "ddca" else None,
         "robot": rob.name,
         "robot_hash": rob.hash,
         "datasets": scenario["datasets"],
@@ -1435,8 +1462,9 @@ def train_from_config(
     ----------
     config : TrainConfig or path
     overrides : dict, optional
-        Fields of :class:`TrainConfig` to replace (``out``, ``mode``, ``model``, ``data_dir``),
-        and ``encoding``/``device`` for the network/training options.
+        Fields of :class:`TrainConfig` to replace (``out``, ``mode``, ``model``, ``data_dir``,
+        ``cumulative``), and ``encoding``/``linear_cascade``/``device`` for the network and
+        training options.
     progress : bool
         Progress bars on stderr.
 
@@ -1449,6 +1477,8 @@ def train_from_config(
     net, tr = cfg.network, cfg.training
     if "encoding" in changes:
         net = dataclasses.replace(net, encoding=changes.pop("encoding"))
+    if "linear_cascade" in changes:
+        net = dataclasses.replace(net, linear_cascade=bool(changes.pop("linear_cascade")))
     if "device" in changes:
         tr = dataclasses.replace(tr, device=changes.pop("device"))
     tr = dataclasses.replace(tr, progress=progress)
@@ -1484,6 +1514,7 @@ def train_from_config(
         mlp_depth=cfg.mlp_depth,
         out=cfg.out,
         config=cfg.to_dict(),
+        cumulative=cfg.cumulative,
     )
 
 

@@ -166,9 +166,7 @@ class UnloadedKinematics:
         Dm = D.reshape(3 * s.shape[0], 2 * int(n_grid))
         U, sv, Vt = np.linalg.svd(Dm, full_matrices=False)
         # (D^T D + lam I)^-1 D^T = V diag(s / (s^2 + lam)) U^T, one SVD for every penalty
-        M = np.concatenate(
-            [(Vt.T * (sv / (sv**2 + (p * sv[0]) ** 2))) @ U.T for p in pen], axis=0
-        )
+        M = np.concatenate([(Vt.T * (sv / (sv**2 + (p * sv[0]) ** 2))) @ U.T for p in pen], axis=0)
         self._operators[key] = M
         if len(self._operators) > self.cache_size:
             self._operators.popitem(last=False)

@@ -92,7 +92,10 @@ def _architecture(model: ForceModel) -> dict[str, Any]:
     if isinstance(net, DDCA):
         arch["n_cascades"] = net.n_cascades
         if net.linear is not None:
-            arch["linear_cascade"] = {"n_geo": net.linear.n_geo, "n_features": net.linear.n_features}
+            arch["linear_cascade"] = {
+                "n_geo": net.linear.n_geo,
+                "n_features": net.linear.n_features,
+            }
         layers = [c.hidden for c in net.cascades if isinstance(c, Cascade)]
         arch["hidden_sizes"] = [lin.out_features for lin in layers]
         arch["cascade_inputs"] = [lin.in_features for lin in layers]

@@ -414,9 +414,10 @@ def deflection_features(markers: Any, reference: UnloadedReference) -> Any:
     if _is_torch(markers):
         p0 = torch.as_tensor(reference.p0, dtype=markers.dtype, device=markers.device)
         R0 = torch.as_tensor(reference.R0, dtype=markers.dtype, device=markers.device)
-        d = torch.einsum("nkji,nkj->nki", R0, markers - p0)
+        d = torch.einsum("nkji,nkj->nki", R0.expand(n, -1, -1, -1), markers - p0)
     else:
-        d = np.einsum("nkji,nkj->nki", reference.R0, markers - reference.p0)
+        R0 = np.broadcast_to(reference.R0, (n,) + reference.R0.shape[1:])
+        d = np.einsum("nkji,nkj->nki", R0, markers - reference.p0)
     return DEFLECTION_SCALE * d.reshape(n, 3 * K)
 
 

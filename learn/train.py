@@ -650,9 +650,7 @@ def _grow(
             err, rms = _errors(net, split, norm, n_s)
             # DDCA-transfer keeps its one cascade per dataset; otherwise a cascade stays only
             # when it lowers the validation error (the network's first one always does)
-            keep = (
-                prev is None or err < prev or (j == 0 and mode == "transfer")
-            )
+            keep = prev is None or err < prev or (j == 0 and mode == "transfer")
             log.info(
                 "%s: validation error %.4g N/m (rms %.4g), previous %s, %s",
                 desc,
@@ -721,7 +719,7 @@ def fit_linear_cascade(
 
     with torch.no_grad():
         phi_tr, phi_va = lin.features(stack("tx_tr")), lin.features(stack("tx_va"))
-    y_tr, y_va = stack("ty_tr"), stack("ty_va")
+    y_tr = stack("ty_tr")
     mean_phi, mean_y = phi_tr.mean(0), y_tr.mean(0)
     A, B = phi_tr - mean_phi, y_tr - mean_y
     gram = A.T @ A

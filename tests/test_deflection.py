@@ -144,7 +144,9 @@ def test_checkpoint_records_the_encoding_and_round_trips(deflection_model):
     meta = read_checkpoint_metadata(path)
     enc = model.network.encoding
     assert meta["network"]["encoding"] == enc and meta["network"]["linear_cascade"]
-    assert meta["architecture"]["linear_cascade"]["n_geo"] == 3 * K + (96 if enc == "response" else 0)
+    assert meta["architecture"]["linear_cascade"]["n_geo"] == 3 * K + (
+        96 if enc == "response" else 0
+    )
     loaded = load_checkpoint(path)
     a = model.predict_all(ds.markers[:5], ds.q[:5])
     b = loaded.predict_all(ds.markers[:5], ds.q[:5])
@@ -237,7 +239,9 @@ def test_training_data_validates_a_given_reference(robot):
         dataclasses.replace(td, unloaded=(ref.p0, ref.R0))
 
 
-def test_cli_estimate_track_and_adapt_take_a_deflection_checkpoint(deflection_model, tmp_path, capsys):
+def test_cli_estimate_track_and_adapt_take_a_deflection_checkpoint(
+    deflection_model, tmp_path, capsys
+):
     from ctcr_est import experiments as ex
     from ctcr_est.cli import main
 
@@ -281,7 +285,9 @@ def test_response_features_invert_the_linear_response(robot):
     S = robot.length(q)
     loads = ce.GaussianLoads(ax=[0.05], ay=[0.0], mu=[0.6 * S], c=[1000.0])
     y = _markers(robot, q, loads)
-    ref = unloaded_reference(robot, q.as_vector(), K, kinematics=UnloadedKinematics(robot), response=True)
+    ref = unloaded_reference(
+        robot, q.as_vector(), K, kinematics=UnloadedKinematics(robot), response=True
+    )
     assert ref.response.shape == (1, 96, 3 * K)
     c = response_features(y[None], ref)[0]
     G = RESPONSE["n_grid"]

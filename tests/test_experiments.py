@@ -262,6 +262,14 @@ def test_cli_train_on_dataset_folders(tmp_path, capsys) -> None:
     meta = learn.read_checkpoint_metadata(tmp_path / "mlp.safetensors")
     assert meta["architecture"]["kind"] == "mlp" and meta["architecture"]["depth"] == 2
     assert (tmp_path / "mlp.safetensors.config.json").is_file()
+    # our recipe from the command line: response encoding, linear cascade, cumulative transfer
+    argv = ["train", "--dataset", str(tmp_path / "d1"), "--dataset", str(tmp_path / "d2"),
+            "--encoding", "response", "--linear-cascade", "--cumulative",
+            "--out", str(tmp_path / "ours")]  # fmt: skip
+    assert _run(argv) == 0
+    meta = learn.read_checkpoint_metadata(tmp_path / "ours.safetensors")
+    assert meta["network"]["encoding"] == "response" and meta["network"]["linear_cascade"]
+    assert meta["training"]["cumulative"] is True and meta["history"][0]["kind"] == "linear"
     with pytest.raises(ce.ConfigurationError, match="--out"):
         _run(["train", "--dataset", str(tmp_path / "d1")])
     with pytest.raises(ce.ConfigurationError, match="--dataset"):
