@@ -69,6 +69,7 @@ __all__ = [
     "TrainResult",
     "AdaptResult",
     "TRAINING_DEFAULTS",
+    "HYBRID_PRIOR_SCALE",
     "dataset_for",
     "default_training",
     "test_error",
@@ -615,8 +616,23 @@ def _train_cell(
     return model, info
 
 
+HYBRID_PRIOR_SCALE: dict[str, float | tuple[float, ...]] = {
+    "clean": 1e6,
+    "noisy": (1e4, 16.0, 16.0),
+}
+"""The hybrid row's prior covariance factor (``EstimatorOptions.prior_scale``, per N for noisy
+markers) for noise-free and 0.1 mm-noise markers, chosen on validation seeds among 1e2 / 1e4 /
+1e6 and 16 / 1e2 / 1e4 (docs/results.md). The estimator's default (16, 4, 8) was chosen for the
+raw shipped model; this model's validation residual is 10-100x smaller, so on clean markers
+that prior pins Ipopt to the Gaussian-mixture fit of its profile (1e6 leaves a warm start)."""
+
+
 def hybrid_test_error(
-    model: Any, ds: Any, n_loads: int, noise: float
+    model: Any,
+    ds: Any,
+    n_loads: int,
+    noise: float,
+    prior_scale: float | tuple[float, ...] | None = None,
 ) -> tuple[float, float, np.ndarray, dict[str, Any]]:
     """The hybrid estimator (``model`` as warm start and prior, then Ipopt) on a test split.
 
@@ -629,6 +645,8 @@ def hybrid_test_error(
         Gaussians of the refinement (the test split's peak count).
     noise : float
         The markers' noise (m); 0 weights the misfit at the model-error level, 1 um.
+    prior_scale : float, optional
+        The hybrid prior's covariance factor; default :data:`HYBRID_PRIOR_SCALE` for the noise.
 
     Returns
     -------
@@ -642,11 +660,16 @@ def hybrid_test_error(
 
     directions = "d1" if not np.any(np.asarray(ds.f_body)[..., 1]) else "d1d2"
     sigma = noise if noise > 0 else 1e-6
+    scale = prior_scale
+    if scale is None:
+        scale = HYBRID_PRIOR_SCALE["noisy" if noise > 0 else "clean"]
     from solvers.inverse import InverseOptions
 
     est = Estimator(
         model.robot, "hybrid", model=model,
-        options=EstimatorOptions(n_loads=n_loads, marker_noise=sigma, max_loads=max(3, n_loads)),
+        options=EstimatorOptions(
+            n_loads=n_loads, marker_noise=sigma, max_loads=max(3, n_loads), prior_scale=scale
+        ),
         inverse_options=InverseOptions(marker_noise=sigma, directions=directions, ipopt_tol=1e-6,
                                        max_iter=50),
     )  # fmt: skip
@@ -658,7 +681,12 @@ def hybrid_test_error(
         fallbacks += int(not r.converged)
     arr = np.asarray(per)
     sem = float(arr.std(ddof=1) / math.sqrt(len(arr))) if len(arr) > 1 else float("nan")
-    info = {"fallbacks": fallbacks, "median_ms": 1e3 * float(np.median(times)), "n_loads": n_loads}
+    info = {
+        "fallbacks": fallbacks,
+        "median_ms": 1e3 * float(np.median(times)),
+        "n_loads": n_loads,
+        "prior_scale": scale,
+    }
     return float(arr.mean()), sem, arr, info
 
 
@@ -787,9 +815,10 @@ def table_scenarios(
         "with '(raw)' etc.: that encoding with the paper's protocol (each cascade on its own "
         "dataset). Forces along d1, 12 markers evenly spaced on (0, S] (none missing in "
         "scenario 3)."
-        + (" 'hybrid': the headline DDCA-transfer-opt as warm start and prior of Ipopt with N "
-           "Gaussians (the test split's peak count), the paper's figure for DDCA-transfer-opt "
-           "beside it." if hybrid else "")
+        + (" 'hybrid': the first row group's DDCA-transfer-opt as warm start and prior of Ipopt "
+           "with N Gaussians (the test split's peak count), prior covariance factor "
+           f"{HYBRID_PRIOR_SCALE['noisy' if noise > 0 else 'clean']} (per N), the paper's figure "
+           "for DDCA-transfer-opt beside it." if hybrid else "")
     )  # fmt: skip
     return ResultTable(
         "3",

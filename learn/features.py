@@ -385,6 +385,18 @@ def _norm(x: Any, t: bool) -> Any:
     return torch.linalg.vector_norm(x, dim=-1) if t else np.sqrt((x * x).sum(-1))
 
 
+def _check_reference(markers: Any, reference: UnloadedReference) -> tuple[int, int]:
+    """``(n, K)`` of ``markers``; raises unless ``reference`` fits them (n or 1 rows, finite)."""
+    n, K = markers.shape[0], markers.shape[1]
+    if reference.p0.shape[1] != K or reference.n not in (1, n):
+        raise MeasurementError(
+            f"unloaded reference has (n, K) = {reference.p0.shape[:2]} but markers {(n, K)}"
+        )
+    if not (np.isfinite(reference.p0).all() and np.isfinite(reference.R0).all()):
+        raise MeasurementError("the unloaded reference holds non-finite markers or frames")
+    return n, K
+
+
 def deflection_features(markers: Any, reference: UnloadedReference) -> Any:
     """Marker displacements in the unloaded material frames (mm), see the module docstring.
 
@@ -404,13 +416,7 @@ def deflection_features(markers: Any, reference: UnloadedReference) -> Any:
     MeasurementError
         The reference has another marker count or sample count, or is not finite.
     """
-    n, K = markers.shape[0], markers.shape[1]
-    if reference.p0.shape[1] != K or reference.n not in (1, n):
-        raise MeasurementError(
-            f"unloaded reference has (n, K) = {reference.p0.shape[:2]} but markers {(n, K)}"
-        )
-    if not (np.isfinite(reference.p0).all() and np.isfinite(reference.R0).all()):
-        raise MeasurementError("the unloaded reference holds non-finite markers or frames")
+    n, K = _check_reference(markers, reference)
     if _is_torch(markers):
         p0 = torch.as_tensor(reference.p0, dtype=markers.dtype, device=markers.device)
         R0 = torch.as_tensor(reference.R0, dtype=markers.dtype, device=markers.device)
@@ -440,7 +446,7 @@ def response_features(markers: Any, reference: UnloadedReference) -> Any:
             "the 'response' encoding needs the linear-response operators: "
             "learn.features.unloaded_reference(robot, q, K, response=True)"
         )
-    n = markers.shape[0]
+    n, _ = _check_reference(markers, reference)
     if _is_torch(markers):
         M = torch.as_tensor(reference.response, dtype=markers.dtype, device=markers.device)
         p0 = torch.as_tensor(reference.p0, dtype=markers.dtype, device=markers.device)
