@@ -1,6 +1,6 @@
 """Input encodings of (markers, q) for the learned models.
 
-Two encodings, both vectorised over a leading batch dimension and written once for numpy and
+Four encodings, all vectorised over a leading batch dimension and written once for numpy and
 torch (the array type in is the array type out):
 
 ``"raw"`` (the seed paper's)
@@ -29,9 +29,8 @@ torch (the array type in is the array type out):
     unloaded material frames at the markers' arc lengths and in millimetres,
     ``1e3 R0_k^T (p_k - p0_k)`` for ``k = 1..K`` (components along d1, d2, d3), followed by the
     relative configuration encoding (:func:`encode_q_relative`). Width ``3 K + 3 m - 2``.
-    Raw positions move by centimetres with the
-    rotations and the retraction while a load moves them by a fraction of a millimetre; this
-    encoding removes the kinematics, so the network sees the load's effect alone, in the frame
+    Raw positions move by centimetres with the rotations and the retraction while a load moves
+    them by a fraction of a millimetre; this encoding removes the kinematics, so the network sees the load's effect alone, in the frame
     in which the body-frame load acts. It needs the unloaded markers ``p0 (n, K, 3)`` and frames
     ``R0 (n, K, 3, 3)`` (an :class:`UnloadedReference`), which
     :class:`ctcr_est.kinematics.UnloadedKinematics` computes from the robot and ``q``
@@ -50,7 +49,8 @@ torch (the array type in is the array type out):
 
 The configuration ``q = (alpha_1..alpha_m, beta_1..beta_m)`` is encoded as
 ``(sin alpha_1..sin alpha_m, cos alpha_1..cos alpha_m, beta_1..beta_m)`` (beta in m), which is
-continuous across the 2 pi wrap of the rotations.
+continuous across the 2 pi wrap of the rotations; the deflection-based encodings use the
+relative rotations ``alpha_i - alpha_1`` instead (:func:`encode_q_relative`).
 
 Missing markers (NaN rows) are not handled here: any non-finite marker raises
 :class:`~ctcr_est.errors.MeasurementError`. Deciding what to do with missing markers (reject the

@@ -17,7 +17,9 @@ Layers of abstraction, bottom up:
 DDCA (the seed paper's Sec. II-D): cascade ``n`` (``n = 1..N``) is one hidden layer of ReLU units
 fed with ``(x, z_1, ..., z_{n-1})``, the standardised input and the standardised predictions of
 the earlier cascades; every cascade is trained to the target profile and frozen afterwards, and
-:meth:`DDCA.forward` returns every cascade's prediction, shape ``(N, batch, P)``.
+:meth:`DDCA.forward` returns every cascade's prediction, shape ``(N, batch, P)``. Optionally
+(``NetworkOptions(linear_cascade=True)``) the first cascade is a :class:`LinearCascade`, a
+closed-form ridge regression on the input and its marker x configuration products.
 """
 
 from __future__ import annotations

@@ -19,6 +19,12 @@ force peaks (1, 2, ...):
 ``extend_ddca(model, [ds], mode="transfer")``
     Continue a trained DDCA with new data (transfer, or adaptation to recorded data).
 
+Our additions (off by default, the paper's protocol): ``NetworkOptions(linear_cascade=True)``
+fits a closed-form linear cascade first (:func:`fit_linear_cascade`), and ``cumulative=True``
+trains each dataset's cascades on the union of the datasets so far. A cascade after the first is
+kept only when it lowers the validation error, except in ``"transfer"`` mode (exactly one per
+dataset, as in the paper).
+
 Optimisation follows scikit-learn's ``MLPRegressor`` with the paper's Table I: Adam (lr 1e-3,
 beta1 0.9, beta2 0.999, eps 1e-8), minibatches of ``min(200, n)``, at most 200 epochs, and the
 per-batch loss ``0.5 mean((z - z_target)^2) + alpha / (2 n_batch) * sum ||W||_F^2`` over the
