@@ -774,8 +774,15 @@ def table_scenarios(
         for N in peaks:
             trains = [splits[k][0] for k in range(1, N + 1)]
             test = splits[N][1]
-            description = {"scenario": Path(sc).stem, "n_peaks": list(range(1, N + 1)),
-                           "n": n, "noise": noise}  # fmt: skip
+            # the training domain in train_model's layout, so Estimator.load can check ranges
+            description = {
+                "datasets": [
+                    {"scenario": Path(sc).stem, "n_peaks": k, "n": n, "marker_noise": noise,
+                     "seed": _seed(sc, k)}
+                    for k in range(1, N + 1)
+                ],
+                "markers": load_scenario(sc).markers.to_dict(),
+            }  # fmt: skip
             for enc in encodings:
                 net = _network_for(network, enc)
                 for method in methods:

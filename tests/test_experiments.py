@@ -410,3 +410,20 @@ def test_adapt_rejects_mlp_and_bad_fraction(tmp_path) -> None:
         ex.adapt_checkpoint(res.checkpoint, rec)
     with pytest.raises(ce.ConfigurationError, match="fraction"):
         ex.adapt_checkpoint(res.checkpoint, rec, fraction=1.5)
+
+
+def test_saved_table_models_state_their_training_domain(tmp_path) -> None:
+    """A Table III model knows its scenario, so the estimator flags configurations outside it."""
+    models = tmp_path / "m"
+    ex.table_scenarios(
+        scenarios=("scenario2",), peaks=(1,), methods=("DDCA-transfer-opt",),
+        encodings=("deflection",), save_models=models, n=20, data_dir=tmp_path,
+        network=TINY_NET, training=TINY_TRAIN,
+    )  # fmt: skip
+    est = ce.Estimator.load(models / "scenario2_N1_ddca-transfer-opt-deflection.safetensors",
+                            mode="ddca")  # fmt: skip
+    q = ce.Configuration(alpha=(0.2, 2.5), beta=(0.0, 0.0))  # scenario 2: alpha < pi/2
+    S = est.robot.length(q)
+    markers = ce.solve_shape(est.robot, q).position(S * np.arange(1, 13) / 12)
+    r = est.estimate(markers, q)
+    assert any("alpha[1]" in m for m in r.extra["extrapolation"])
