@@ -22,8 +22,9 @@ force peaks (1, 2, ...):
 Our additions (off by default, the paper's protocol): ``NetworkOptions(linear_cascade=True)``
 fits a closed-form linear cascade first (:func:`fit_linear_cascade`), and ``cumulative=True``
 trains each dataset's cascades on the union of the datasets so far. A cascade after the first is
-kept only when it lowers the validation error, except in ``"transfer"`` mode (exactly one per
-dataset, as in the paper).
+kept only when it lowers the validation error with ``cumulative=True``, except in
+``"transfer"`` mode (exactly one per dataset, as in the paper); the paper's protocol keeps at
+least one per dataset.
 
 Optimisation follows scikit-learn's ``MLPRegressor`` with the paper's Table I: Adam (lr 1e-3,
 beta1 0.9, beta2 0.999, eps 1e-8), minibatches of ``min(200, n)``, at most 200 epochs, and the
@@ -637,7 +638,10 @@ def _grow(
     gen: torch.Generator,
     n_s: int,
     round_: int,
+    at_least_one: bool = True,
 ) -> list[dict[str, Any]]:
+    """Train cascades per split; ``at_least_one``: keep each split's first cascade even when it
+    does not lower the validation error (the paper's protocol)."""
     history: list[dict[str, Any]] = []
     for i, split in enumerate(splits):
         assert split.tx_tr is not None and split.tx_va is not None
@@ -654,9 +658,10 @@ def _grow(
             h = _fit(cascade, in_tr, split.ty_tr, in_va, split.ty_va, training, gen, desc)
             net.append(cascade)
             err, rms = _errors(net, split, norm, n_s)
-            # DDCA-transfer keeps its one cascade per dataset; otherwise a cascade stays only
-            # when it lowers the validation error (the network's first one always does)
-            keep = prev is None or err < prev or (j == 0 and mode == "transfer")
+            # the paper keeps at least one cascade per dataset (DDCA-transfer exactly one); our
+            # cumulative protocol keeps a cascade only when it lowers the validation error
+            first = j == 0 and (mode == "transfer" or at_least_one)
+            keep = prev is None or err < prev or first
             log.info(
                 "%s: validation error %.4g N/m (rms %.4g), previous %s, %s",
                 desc,
@@ -861,7 +866,9 @@ def train_ddca(
             lin, entry = fit_linear_cascade(originals, norm, n_geo, n_s)
             net.append(lin.to(device=device, dtype=dtype))
             history.append(entry)
-        history += _grow(net, splits, norm, mode, network, training, gen, n_s, 0)
+        history += _grow(
+            net, splits, norm, mode, network, training, gen, n_s, 0, at_least_one=not cumulative
+        )
         res_mean, res_cov = _residual_stats(net, splits[-1], norm)
     net.cpu()
     return ForceModel(
