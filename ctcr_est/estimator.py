@@ -442,7 +442,7 @@ class Estimator:
             S = self.robot.length(qc)
             extrapolation = tuple(self._range_messages(qc)) if self.model is not None else ()
             st = _AtQ(qc, S, np.linspace(0.0, S, N_PROFILE), extrapolation)
-            if len(self._at_q) >= 4096:
+            if len(self._at_q) >= 1024:
                 self._at_q.clear()
             self._at_q[key] = st
         for msg in st.extrapolation:
