@@ -248,8 +248,8 @@ def fit_mixture(
 class _AtQ:
     """What the estimator needs at one configuration, computed once per q.
 
-    ``q`` checked for the robot, ``S`` (m), ``s_grid (50,)`` (m), the extrapolation messages,
-    and lazily: ``vector (2m,)``, the unloaded frames on the grid ``(50, 3, 3)`` and the
+    ``q`` checked for the robot and as ``vector (2m,)``, ``S`` (m), ``s_grid (50,)`` (m), the
+    extrapolation messages, and lazily: the unloaded frames on the grid ``(50, 3, 3)`` and the
     unloaded markers, frames and response operator ``(p0 (K, 3), R0 (K, 3, 3), M or None)`` at
     the default marker layout.
     """
@@ -261,7 +261,7 @@ class _AtQ:
     ) -> None:
         s_grid.flags.writeable = False  # shared by every estimate at this q
         self.q, self.S, self.s_grid, self.extrapolation = q, S, s_grid, extrapolation
-        self.vector: np.ndarray | None = None
+        self.vector = q.as_vector()
         self.frames: np.ndarray | None = None
         self.reference: tuple[Any, ...] | None = None
         self._s: dict[int, np.ndarray] = {}
@@ -336,7 +336,6 @@ class Estimator:
         # the hybrid refinement's warm start as they are (no second forward solve)
         self._mesh = dataclasses.asdict(self.inverse_options.collocation)
         self._predictor = model.predictor() if model is not None else None
-        self._frames_cache: dict[tuple[float, ...], np.ndarray] = {}
         self._unloaded_cache: dict[tuple[float, ...], Any] = {}
         self._at_q: dict[tuple[float, ...], _AtQ] = {}
         self._warned: set[str] = set()
@@ -393,7 +392,6 @@ class Estimator:
             options=self.options,
             inverse_options=self.inverse_options,
         )
-        other._frames_cache = self._frames_cache
         other._unloaded_cache = self._unloaded_cache
         other._at_q = self._at_q
         return other
@@ -660,8 +658,7 @@ class Estimator:
         n_missing = int(missing.sum())
         filled = self._fill_missing(y, s) if n_missing else y
         q, s_grid = st.q, st.s_grid
-        qv = q.as_vector() if st.vector is None else st.vector
-        st.vector = qv
+        qv = st.vector
         ref = self._reference(st, s, default_layout)
         sel = self.options.cascade
         extra: dict[str, Any] = {"n_missing": n_missing}
@@ -720,8 +717,6 @@ class Estimator:
         from learn.features import UnloadedReference
 
         start = time.perf_counter()
-        if self._predictor is None or self.model is None:  # pragma: no cover - guarded in __init__
-            raise ConfigurationError("no learned model")
         n, K = mk.shape[0], mk.shape[1]
         if K != self.model.n_markers:
             raise MeasurementError(
@@ -747,9 +742,6 @@ class Estimator:
         elif not np.isfinite(mk).all():
             bad = np.argwhere(~np.isfinite(mk))[0]
             check_markers(mk[bad[0]], None, states[bad[0]].S)  # raises naming the entry
-        for st in table:
-            if st.vector is None:
-                st.vector = st.q.as_vector()
         qv = np.stack([st.vector for st in table])[index]
         ref = None
         refs = [self._reference(st, st.default_arc_lengths(K), True) for st in table]

@@ -592,9 +592,12 @@ class ForceModel:
         markers, q = _coerce(markers, q, self.n_markers, self.n_tubes)
         if self.network.encoding in NEEDS_REFERENCE and reference is None:
             reference = self.reference(q)
-        return self.norm.x(
-            encode(markers, q, self.network.encoding, check=False, reference=reference)
-        )
+        with np.errstate(over="ignore", invalid="ignore"):  # overflow is reported just below
+            x = self.norm.x(
+                encode(markers, q, self.network.encoding, check=False, reference=reference)
+            )
+        _check_features(x, float(torch.finfo(self.network.torch_dtype).max))
+        return x
 
     def predict_all(
         self,
@@ -677,6 +680,18 @@ def _coerce(markers: Any, q: Any, K: int, m: int) -> tuple[np.ndarray, np.ndarra
     return mk, qq
 
 
+def _check_features(x: np.ndarray, limit: float = np.inf) -> None:
+    """Raise when encoded inputs overflow (markers absurdly far from the robot, e.g. 1e300);
+    ``limit``: the largest magnitude the network's dtype holds."""
+    ok = np.isfinite(x) & (np.abs(x) < limit)
+    if not ok.all():
+        row = int(np.argwhere(~np.atleast_2d(ok))[0][0])
+        raise MeasurementError(
+            f"markers of sample {row} give non-finite network inputs: they lie absurdly far "
+            "from the robot (check units: metres, and the registration to the base frame)"
+        )
+
+
 # ------------------------------------------------------------------------------------ fast path
 class Predictor:
     """Single-sample inference as plain numpy matrix products over the frozen weights.
@@ -757,6 +772,10 @@ class Predictor:
         return ref
 
     def _features(self, markers: Any, q: Any, reference: Any = None) -> np.ndarray:
+        with np.errstate(over="ignore", invalid="ignore"):  # overflow raises in _check_features
+            return self._features_unchecked(markers, q, reference)
+
+    def _features_unchecked(self, markers: Any, q: Any, reference: Any = None) -> np.ndarray:
         if isinstance(q, Configuration):
             q = q.as_vector()
         mk = np.asarray(markers, dtype=float)
@@ -782,6 +801,7 @@ class Predictor:
         a = qq[1:m] - qq[0] if self.encoding in NEEDS_REFERENCE else qq[:m]
         x = np.concatenate([geo, np.sin(a), np.cos(a), qq[m:]]).astype(self._dtype)
         x = (x - self._x_mean) * self._x_inv_std
+        _check_features(x)
         # flush subnormal floats (e.g. torsion of a locally planar polyline): they make the
         # matrix products an order of magnitude slower and carry no information
         x[np.abs(x) < 1e-30] = 0.0
@@ -861,8 +881,10 @@ class Predictor:
         if self.encoding in NEEDS_REFERENCE and reference is None:
             assert self._model is not None  # set for these encodings in __init__
             reference = self._model.reference(qq)
-        x = encode(mk, qq, self.encoding, check=False, reference=reference).astype(self._dtype)
-        x = (x - self._x_mean) * self._x_inv_std
+        with np.errstate(over="ignore", invalid="ignore"):  # overflow raises just below
+            x = encode(mk, qq, self.encoding, check=False, reference=reference).astype(self._dtype)
+            x = (x - self._x_mean) * self._x_inv_std
+        _check_features(x)
         x[np.abs(x) < 1e-30] = 0.0
         if self.kind == "mlp":
             h = x

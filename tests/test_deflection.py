@@ -295,3 +295,15 @@ def test_response_features_invert_the_linear_response(robot):
     mus = np.linspace(0.01, 0.99, G) * S
     assert abs(mus[int(np.argmax(d1))] - 0.6 * S) < 2 * (mus[1] - mus[0])
     assert np.abs(c[G : 2 * G]).max() < 0.2 * d1.max()  # almost nothing along d2
+
+
+def test_absurd_markers_raise_instead_of_returning_nan(deflection_model):
+    model, path, ds = deflection_model
+    est = ce.Estimator.load(path, mode="ddca")
+    huge = np.full((K, 3), 1e300)
+    with pytest.raises(MeasurementError, match="absurdly far"):
+        est.estimate(huge, ds.q[0])
+    with pytest.raises(MeasurementError, match="absurdly far"):
+        est.estimate_batch(huge[None], ds.q[0])
+    with pytest.raises(MeasurementError, match="absurdly far"):
+        model.predict(huge, ds.q[0])
