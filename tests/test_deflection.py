@@ -157,13 +157,14 @@ def test_linear_cascade_is_the_ridge_solution_it_claims(robot):
     """Noise-free linear data (profile = a fixed linear map of the deflections): the linear
     cascade alone must reproduce it to the float32 round-off of the network."""
     rng = np.random.default_rng(0)
-    q = np.tile([0.3, 0.8, 0.0, 0.0], (120, 1))
-    ref = unloaded_reference(robot, q[:1], K)
-    ref = UnloadedReference(np.repeat(ref.p0, 120, 0), np.repeat(ref.R0, 120, 0))
-    d = rng.normal(0.0, 1e-3, (120, K, 3))
+    n = 400  # more samples than the cascade's 184 features
+    # varying rotations: the configuration products (and the cascade's bias) matter
+    q = np.column_stack([rng.uniform(0, 1.5, (n, 2)), np.zeros((n, 2))])
+    ref = unloaded_reference(robot, q, K)
+    d = rng.normal(0.0, 1e-3, (n, K, 3))
     mk = ref.p0 + d
     A = rng.normal(size=(3 * K, 100))
-    f = (1e3 * np.einsum("nkji,nkj->nki", ref.R0, d).reshape(120, -1) @ A / 30).reshape(120, 50, 2)
+    f = (1e3 * np.einsum("nkji,nkj->nki", ref.R0, d).reshape(n, -1) @ A / 30).reshape(n, 50, 2)
     td = TrainingData(mk, q, f, unloaded=ref)
     model = train_ddca(
         td, robot=robot,
