@@ -169,6 +169,7 @@ def _solve_shard(start: int, stop: int) -> dict[str, Any]:
         q, loads, rng = scenario.sample(robot, i)
         s_m = scenario.markers.arc_lengths(robot, q)
         noise = rng.normal(0.0, 1.0, size=(K, 3)) * scenario.marker_noise
+        noise[scenario.dropout(rng)] = np.nan
         params = np.column_stack([loads.ax, loads.ay, loads.mu, loads.c]).reshape(N, 4)
         try:
             shape = solve_shape(robot, q, loads, method=method)
@@ -311,7 +312,8 @@ def generate_dataset(
     scenario : Scenario or str
         The scenario, or a name in ``configs/scenarios`` / a TOML path.
     n, seed, n_peaks, marker_noise : optional
-        Override the scenario's ``n_samples``, ``seed``, ``n_peaks`` and ``marker_noise`` (m).
+        Override the scenario's ``n_samples``, ``seed``, ``n_peaks`` and ``marker_noise`` (m);
+        ``n_peaks`` gives every sample that many Gaussians (it clears ``n_peaks_min``).
     out : path, optional
         Folder to write ``manifest.json`` and ``shards/``; without it nothing is written.
         If it holds a finished or partial run of the same command, finished shards are reused;
@@ -342,6 +344,7 @@ def generate_dataset(
         changes["seed"] = int(seed)
     if n_peaks is not None:
         changes["n_peaks"] = int(n_peaks)
+        changes["n_peaks_min"] = None  # an override fixes the count (no mixed counts)
     if marker_noise is not None:
         changes["marker_noise"] = float(marker_noise)
     if changes:

@@ -336,6 +336,10 @@ class Estimator:
         # the hybrid refinement's warm start as they are (no second forward solve)
         self._mesh = dataclasses.asdict(self.inverse_options.collocation)
         self._predictor = model.predictor() if model is not None else None
+        from learn.features import ALLOWS_MISSING
+
+        # a model trained with marker dropout takes missing markers as input (no filling)
+        self._masked = model is not None and model.network.encoding in ALLOWS_MISSING
         self._unloaded_cache: dict[tuple[float, ...], Any] = {}
         self._at_q: dict[tuple[float, ...], _AtQ] = {}
         self._warned: set[str] = set()
@@ -401,12 +405,28 @@ class Estimator:
     def measurement_covariance(self) -> Any:
         """Measurement noise of the flattened body profile for the Kalman tracker, (100, 100).
 
-        DDCA: the checkpoint's validation residual second moment (a constant array). Hybrid and
-        ipopt: a function of the estimate (its Laplace band, or the DDCA one after a fallback).
+        DDCA: the checkpoint's validation residual second moment (a constant array), or, for a
+        model with an uncertainty head, a function of the estimate: the head's per-frame sigma
+        with the residuals' correlation between profile points. Hybrid and ipopt: a function of
+        the estimate (its Laplace band, or the DDCA one after a fallback).
         """
         if self.mode == "ddca":
+            if self._predictor is not None and self._predictor.has_uncertainty:
+                return self._network_covariance
             return self._profile_cov
         return self._estimate_covariance
+
+    def _network_covariance(self, est: ForceEstimate) -> np.ndarray:
+        """``diag(sigma) C diag(sigma)``: the uncertainty head's sigma of this estimate and the
+        correlation ``C`` of the checkpoint's validation residuals."""
+        if est.f_body_std is None:
+            return self._profile_cov
+        corr = getattr(self, "_residual_corr", None)
+        if corr is None:
+            d = np.sqrt(np.diag(self._profile_cov))
+            corr = self._residual_corr = self._profile_cov / np.outer(d, d)
+        sig = est.f_body_std.reshape(-1)
+        return corr * np.outer(sig, sig) + np.diag(1e-8 + 1e-3 * sig**2)
 
     def _estimate_covariance(self, est: ForceEstimate) -> np.ndarray:
         if est.f_body_std is not None and est.converged:
@@ -491,21 +511,31 @@ class Estimator:
 
     def _range_messages(self, q: Configuration) -> list[str]:
         """Why ``q`` lies outside the checkpoint's training range (empty when inside)."""
-        sc = self._training_ranges()
-        msgs: list[str] = []
-        a_range = sc.get("alpha_range")
-        if a_range is not None:
-            lo, hi = float(a_range[0]), float(a_range[1])
-            for i, a in enumerate(q.alpha):
-                if not lo - 1e-9 <= a <= hi + 1e-9:
-                    msgs.append(
-                        f"q.alpha[{i}] = {a:.4g} outside the trained range [{lo:.4g}, {hi:.4g}]"
-                    )
-        r_max = sc.get("retraction_max")
-        if r_max is not None:
-            for i, (b, tube) in enumerate(zip(q.beta, self.robot.tubes, strict=True)):
-                if -b > float(r_max) * tube.L + 1e-9:
-                    msgs.append(f"q.beta[{i}] = {b:.4g} m retracts more than the trained {r_max} L")
+        from learn.domain import q_messages
+
+        domain = self.model.domain if self.model is not None else {}
+        sc = domain if domain.get("alpha_range") is not None else self._training_ranges()
+        lengths = [tube.L for tube in self.robot.tubes]
+        return q_messages(sc, q.alpha, q.beta, lengths)
+
+    def _frame_domain(self, y: np.ndarray, p0: np.ndarray | None, n_missing: int) -> list[str]:
+        """Why this frame of markers lies outside the model's training domain; each kind of
+        reason is logged as a warning once."""
+        from learn.domain import deflection_norms, domain_messages
+
+        domain = self.model.domain if self.model is not None else {}
+        if not domain:
+            return []
+        norms = deflection_norms(y, p0) if p0 is not None else np.full(len(y), np.nan)
+        msgs = domain_messages(domain, n_missing, norms)
+        for msg in msgs:
+            kind = "missing" if "missing" in msg.split(",")[0] else "deflection"
+            if kind not in self._warned:
+                self._warned.add(kind)
+                log.warning(
+                    "outside the training domain: %s; the learned estimate may be unreliable "
+                    "(warned once; every estimate lists it in extra['outside_domain'])", msg,
+                )  # fmt: skip
         return msgs
 
     def _fill_missing(self, y: np.ndarray, s: np.ndarray) -> np.ndarray:
@@ -638,6 +668,15 @@ class Estimator:
             return None
         if default_layout and st.reference is not None:
             return st.reference
+        table = self.model.kinematics_table
+        if default_layout and table is not None and table.covers(st.q):
+            # tabulated (interpolated; checked against exact solves when built): no solve
+            p0, R0, profile_frames = table.at_markers(st.q)
+            ref = (p0, R0, None)
+            if st.frames is None:
+                st.frames = profile_frames
+            st.reference = ref
+            return ref
         # the model's own unloaded kinematics (the training data's mesh), not the inverse mesh:
         # the network must see exactly the features it was trained on
         kin = self.model.kinematics
@@ -646,6 +685,8 @@ class Estimator:
         if self.model.network.encoding == "response":
             M = kin.response_operator(st.q, s, **RESPONSE)
         ref = (shape.position(s), shape.frames(s), M)
+        if st.frames is None:
+            st.frames = shape.frames(st.s_grid)  # the same unloaded robot: no second solve
         if default_layout:
             st.reference = ref
         return ref
@@ -656,7 +697,9 @@ class Estimator:
             raise ConfigurationError("no learned model")
         missing = np.isnan(y[:, 0])
         n_missing = int(missing.sum())
-        filled = self._fill_missing(y, s) if n_missing else y
+        filled = y
+        if n_missing:
+            filled = self._check_masked(y) if self._masked else self._fill_missing(y, s)
         q, s_grid = st.q, st.s_grid
         qv = st.vector
         ref = self._reference(st, s, default_layout)
@@ -664,6 +707,10 @@ class Estimator:
         extra: dict[str, Any] = {"n_missing": n_missing}
         if st.extrapolation:
             extra["extrapolation"] = list(st.extrapolation)
+        outside = self._frame_domain(y, None if ref is None else ref[0], n_missing)
+        if outside or st.extrapolation:
+            extra["outside_domain"] = list(st.extrapolation) + outside
+        f_std = self._profile_std
         mix = None
         if sel == "best_fit":
             profiles = np.asarray(self._predictor.predict_all(filled, qv, ref), dtype=float)
@@ -681,7 +728,11 @@ class Estimator:
                 f_body = profiles[k]
         else:
             k = self._cascade_index()
-            if k == self.model.n_outputs - 1:
+            if k == self.model.n_outputs - 1 and self._predictor.has_uncertainty:
+                f_body, f_std = self._predictor.with_std(filled, qv, ref)
+                f_body, f_std = f_body.astype(float), f_std.astype(float)
+                extra["uncertainty"] = "network"
+            elif k == self.model.n_outputs - 1:
                 f_body = self._predictor(filled, qv, ref).astype(float)
             else:
                 f_body = np.asarray(self._predictor.predict_all(filled, qv, ref)[k], dtype=float)
@@ -708,9 +759,21 @@ class Estimator:
             elapsed_s=time.perf_counter() - start,
             status="learned",
             iterations=0,
-            f_body_std=self._profile_std,
+            f_body_std=f_std,
             extra=extra,
         )
+
+    def _check_masked(self, y: np.ndarray) -> np.ndarray:
+        """Missing markers for a model that takes them (the ``"masked"`` encoding): kept as
+        NaN rows; more than half of the markers missing raises."""
+        n_missing = int(np.isnan(y[:, 0]).sum())
+        if n_missing > len(y) // 2:
+            raise MeasurementError(
+                f"{n_missing} of {len(y)} markers are missing (rows "
+                f"{np.flatnonzero(np.isnan(y[:, 0])).tolist()}); the learned model needs at "
+                f"least half of them ({len(y) - len(y) // 2})"
+            )
+        return y
 
     def _ddca_batch(self, mk: np.ndarray, qs: list[Any]) -> list[ForceEstimate]:
         """The vectorised ``"ddca"`` path of :meth:`estimate_batch`."""
@@ -738,7 +801,7 @@ class Estimator:
             for i in np.flatnonzero(n_missing):
                 st = states[i]
                 y, s = check_markers(mk[i], None, st.S)
-                filled[i] = self._fill_missing(y, s)
+                filled[i] = self._check_masked(y) if self._masked else self._fill_missing(y, s)
         elif not np.isfinite(mk).all():
             bad = np.argwhere(~np.isfinite(mk))[0]
             check_markers(mk[bad[0]], None, states[bad[0]].S)  # raises naming the entry
@@ -752,7 +815,12 @@ class Estimator:
             R0 = np.stack([r[1] for r in refs])[sel]
             M = np.stack([r[2] for r in refs])[sel] if refs[0][2] is not None else None
             ref = UnloadedReference(p0, R0, M)
-        f_body = self._predictor.batch(filled, qv, ref).astype(float)  # (n, 50, 2)
+        f_std = None
+        if self._predictor.has_uncertainty:
+            f_body, f_std = self._predictor.batch(filled, qv, ref, with_std=True)
+            f_body, f_std = f_body.astype(float), f_std.astype(float)
+        else:
+            f_body = self._predictor.batch(filled, qv, ref).astype(float)  # (n, 50, 2)
         f_world = np.empty(f_body.shape[:2] + (3,))
         for j, st in enumerate(table):
             R = self._frames(st)  # (50, 3, 3)
@@ -768,6 +836,12 @@ class Estimator:
                                      "frames": "unloaded shape"}  # fmt: skip
             if st.extrapolation:
                 extra["extrapolation"] = list(st.extrapolation)
+            p0_i = None if ref is None else ref.p0[0 if ref.p0.shape[0] == 1 else i]
+            outside = self._frame_domain(mk[i], p0_i, int(n_missing[i]))
+            if outside or st.extrapolation:
+                extra["outside_domain"] = list(st.extrapolation) + outside
+            if f_std is not None:
+                extra["uncertainty"] = "network"
             out.append(
                 ForceEstimate(
                     s=st.s_grid,
@@ -780,7 +854,7 @@ class Estimator:
                     elapsed_s=elapsed,
                     status="learned",
                     iterations=0,
-                    f_body_std=self._profile_std,
+                    f_body_std=self._profile_std if f_std is None else f_std[i],
                     extra=extra,
                 )  # fmt: skip
             )

@@ -270,12 +270,13 @@ class DatasetSpec:
     ----------
     scenario : str
         Scenario name or TOML path.
-    n_peaks : int
-        Gaussian components per sample (1..7).
+    n_peaks : int or None
+        Gaussian components per sample (1..7); None keeps the scenario's (e.g. the mixed
+        counts of ``workspace``).
     n : int
         Samples.
-    marker_noise : float
-        Marker noise standard deviation (m).
+    marker_noise : float or None
+        Marker noise standard deviation (m); None keeps the scenario's.
     seed : int
         Sampling seed.
     markers : int or None
@@ -283,25 +284,28 @@ class DatasetSpec:
     """
 
     scenario: str = "scenario2"
-    n_peaks: int = 1
+    n_peaks: int | None = None
     n: int = 1000
-    marker_noise: float = 0.0
+    marker_noise: float | None = None
     seed: int = 0
     markers: int | None = None
 
     def __post_init__(self) -> None:
         for name in ("n_peaks", "n", "seed"):
             value = getattr(self, name)
+            if name == "n_peaks" and value is None:
+                continue
             if isinstance(value, bool) or not isinstance(value, int) or value < 0:
                 raise ConfigurationError(f"dataset.{name} must be an integer >= 0, got {value!r}")
-        if not 1 <= self.n_peaks <= 7:
+        if self.n_peaks is not None and not 1 <= self.n_peaks <= 7:
             raise ConfigurationError(f"dataset.n_peaks must be in 1..7, got {self.n_peaks!r}")
         if self.n < 2:
             raise ConfigurationError(f"dataset.n must be >= 2, got {self.n!r}")
         noise = self.marker_noise
-        if isinstance(noise, bool) or not isinstance(noise, (int, float)) or not noise >= 0:
-            raise ConfigurationError(f"dataset.marker_noise must be >= 0 m, got {noise!r}")
-        object.__setattr__(self, "marker_noise", float(noise))
+        if noise is not None:
+            if isinstance(noise, bool) or not isinstance(noise, (int, float)) or not noise >= 0:
+                raise ConfigurationError(f"dataset.marker_noise must be >= 0 m, got {noise!r}")
+            object.__setattr__(self, "marker_noise", float(noise))
         if self.markers is not None and (
             isinstance(self.markers, bool) or not isinstance(self.markers, int) or self.markers < 3
         ):
@@ -327,7 +331,9 @@ class DatasetSpec:
         """A cache folder name unique to the spec."""
         sc = Path(self.scenario).stem
         k = f"_K{self.markers}" if self.markers is not None else ""
-        return f"{sc}_N{self.n_peaks}{k}_n{self.n}_noise{self.marker_noise:g}_seed{self.seed}"
+        peaks = "scenario" if self.n_peaks is None else self.n_peaks
+        noise = "scenario" if self.marker_noise is None else f"{self.marker_noise:g}"
+        return f"{sc}_N{peaks}{k}_n{self.n}_noise{noise}_seed{self.seed}"
 
 
 def dataset_for(
@@ -417,10 +423,12 @@ def test_error(model: Any, ds: Any) -> tuple[float, float, np.ndarray]:
     return float(per.mean()), sem, per
 
 
-def _td(ds: Dataset, name: str) -> Any:
+def _td(ds: Dataset, name: str, keep_missing: bool = False) -> Any:
+    """Training data of ``ds``: samples with missing markers kept (for an encoding that takes
+    them) or left out."""
     from learn import TrainingData
 
-    return TrainingData.from_dataset(ds, name=name, missing="drop")
+    return TrainingData.from_dataset(ds, name=name, missing="keep" if keep_missing else "drop")
 
 
 def default_training() -> Any:
@@ -1188,6 +1196,16 @@ class TrainConfig:
     cumulative : bool
         DDCA transfer modes: each dataset's cascades trained on the union of the datasets so
         far (``learn.train_ddca(cumulative=True)``).
+    uncertainty : dict or None
+        ``[uncertainty]`` table: fit a variance head (``learn.fit_uncertainty``) with these
+        options (``hidden``, ``max_epochs``, ...); None: no head.
+    calibration : tuple of DatasetSpec
+        ``[[calibration]]`` tables: held-out data on which the head's scale is set (default:
+        the head's own validation split).
+    kinematics_table : dict or None
+        ``[kinematics_table]`` table: tabulate the unloaded robot for the estimator's
+        per-frame path (``ctcr_est.kinematics_table.KinematicsTable.build`` options
+        ``n_delta``, ``n_beta``, ``n_u``, ``tolerance_mm``); two-tube robots only.
     """
 
     robot: str = "paper_2tube"
@@ -1202,9 +1220,34 @@ class TrainConfig:
     mlp_depth: int | None = None
     workers: int = 1
     cumulative: bool = False
+    uncertainty: dict[str, Any] | None = None
+    calibration: tuple[DatasetSpec, ...] = ()
+    kinematics_table: dict[str, Any] | None = None
 
     def __post_init__(self) -> None:
         from learn import NetworkOptions, TrainingOptions
+
+        if self.uncertainty is not None:
+            if not isinstance(self.uncertainty, Mapping):
+                raise ConfigurationError(
+                    f"[uncertainty] must be a table, got {self.uncertainty!r}"
+                )
+            known = set(_UNCERTAINTY_KEYS)
+            bad = sorted(set(self.uncertainty) - known)
+            if bad:
+                raise ConfigurationError(
+                    f"[uncertainty]: unknown key(s) {bad}; known: {sorted(known)}"
+                )
+        if self.kinematics_table is not None:
+            if not isinstance(self.kinematics_table, Mapping):
+                raise ConfigurationError(
+                    f"[kinematics_table] must be a table, got {self.kinematics_table!r}"
+                )
+            bad = sorted(set(self.kinematics_table) - set(_TABLE_KEYS))
+            if bad:
+                raise ConfigurationError(
+                    f"[kinematics_table]: unknown key(s) {bad}; known: {sorted(_TABLE_KEYS)}"
+                )
 
         if not isinstance(self.cumulative, bool):
             raise ConfigurationError(f"cumulative must be true or false, got {self.cumulative!r}")
@@ -1240,6 +1283,12 @@ class TrainConfig:
         out["training"] = {k: v for k, v in self.training.to_dict().items() if v is not None}
         out["dataset"] = [_spec_dict(s) for s in self.datasets]
         out["test"] = [_spec_dict(s) for s in self.tests]
+        if self.uncertainty is not None:
+            out["uncertainty"] = dict(self.uncertainty)
+        if self.calibration:
+            out["calibration"] = [_spec_dict(s) for s in self.calibration]
+        if self.kinematics_table is not None:
+            out["kinematics_table"] = dict(self.kinematics_table)
         return out
 
 
@@ -1249,8 +1298,18 @@ def _spec_dict(spec: DatasetSpec) -> dict[str, Any]:
 
 _CONFIG_KEYS = {
     "robot", "model", "mode", "dataset", "test", "network", "training", "out", "data_dir",
-    "mlp_depth", "workers", "description", "cumulative",
+    "mlp_depth", "workers", "description", "cumulative", "uncertainty", "calibration",
+    "kinematics_table",
 }  # fmt: skip
+
+_TABLE_KEYS = ("n_delta", "n_beta", "n_u", "n_profile", "tolerance_mm")
+"""Keys of a training TOML's ``[kinematics_table]`` table."""
+
+_UNCERTAINTY_KEYS = (
+    "hidden", "max_epochs", "batch_size", "learning_rate", "validation_fraction",
+    "n_iter_no_change", "seed",
+)  # fmt: skip
+"""Keys of a training TOML's ``[uncertainty]`` table (``learn.fit_uncertainty`` options)."""
 
 
 def load_train_config(path: str | os.PathLike[str]) -> TrainConfig:
@@ -1272,12 +1331,13 @@ def load_train_config(path: str | os.PathLike[str]) -> TrainConfig:
     if unknown:
         raise ConfigurationError(f"{p}: unknown key(s) {unknown}; known: {sorted(_CONFIG_KEYS)}")
     kwargs: dict[str, Any] = {k: v for k, v in data.items() if k not in ("description",)}
-    for key in ("dataset", "test"):
+    for key in ("dataset", "test", "calibration"):
         items = data.get(key, [])
         if not isinstance(items, list):
             raise ConfigurationError(f"{p}: [[{key}]] must be an array of tables")
         kwargs.pop(key, None)
-        kwargs["datasets" if key == "dataset" else "tests"] = tuple(
+        field = {"dataset": "datasets", "test": "tests", "calibration": "calibration"}[key]
+        kwargs[field] = tuple(
             DatasetSpec.from_dict(d, f"{p} [[{key}]] #{i + 1}") for i, d in enumerate(items)
         )
     kwargs["network"] = NetworkOptions.from_dict(data.get("network", {}), f"{p} [network]")
@@ -1357,6 +1417,10 @@ def train_model(
     out: str | os.PathLike[str] | None = None,
     config: Mapping[str, Any] | None = None,
     cumulative: bool = False,
+    uncertainty: Mapping[str, Any] | None = None,
+    calibration: Sequence[Dataset] = (),
+    kinematics_table: Mapping[str, Any] | None = None,
+    workers: int = 1,
 ) -> TrainResult:
     """Train a DDCA or MLP on datasets and write the checkpoint with its resolved configuration.
 
@@ -1383,12 +1447,27 @@ def train_model(
         Extra configuration to record (e.g. the training TOML, resolved).
     cumulative : bool
         DDCA transfer modes: each dataset's cascades on the union of the datasets so far.
+    uncertainty : dict, optional
+        Fit a variance head on the training data (``learn.fit_uncertainty`` options); its
+        scale is set on ``calibration`` (or on the head's validation split).
+    calibration : sequence of Dataset
+        Held-out data for the head's calibration.
+    kinematics_table : dict, optional
+        Tabulate the unloaded robot over the training domain's configurations for the
+        estimator's per-frame path (``KinematicsTable.build`` options); two tubes only.
+    workers : int
+        Processes for the table.
+
+    The checkpoint also records the training domain (``learn.training_domain``: the
+    scenarios' ranges and the training deflections), which the Estimator checks inputs against.
 
     Returns
     -------
     TrainResult
     """
     from learn import NetworkOptions, TrainingOptions, save_checkpoint, train_ddca, train_mlp
+    from learn.domain import training_domain
+    from learn.features import NEEDS_REFERENCE
 
     t0 = time.perf_counter()
     if not datasets:
@@ -1418,7 +1497,18 @@ def train_model(
         mode = "transfer" if transfer else ("single" if len(loaded) == 1 else "transfer_opt")
     network = network or NetworkOptions()
     training = training or TrainingOptions()
-    items = [_td(d, _ds_name(d, i)) for i, d in enumerate(loaded)]
+    from learn.features import ALLOWS_MISSING
+
+    keep = network.encoding in ALLOWS_MISSING
+    items = [_td(d, _ds_name(d, i), keep) for i, d in enumerate(loaded)]
+    kin = None
+    if network.encoding in NEEDS_REFERENCE:
+        # once for training, the uncertainty head and the domain (one solve per distinct q)
+        from .kinematics import UnloadedKinematics
+
+        kin = UnloadedKinematics(rob, cache_size=16)
+        response = network.encoding == "response"
+        items = [it.with_unloaded(rob, kin, response) for it in items]
     scenario = {
         "datasets": [
             {
@@ -1457,6 +1547,31 @@ def train_model(
             marker_layout=layout,
             scenario=scenario,
         )
+    p0 = None
+    if network.encoding in NEEDS_REFERENCE:
+        p0 = np.concatenate([it.unloaded.p0 for it in items])
+    fm.domain = training_domain(
+        [d.meta.get("scenario", {}) for d in loaded],
+        np.concatenate([it.markers for it in items]),
+        p0,
+    )
+    if kinematics_table is not None:
+        from .kinematics_table import KinematicsTable
+
+        fm.kinematics_table = KinematicsTable.build(
+            rob, items[0].n_markers, float(fm.domain.get("retraction_max", 0.0)),
+            workers=workers, progress=training.progress, **dict(kinematics_table),
+        )  # fmt: skip
+    if uncertainty is not None:
+        from learn import fit_uncertainty
+
+        cal_items = None
+        if calibration:
+            cal_items = [_td(d, f"calibration {i + 1}", keep) for i, d in enumerate(calibration)]
+            if kin is not None:
+                cal_items = [it.with_unloaded(rob, kin, network.encoding == "response")
+                             for it in cal_items]  # fmt: skip
+        fit_uncertainty(fm, items, cal_items, progress=training.progress, **dict(uncertainty))
     test_errors = evaluate_model(fm, tests)
     if test_errors:
         fm.training["test"] = test_errors
@@ -1525,18 +1640,24 @@ def train_from_config(
     if not cfg.datasets:
         raise ConfigurationError("the training config names no [[dataset]]")
     robot = load_robot(cfg.robot)
-    bar = _bar(len(cfg.datasets) + len(cfg.tests), "datasets", progress)
+    bar = _bar(len(cfg.datasets) + len(cfg.tests) + len(cfg.calibration), "datasets", progress)
     train_ds, test_ds = [], []
     for spec in cfg.datasets:
-        train_ds.append(dataset_for(spec, robot, cfg.data_dir, cfg.workers))
+        # the training sets may be large: their own bar (samples solved)
+        train_ds.append(dataset_for(spec, robot, cfg.data_dir, cfg.workers, progress=progress))
         bar.update(1)
     for spec in cfg.tests:
+        peaks = "mixed" if spec.n_peaks is None else spec.n_peaks
         test_ds.append(
             (
-                f"{Path(spec.scenario).stem} N={spec.n_peaks} (seed {spec.seed})",
+                f"{Path(spec.scenario).stem} N={peaks} (seed {spec.seed})",
                 dataset_for(spec, robot, cfg.data_dir, cfg.workers),
             )
         )
+        bar.update(1)
+    cal_ds = []
+    for spec in cfg.calibration:
+        cal_ds.append(dataset_for(spec, robot, cfg.data_dir, cfg.workers))
         bar.update(1)
     bar.close()
     return train_model(
@@ -1551,6 +1672,10 @@ def train_from_config(
         out=cfg.out,
         config=cfg.to_dict(),
         cumulative=cfg.cumulative,
+        uncertainty=cfg.uncertainty,
+        calibration=cal_ds,
+        kinematics_table=cfg.kinematics_table,
+        workers=cfg.workers,
     )
 
 

@@ -130,6 +130,17 @@ class Scenario:
         Standard deviation of isotropic Gaussian marker noise (m).
     n_samples : int
     seed : int
+    n_peaks_min : int, optional
+        With ``n_peaks_min < n_peaks``, each sample draws its own count uniformly in
+        ``n_peaks_min..n_peaks`` (mixed counts in one dataset); the absent components are stored
+        as zero-amplitude rows of ``loads`` (amplitude 0, ``mu`` 0.5 S). None: every sample has
+        ``n_peaks``.
+    c_range : (float, float), optional
+        Each component's concentration log-uniform in ``[lo, hi]`` (1/m^2) instead of the fixed
+        ``c``.
+    max_missing : int
+        Marker dropout: each sample hides a uniform number ``0..max_missing`` of randomly chosen
+        markers (NaN rows of ``markers``; ``markers_clean`` keeps them).
     """
 
     name: str = "scenario"
@@ -146,6 +157,9 @@ class Scenario:
     n_samples: int = 1000
     seed: int = 0
     description: str = ""
+    n_peaks_min: int | None = None
+    c_range: tuple[float, float] | None = None
+    max_missing: int = 0
 
     def __post_init__(self) -> None:
         def bad(field: str, value: Any, why: str) -> ConfigurationError:
@@ -177,6 +191,32 @@ class Scenario:
             raise bad("seed", self.seed, "must be an integer >= 0")
         if not isinstance(self.markers, MarkerLayout):
             raise bad("markers", self.markers, "must be a MarkerLayout")
+        if self.n_peaks_min is not None and (
+            not isinstance(self.n_peaks_min, int)
+            or isinstance(self.n_peaks_min, bool)
+            or not 0 <= self.n_peaks_min <= self.n_peaks
+        ):
+            raise bad("n_peaks_min", self.n_peaks_min, f"must be an integer in 0..n_peaks ({self.n_peaks})")
+        if self.c_range is not None:
+            c_lo, c_hi = (float(v) for v in self.c_range)
+            if not (math.isfinite(c_lo) and math.isfinite(c_hi) and 0 < c_lo <= c_hi):
+                raise bad("c_range", self.c_range, "must satisfy 0 < lo <= hi (1/m^2)")
+            object.__setattr__(self, "c_range", (c_lo, c_hi))
+        if (
+            not isinstance(self.max_missing, int)
+            or isinstance(self.max_missing, bool)
+            or not 0 <= self.max_missing < self.markers.n_markers
+        ):
+            raise bad(
+                "max_missing", self.max_missing,
+                f"must be an integer in 0..{self.markers.n_markers - 1} (fewer than the markers)",
+            )
+
+    @property
+    def peak_counts(self) -> tuple[int, int]:
+        """Smallest and largest number of Gaussian components per sample."""
+        lo = self.n_peaks if self.n_peaks_min is None else self.n_peaks_min
+        return lo, self.n_peaks
 
     # ---------------------------------------------------------------- sampling
     def sample(
@@ -205,6 +245,9 @@ class Scenario:
         q = Configuration(alpha=tuple(alpha), beta=tuple(beta))
         S = robot.length(q)
         n = self.n_peaks
+        n_lo, _ = self.peak_counts
+        # the new options draw after the seed scenarios' draws, so those reproduce unchanged
+        n_used = n if n_lo == n else int(rng.integers(n_lo, n + 1))
         if self.directions == "d1":
             ax = rng.uniform(-self.amplitude_max, self.amplitude_max, size=n)
             ay = np.zeros(n)
@@ -214,8 +257,24 @@ class Scenario:
             ax, ay = radius * np.cos(angle), radius * np.sin(angle)
         lo, hi = self.mu_range
         mu = rng.uniform(lo * S, hi * S, size=n)
-        loads = GaussianLoads(ax=tuple(ax), ay=tuple(ay), mu=tuple(mu), c=(self.c,) * n)
+        if self.c_range is not None:
+            c_lo, c_hi = self.c_range
+            c = np.exp(rng.uniform(math.log(c_lo), math.log(c_hi), size=n))
+        else:
+            c = np.full(n, self.c)
+        if n_used < n:
+            ax[n_used:], ay[n_used:], mu[n_used:] = 0.0, 0.0, 0.5 * S
+        loads = GaussianLoads(ax=tuple(ax), ay=tuple(ay), mu=tuple(mu), c=tuple(c))
         return q, loads, rng
+
+    def dropout(self, rng: np.random.Generator) -> np.ndarray:
+        """Which markers this sample hides, shape (K,) bool (draws only if ``max_missing``)."""
+        K = self.markers.n_markers
+        hide = np.zeros(K, dtype=bool)
+        if self.max_missing > 0:
+            count = int(rng.integers(0, self.max_missing + 1))
+            hide[rng.choice(K, size=count, replace=False)] = True
+        return hide
 
     # ---------------------------------------------------------------- (de)serialisation
     def to_dict(self) -> dict[str, Any]:
@@ -224,6 +283,16 @@ class Scenario:
         out["markers"] = self.markers.to_dict()
         out["mu_range"] = list(self.mu_range)
         out["alpha_range"] = list(self.alpha_range)
+        # the workspace options are written only when used, so the seed scenarios' manifests
+        # (and the resume keys of their datasets) are those of earlier versions
+        if self.c_range is not None:
+            out["c_range"] = list(self.c_range)
+        else:
+            del out["c_range"]
+        if self.n_peaks_min is None:
+            del out["n_peaks_min"]
+        if self.max_missing == 0:
+            del out["max_missing"]
         return out
 
     @classmethod
@@ -242,8 +311,8 @@ class Scenario:
             if bad:
                 raise ConfigurationError(f"{origin}: unknown key(s) {sorted(bad)} in [markers]")
             kwargs["markers"] = MarkerLayout(**markers)
-        for key in ("mu_range", "alpha_range"):
-            if key in kwargs:
+        for key in ("mu_range", "alpha_range", "c_range"):
+            if key in kwargs and not (key == "c_range" and kwargs[key] is None):
                 value = kwargs[key]
                 if not isinstance(value, (list, tuple)) or len(value) != 2:
                     raise ConfigurationError(f"{origin}: {key} must be [lo, hi], got {value!r}")

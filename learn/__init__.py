@@ -34,6 +34,7 @@ from .features import (
     response_features,
     unloaded_reference,
 )
+from .domain import domain_messages, training_domain
 from .models import DDCA, MLP, Cascade, ForceModel, NetworkOptions, Normalization, Predictor
 from .train import (
     TrainingData,
@@ -46,6 +47,7 @@ from .train import (
     train_ddca,
     train_mlp,
 )
+from .uncertainty import UncertaintyHead, fit_uncertainty
 
 __all__ = [
     "DDCA",
@@ -62,15 +64,18 @@ __all__ = [
     "TrainingData",
     "TrainingDivergedError",
     "TrainingOptions",
+    "UncertaintyHead",
     "UnloadedReference",
     "adapt",
     "check_inputs",
     "deflection_features",
+    "domain_messages",
     "encode",
     "encode_q",
     "encode_q_relative",
     "encoding_width",
     "extend_ddca",
+    "fit_uncertainty",
     "invariant_features",
     "load_checkpoint",
     "marker_layout_dict",
@@ -82,5 +87,6 @@ __all__ = [
     "save_checkpoint",
     "train_ddca",
     "train_mlp",
+    "training_domain",
     "unloaded_reference",
 ]

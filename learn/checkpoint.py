@@ -18,7 +18,10 @@ header metadata
     ``scenario``, ``network`` options, ``training`` (options, mode, dataset names and sizes),
     ``history`` (per trained network/cascade: losses per epoch, validation errors), ``residual``
     (description of the residual tensors) and ``versions`` (ctcr-est, torch, numpy,
-    safetensors, python).
+    safetensors, python). Optional: ``uncertainty`` (the variance head: tensors
+    ``uncertainty.*``, its calibration), ``domain`` (the training domain, ``learn.domain``) and
+    ``kinematics_table`` (tensors ``kinematics.values`` float32 and ``kinematics.trusted``
+    uint8, ``ctcr_est.kinematics_table``).
 
 :func:`read_checkpoint_metadata` reads only the JSON.
 """
@@ -147,6 +150,10 @@ def save_checkpoint(model: ForceModel, path: str | os.PathLike[str]) -> Path:
     tensors["norm.y_mean"] = f64(model.norm.y_mean)
     tensors["residual.mean"] = f64(model.residual_mean)
     tensors["residual.cov"] = f64(model.residual_cov)
+    head = getattr(model, "uncertainty", None)
+    if head is not None:
+        for k, v in head.state_dict().items():
+            tensors[f"uncertainty.{k}"] = v.detach().cpu().contiguous()
     meta = {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
@@ -167,6 +174,23 @@ def save_checkpoint(model: ForceModel, path: str | os.PathLike[str]) -> Path:
         },
         "versions": _versions(),
     }
+    if head is not None:
+        meta["uncertainty"] = {
+            "kind": "variance head (learn.uncertainty.UncertaintyHead)",
+            "n_inputs": head.n_inputs,
+            "hidden": head.n_hidden,
+            "n_outputs": head.out.out_features,
+            **dict(getattr(model, "uncertainty_info", {}) or {}),
+        }
+    if getattr(model, "domain", None):
+        meta["domain"] = model.domain
+    table = getattr(model, "kinematics_table", None)
+    if table is not None:
+        tensors["kinematics.values"] = torch.from_numpy(
+            np.ascontiguousarray(table.values, dtype=np.float32)
+        )
+        tensors["kinematics.trusted"] = torch.from_numpy(table.trusted.astype(np.uint8))
+        meta["kinematics_table"] = table.to_meta()
     try:
         text = json.dumps(_json_safe(meta), allow_nan=False)
     except (TypeError, ValueError) as err:
@@ -341,6 +365,31 @@ def load_checkpoint(
             residual_cov=residual_cov,
             training=meta.get("training") or {},
         )
+        uinfo = meta.get("uncertainty")
+        if uinfo is not None:
+            from .uncertainty import UncertaintyHead
+
+            head = UncertaintyHead(
+                int(uinfo["n_inputs"]), int(uinfo["n_outputs"]), int(uinfo["hidden"])
+            ).to(network.torch_dtype)
+            head_state = {k[12:]: v for k, v in tensors.items() if k.startswith("uncertainty.")}
+            head.load_state_dict(head_state, strict=True)
+            head.eval()
+            model.uncertainty = head
+            model.uncertainty_info = {
+                k: v for k, v in uinfo.items() if k not in ("kind", "n_inputs", "n_outputs")
+            }
+        model.domain = dict(meta.get("domain") or {})
+        tmeta = meta.get("kinematics_table")
+        if tmeta is not None:
+            from ctcr_est.kinematics_table import KinematicsTable
+
+            model.kinematics_table = KinematicsTable.from_meta(
+                stored_robot,
+                tmeta,
+                tensors["kinematics.values"].numpy().copy(),
+                tensors["kinematics.trusted"].numpy().astype(bool),
+            )
     except (KeyError, RuntimeError, TypeError, ValueError) as err:
         if isinstance(err, CtcrError) and not isinstance(err, ConfigurationError):
             raise

@@ -52,10 +52,17 @@ The configuration ``q = (alpha_1..alpha_m, beta_1..beta_m)`` is encoded as
 continuous across the 2 pi wrap of the rotations; the deflection-based encodings use the
 relative rotations ``alpha_i - alpha_1`` instead (:func:`encode_q_relative`).
 
-Missing markers (NaN rows) are not handled here: any non-finite marker raises
-:class:`~ctcr_est.errors.MeasurementError`. Deciding what to do with missing markers (reject the
-frame, impute from the previous one, fall back to the optimisation estimator) is the estimator's
-job.
+``"masked"`` (the shipped workspace model's)
+    The ``"deflection"`` features with missing markers allowed: a missing marker (a NaN row)
+    contributes a zero deflection, and ``K`` mask values follow (1.0 for a missing marker, 0.0
+    for a seen one), then the relative configuration encoding. Width ``4 K + 3 m - 2``. A
+    network trained on it with marker dropout sees which markers are missing instead of an
+    interpolated guess of them.
+
+Missing markers (NaN rows) are accepted by ``"masked"`` only; for the other encodings any
+non-finite marker raises :class:`~ctcr_est.errors.MeasurementError`, and what to do with
+missing markers (reject the frame, impute, fall back to the optimisation estimator) is the
+estimator's job.
 """
 
 from __future__ import annotations
@@ -70,6 +77,7 @@ from ctcr_est.errors import ConfigurationError, MeasurementError
 
 __all__ = [
     "DEFLECTION_SCALE",
+    "ALLOWS_MISSING",
     "ENCODINGS",
     "NEEDS_REFERENCE",
     "RESPONSE",
@@ -83,13 +91,14 @@ __all__ = [
     "encode_q_relative",
     "encoding_width",
     "invariant_features",
+    "masked_features",
     "raw_features",
     "response_features",
     "unloaded_reference",
 ]
 
-Encoding = Literal["raw", "invariant", "deflection", "response"]
-ENCODINGS: tuple[str, ...] = ("raw", "invariant", "deflection", "response")
+Encoding = Literal["raw", "invariant", "deflection", "response", "masked"]
+ENCODINGS: tuple[str, ...] = ("raw", "invariant", "deflection", "response", "masked")
 
 RESPONSE: dict[str, Any] = {"n_grid": 24, "c": 1000.0, "penalties": (1e-4, 1e-2)}
 """The ``"response"`` encoding's dictionary (Gaussians per direction, their concentration in
@@ -99,8 +108,11 @@ markers, the larger 0.1 mm noise)."""
 RESPONSE_WIDTH = 2 * RESPONSE["n_grid"] * len(RESPONSE["penalties"])
 """Number of linear-response features."""
 
-NEEDS_REFERENCE = ("deflection", "response")
+NEEDS_REFERENCE = ("deflection", "response", "masked")
 """Encodings computed against the unloaded robot (an :class:`UnloadedReference`)."""
+
+ALLOWS_MISSING = ("masked",)
+"""Encodings that take missing markers (NaN rows) as input."""
 
 DEFLECTION_SCALE = 1e3
 """Unit of the ``"deflection"`` features: millimetres per metre."""
@@ -215,7 +227,11 @@ def _is_torch(x: Any) -> bool:
 
 
 def check_inputs(
-    markers: Any, q: Any, n_markers: int | None = None, n_tubes: int | None = None
+    markers: Any,
+    q: Any,
+    n_markers: int | None = None,
+    n_tubes: int | None = None,
+    allow_missing: bool = False,
 ) -> tuple[Any, Any]:
     """Validate and batch marker positions and configurations.
 
@@ -227,6 +243,9 @@ def check_inputs(
         Configurations, alpha (rad) then beta (m). Must be finite.
     n_markers, n_tubes : int, optional
         Expected ``K`` and ``m``; checked when given.
+    allow_missing : bool
+        Accept missing markers: rows that are NaN in all three coordinates (the ``"masked"``
+        encoding). A partly NaN row or an infinite entry still raises.
 
     Returns
     -------
@@ -267,9 +286,27 @@ def check_inputs(
         raise MeasurementError(f"markers must hold K={n_markers} markers, got {markers.shape[1]}")
     if n_tubes is not None and q.shape[1] != 2 * n_tubes:
         raise MeasurementError(f"q must have 2m={2 * n_tubes} entries, got {q.shape[1]}")
-    _check_finite("markers", markers)
+    if allow_missing:
+        _check_missing_rows(markers)
+    else:
+        _check_finite("markers", markers)
     _check_finite("q", q)
     return markers, q
+
+
+def _check_missing_rows(markers: Any) -> None:
+    """Raise unless every non-finite marker entry belongs to a row that is NaN throughout."""
+    t = _is_torch(markers)
+    nan = torch.isnan(markers) if t else np.isnan(markers)
+    missing = nan.all(-1)
+    ok = (torch.isfinite(markers) if t else np.isfinite(markers)) | missing[..., None]
+    if not bool(ok.all()):
+        bad = (~ok).nonzero()
+        idx = tuple(int(v) for v in (bad[0] if t else np.transpose(bad)[0]))
+        raise MeasurementError(
+            f"markers{list(idx)} is {float(markers[idx])!r}: a missing marker must be NaN in "
+            "all three coordinates, and every other entry finite"
+        )
 
 
 def _check_finite(name: str, x: Any) -> None:
@@ -457,6 +494,33 @@ def response_features(markers: Any, reference: UnloadedReference) -> Any:
     return np.einsum("nrk,nk->nr", M, d)
 
 
+def masked_features(markers: Any, reference: UnloadedReference) -> Any:
+    """Deflections (mm) with missing markers as zeros, then the missing-marker mask.
+
+    Parameters
+    ----------
+    markers : np.ndarray or torch.Tensor, shape (n, K, 3)
+        Measured marker positions (m); NaN rows are missing markers.
+    reference : UnloadedReference
+
+    Returns
+    -------
+    shape (n, 4K): ``deflection_features`` (3K, zero for a missing marker) and the mask (K:
+    1.0 missing, 0.0 seen).
+    """
+    n, K = _check_reference(markers, reference)
+    if _is_torch(markers):
+        miss = torch.isnan(markers).all(-1)  # (n, K)
+        p0 = torch.as_tensor(reference.p0, dtype=markers.dtype, device=markers.device)
+        filled = torch.where(miss[..., None], p0.expand(n, -1, -1), markers)
+        d = deflection_features(filled, reference)
+        return torch.cat([d, miss.to(d.dtype)], dim=-1)
+    miss = np.isnan(markers).all(-1)
+    filled = np.where(miss[..., None], np.broadcast_to(reference.p0, markers.shape), markers)
+    d = deflection_features(filled, reference)
+    return np.concatenate([d, miss.astype(d.dtype)], axis=-1)
+
+
 def encoding_width(encoding: str, n_markers: int, n_tubes: int) -> int:
     """Number of features of ``encoding`` for ``K = n_markers`` and ``m = n_tubes``."""
     _check_encoding(encoding)
@@ -465,6 +529,8 @@ def encoding_width(encoding: str, n_markers: int, n_tubes: int) -> int:
         return 3 * K + 3 * n_tubes
     if encoding == "deflection":
         return 3 * K + 3 * n_tubes - 2
+    if encoding == "masked":
+        return 4 * K + 3 * n_tubes - 2
     if encoding == "response":
         return 3 * K + RESPONSE_WIDTH + 3 * n_tubes - 2
     return (K - 1) + (K - 2) + 2 * max(K - 3, 0) + 3 * n_tubes
@@ -490,7 +556,7 @@ def encode(
         Marker positions in the base frame (m), finite.
     q : array_like or torch.Tensor, shape (2m,) or (n, 2m)
         Configurations, alpha (rad) then beta (m).
-    encoding : {"raw", "invariant", "deflection", "response"}
+    encoding : {"raw", "invariant", "deflection", "response", "masked"}
         See the module docstring.
     check : bool
         Validate shapes and finiteness (:func:`check_inputs`); pass False only for inputs that
@@ -505,14 +571,17 @@ def encode(
     """
     _check_encoding(encoding)
     if check:
-        markers, q = check_inputs(markers, q)
+        markers, q = check_inputs(markers, q, allow_missing=encoding in ALLOWS_MISSING)
     if encoding in NEEDS_REFERENCE:
         if reference is None:
             raise ConfigurationError(
                 f"the {encoding!r} encoding needs the unloaded reference (p0, R0): "
                 "learn.features.unloaded_reference(robot, q, K)"
             )
-        geo = deflection_features(markers, reference)
+        if encoding == "masked":
+            geo = masked_features(markers, reference)
+        else:
+            geo = deflection_features(markers, reference)
         if encoding == "response":
             extra = response_features(markers, reference)
             cat = torch.cat if _is_torch(geo) else np.concatenate

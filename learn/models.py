@@ -41,6 +41,7 @@ from ctcr_est.errors import ConfigurationError, MeasurementError
 from ctcr_est.robot import Robot
 
 from .features import (
+    ALLOWS_MISSING,
     DEFLECTION_SCALE,
     ENCODINGS,
     NEEDS_REFERENCE,
@@ -150,7 +151,7 @@ class NetworkOptions:
     """
 
     hidden: int = 480
-    encoding: Literal["raw", "invariant", "deflection", "response"] = "raw"
+    encoding: Literal["raw", "invariant", "deflection", "response", "masked"] = "raw"
     target_frame: Literal["body", "world"] = "body"
     cascade_tol: float = 0.01
     max_cascades: int = 8
@@ -525,6 +526,12 @@ class ForceModel:
             np.zeros((n_out, P, P)) if residual_cov is None else np.asarray(residual_cov, float)
         )
         self.training = dict(training or {})
+        self.uncertainty: Any = None  # learn.uncertainty.UncertaintyHead, when fitted
+        self.uncertainty_info: dict[str, Any] = {}
+        self.domain: dict[str, Any] = {}  # the training domain (learn.domain), when recorded
+        # ctcr_est.kinematics_table.KinematicsTable: the unloaded markers at learned speed for
+        # the estimator's per-frame path (training and batch evaluation solve exactly)
+        self.kinematics_table: Any = None
         self.net.eval()
 
     # ------------------------------------------------------------------ shapes
@@ -589,7 +596,9 @@ class ForceModel:
         ``reference`` (the unloaded markers and frames, ``"deflection"`` and ``"response"``
         encodings only) is computed from the robot and ``q`` when not given.
         """
-        markers, q = _coerce(markers, q, self.n_markers, self.n_tubes)
+        markers, q = _coerce(
+            markers, q, self.n_markers, self.n_tubes, self.network.encoding in ALLOWS_MISSING
+        )
         if self.network.encoding in NEEDS_REFERENCE and reference is None:
             reference = self.reference(q)
         with np.errstate(over="ignore", invalid="ignore"):  # overflow is reported just below
@@ -656,6 +665,32 @@ class ForceModel:
         out = self.predict_all(markers, q, reference=reference)[cascade]
         return out[0] if np.ndim(markers) == 2 else out
 
+    def predict_std(
+        self, markers: Any, q: Any, reference: UnloadedReference | None = None
+    ) -> np.ndarray:
+        """One-sigma band of the deepest output from the uncertainty head (N/m).
+
+        Returns
+        -------
+        np.ndarray, shape (n, n_s, c) for batched input, (n_s, c) for ``markers (K, 3)``.
+
+        Raises
+        ------
+        ConfigurationError
+            The model has no uncertainty head (``learn.fit_uncertainty``).
+        """
+        if self.uncertainty is None:
+            raise ConfigurationError(
+                "this model has no uncertainty head; fit one with learn.fit_uncertainty"
+            )
+        x = self.encode(markers, q, reference)
+        head = self.uncertainty
+        with torch.inference_mode():
+            xt = torch.from_numpy(x).to(self.device, self.network.torch_dtype)
+            sig = head.sigma(xt).cpu().numpy().astype(float)
+        out = sig.reshape(sig.shape[0], self.n_s, self.n_components)
+        return out[0] if np.ndim(markers) == 2 else out
+
     def predictor(self) -> Predictor:
         """The fast single-sample numpy path over the current (frozen) weights."""
         return Predictor(self)
@@ -669,10 +704,12 @@ class ForceModel:
         )
 
 
-def _coerce(markers: Any, q: Any, K: int, m: int) -> tuple[np.ndarray, np.ndarray]:
+def _coerce(
+    markers: Any, q: Any, K: int, m: int, allow_missing: bool = False
+) -> tuple[np.ndarray, np.ndarray]:
     if isinstance(q, Configuration):
         q = q.as_vector()
-    mk, qq = check_inputs(markers, q, n_markers=K, n_tubes=m)
+    mk, qq = check_inputs(markers, q, n_markers=K, n_tubes=m, allow_missing=allow_missing)
     if isinstance(mk, torch.Tensor):
         mk = mk.detach().cpu().numpy().astype(float)
     if isinstance(qq, torch.Tensor):
@@ -712,6 +749,7 @@ class Predictor:
         self.n_s = model.n_s
         self.n_components = model.n_components
         self.encoding = model.network.encoding
+        self._allow_missing = self.encoding in ALLOWS_MISSING
         dt: Any = np.float32 if model.network.dtype == "float32" else np.float64
         self._dtype = dt
         norm = model.norm
@@ -746,6 +784,11 @@ class Predictor:
             self._out = (arr(net.out.weight.T), arr(net.out.bias))
         n_linear = int(self._linear is not None)
         self.n_outputs = len(self._cascades) + n_linear if self.kind == "ddca" else 1
+        self._head: tuple[np.ndarray, ...] | None = None
+        if model.uncertainty is not None:
+            from .uncertainty import head_arrays
+
+            self._head = head_arrays(model.uncertainty, dt)
         self._model = model if self.encoding in NEEDS_REFERENCE else None
         self._references: dict[tuple[float, ...], tuple[Any, ...]] = {}
 
@@ -785,15 +828,21 @@ class Predictor:
         if qq.shape != (2 * self.n_tubes,):
             raise MeasurementError(f"q must have shape ({2 * self.n_tubes},), got {qq.shape}")
         if not (np.isfinite(mk).all() and np.isfinite(qq).all()):
-            check_inputs(mk, qq)  # raises naming the first non-finite entry
+            # raises naming the first non-finite entry (NaN rows pass for "masked")
+            check_inputs(mk, qq, allow_missing=self._allow_missing)
         m = self.n_tubes
         if self.encoding == "raw":
             geo = mk.reshape(-1)
         elif self.encoding in NEEDS_REFERENCE:
             p0, R0, M = self.reference(qq) if reference is None else reference
             d = mk - p0
+            if self._allow_missing:
+                miss = np.isnan(d[:, 0])
+                d[miss] = 0.0
             # R0^T d per marker: (K, 3) <- sum_j R0[k, j, i] d[k, j]
             geo = DEFLECTION_SCALE * (R0 * d[:, :, None]).sum(axis=1).reshape(-1)
+            if self._allow_missing:
+                geo = np.concatenate([geo, miss.astype(float)])
             if self.encoding == "response":
                 geo = np.concatenate([geo, M @ d.reshape(-1)])
         else:
@@ -858,9 +907,40 @@ class Predictor:
         z = self._run(self._features(markers, q, reference), keep_all=False)[-1]
         return (z * self._y_scale + self._y_mean).reshape(self.n_s, self.n_components)
 
+    @property
+    def has_uncertainty(self) -> bool:
+        """The model carries an uncertainty head (:meth:`with_std` works)."""
+        return self._head is not None
+
+    def _sigma(self, x: np.ndarray) -> np.ndarray:
+        if self._head is None:
+            raise ConfigurationError(
+                "this model has no uncertainty head; fit one with learn.fit_uncertainty"
+            )
+        w1, b1, w2, b2, scale = self._head
+        # clipped: inputs far outside training must give a huge sigma, not an overflow
+        log_sigma = np.clip(np.maximum(x @ w1 + b1, 0.0) @ w2 + b2, -30.0, 30.0)
+        return np.exp(log_sigma) * scale
+
+    def with_std(
+        self, markers: Any, q: Any, reference: Any = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The last output's profile and its one-sigma band, each (n_s, c), N/m.
+
+        The features are computed once for both; arguments as for :meth:`__call__`.
+        """
+        x = self._features(markers, q, reference)
+        z = self._run(x, keep_all=False)[-1]
+        mean = (z * self._y_scale + self._y_mean).reshape(self.n_s, self.n_components)
+        return mean, self._sigma(x).reshape(self.n_s, self.n_components)
+
     def batch(
-        self, markers: np.ndarray, q: np.ndarray, reference: UnloadedReference | None = None
-    ) -> np.ndarray:
+        self,
+        markers: np.ndarray,
+        q: np.ndarray,
+        reference: UnloadedReference | None = None,
+        with_std: bool = False,
+    ) -> Any:
         """The last output's profiles for a batch, as numpy matrix products.
 
         Parameters
@@ -873,11 +953,18 @@ class Predictor:
             Unloaded markers and frames of every sample (``"deflection"``/``"response"``);
             computed per distinct q when not given.
 
+        with_std : bool
+            Also return the uncertainty head's one-sigma band.
+
         Returns
         -------
-        np.ndarray, shape (n, n_s, c), N/m (model dtype).
+        np.ndarray, shape (n, n_s, c), N/m (model dtype); with ``with_std`` a pair
+        ``(profiles, sigma)`` of that shape.
         """
-        mk, qq = check_inputs(markers, q, n_markers=self.n_markers, n_tubes=self.n_tubes)
+        mk, qq = check_inputs(
+            markers, q, n_markers=self.n_markers, n_tubes=self.n_tubes,
+            allow_missing=self._allow_missing,
+        )  # fmt: skip
         if self.encoding in NEEDS_REFERENCE and reference is None:
             assert self._model is not None  # set for these encodings in __init__
             reference = self._model.reference(qq)
@@ -910,7 +997,10 @@ class Predictor:
                 z = np.maximum(buf[:, : d + P * k] @ w1 + b1, 0.0) @ w2 + b2
                 if k + 1 < n_c:
                     buf[:, d + P * k : d + P * (k + 1)] = z
-        return (z * self._y_scale + self._y_mean).reshape(-1, self.n_s, self.n_components)
+        mean = (z * self._y_scale + self._y_mean).reshape(-1, self.n_s, self.n_components)
+        if with_std:
+            return mean, self._sigma(x).reshape(-1, self.n_s, self.n_components)
+        return mean
 
     def predict_all(self, markers: Any, q: Any, reference: Any = None) -> np.ndarray:
         """Every output's profile, shape (n_outputs, n_s, c), N/m."""

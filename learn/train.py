@@ -63,7 +63,13 @@ from tqdm.auto import tqdm
 from ctcr_est.errors import ConfigurationError, CtcrError, MeasurementError
 from ctcr_est.robot import Robot
 
-from .features import NEEDS_REFERENCE, UnloadedReference, encode, unloaded_reference
+from .features import (
+    ALLOWS_MISSING,
+    NEEDS_REFERENCE,
+    UnloadedReference,
+    encode,
+    unloaded_reference,
+)
 from .models import (
     DDCA,
     MLP,
@@ -219,7 +225,7 @@ class TrainingData:
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
-        mk = _float_array("markers", self.markers, 3)
+        mk = _float_array("markers", self.markers, 3, missing_rows=True)
         if mk.shape[-1] != 3:
             raise MeasurementError(f"markers must have shape (n, K, 3), got {mk.shape}")
         n = mk.shape[0]
@@ -277,7 +283,7 @@ class TrainingData:
 
     @classmethod
     def from_dataset(
-        cls, ds: Any, name: str = "", missing: Literal["error", "drop"] = "error"
+        cls, ds: Any, name: str = "", missing: Literal["error", "drop", "keep"] = "error"
     ) -> TrainingData:
         """From any object with ``markers``, ``q``, ``f_body`` (and optionally ``f_world``).
 
@@ -288,9 +294,10 @@ class TrainingData:
             ``f_body (n, n_s, 2)`` and ``f_world (n, n_s, 3)`` N/m.
         name : str
             Label for logs and history.
-        missing : {"error", "drop"}
-            What to do with samples holding a non-finite marker (a marker that is not exposed):
-            raise :class:`MeasurementError`, or leave those samples out (logged).
+        missing : {"error", "drop", "keep"}
+            What to do with samples holding a missing marker (a NaN row: not exposed, or
+            occluded): raise :class:`MeasurementError`, leave those samples out (logged), or keep
+            them (for the ``"masked"`` encoding, which takes missing markers as input).
         """
         markers = np.asarray(ds.markers, dtype=float)
         arrays = {
@@ -301,8 +308,17 @@ class TrainingData:
         f_world = getattr(ds, "f_world", None)
         if f_world is not None:
             arrays["f_world"] = np.asarray(f_world, dtype=float)
-        if missing not in ("error", "drop"):
-            raise ConfigurationError(f"missing must be 'error' or 'drop', got {missing!r}")
+        if missing not in ("error", "drop", "keep"):
+            raise ConfigurationError(
+                f"missing must be 'error', 'drop' or 'keep', got {missing!r}"
+            )
+        if missing == "error" and markers.ndim == 3 and np.isnan(markers).any():
+            row = int(np.argwhere(np.isnan(markers))[0][0])
+            raise MeasurementError(
+                f"{name or 'dataset'}: sample {row} has missing markers (NaN); pass "
+                "missing='drop' to leave such samples out or missing='keep' for the 'masked' "
+                "encoding"
+            )
         p0 = getattr(ds, "markers_unloaded", None)
         R0 = getattr(ds, "frames_unloaded", None)
         unloaded = None
@@ -347,7 +363,7 @@ class TrainingData:
         return self.f_world.reshape(self.n, -1)
 
 
-def _float_array(name: str, value: Any, ndim: int) -> np.ndarray:
+def _float_array(name: str, value: Any, ndim: int, missing_rows: bool = False) -> np.ndarray:
     try:
         arr = np.array(value, dtype=float)
     except (TypeError, ValueError) as err:
@@ -357,6 +373,8 @@ def _float_array(name: str, value: Any, ndim: int) -> np.ndarray:
     if arr.ndim != ndim:
         raise MeasurementError(f"{name} must be {ndim}-D, got shape {arr.shape}")
     bad = ~np.isfinite(arr)
+    if missing_rows:  # missing markers: rows NaN in all coordinates
+        bad &= ~np.isnan(arr).all(axis=-1, keepdims=True)
     if bad.any():
         idx = tuple(int(i) for i in np.argwhere(bad)[0])
         raise MeasurementError(f"{name}{list(idx)} is not finite ({arr[idx]!r})")
@@ -499,6 +517,13 @@ def _split(
     n_va = min(max(1, int(round(frac * n))), n - 1)
     perm = torch.randperm(n, generator=gen).numpy()
     va, tr = perm[:n_va], perm[n_va:]
+    if encoding not in ALLOWS_MISSING and np.isnan(ds.markers).any():
+        n_bad = int(np.isnan(ds.markers).any(axis=(1, 2)).sum())
+        raise MeasurementError(
+            f"dataset {ds.name or '(unnamed)'}: {n_bad} samples have missing markers; the "
+            f"{encoding!r} encoding needs every marker (drop them: TrainingData.from_dataset("
+            "..., missing='drop'), or use the 'masked' encoding, which takes missing markers)"
+        )
     x = encode(ds.markers, ds.q, encoding, check=False, reference=ds.unloaded)
     y = ds.target(frame)
     return _Split(x[tr], y[tr], x[va], y[va], ds.name)

@@ -53,8 +53,10 @@ Low-level use (the dataset generator, the inverse problem)::
 
 from __future__ import annotations
 
+import io
 import logging
 import math
+import sys
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -83,6 +85,23 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
+
+
+class _quiet_casadi:
+    """Capture what CasADi writes to ``sys.stderr`` during a call and log it at DEBUG."""
+
+    __slots__ = ("_buffer", "_saved")
+
+    def __enter__(self) -> None:
+        self._saved = sys.stderr
+        self._buffer = io.StringIO()
+        sys.stderr = self._buffer
+
+    def __exit__(self, *exc: object) -> None:
+        sys.stderr = self._saved
+        text = self._buffer.getvalue()
+        if text and log.isEnabledFor(logging.DEBUG):
+            log.debug("CasADi: %s", text.strip())
 
 Topology = tuple[tuple[bool, ...], ...]
 
@@ -993,7 +1012,11 @@ class CollocationModel:
         Convergence is decided here from the re-evaluated residual, never from the solver's word.
         """
         if self.options.linear_solver == "banded":
-            out_w, out_r = self._solve_fn(w0, params)  # rootfinder and residual in one call
+            # KINSOL reports a failed try (we decide convergence below, and fall back) through
+            # casadi_warning, which CasADi writes to Python's sys.stderr; keep it off the
+            # user's terminal and in the debug log instead
+            with _quiet_casadi():
+                out_w, out_r = self._solve_fn(w0, params)  # rootfinder and residual in one call
             w = np.asarray(out_w).ravel()
             res = float(out_r)
             its = 1
