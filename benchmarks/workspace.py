@@ -347,7 +347,13 @@ def main(argv: list[str] | None = None) -> int:
             part = json.loads(Path(path).read_text())
             header = part.get("header", header)
             for k, v in part["results"].items():
-                all_res[int(k)] = v
+                # parts may hold different methods on the same samples: join the records
+                cur = all_res.setdefault(int(k), {"records": {}, "samples": v["samples"],
+                                                  "n": v["n"]})  # fmt: skip
+                cur["records"].update(v["records"])
+                for name, vals in v["samples"].items():
+                    if vals and not cur["samples"].get(name):
+                        cur["samples"][name] = vals
     else:
         methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
         est = (ce.Estimator.load(args.checkpoint, mode="ddca") if args.checkpoint

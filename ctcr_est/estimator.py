@@ -13,13 +13,25 @@
   status says why.
 * ``mode="ipopt"`` — the optimisation alone with its cold-start strategy (no checkpoint).
 
-Missing markers (NaN rows): Ipopt simply leaves them out. The network needs every marker, so up to
-``max_missing`` missing markers are filled by interpolating the measured ones along the arc
-length (a cubic through the four nearest known points, the base point included); more raise :class:`MeasurementError`.
+Missing markers (NaN rows): Ipopt simply leaves them out. A network trained with the
+``"masked"`` encoding (the shipped workspace model) takes them as input (a mask it was trained
+with); it refuses more than half of the markers missing. Older networks need every marker, so
+up to ``max_missing`` missing markers are filled by interpolating the measured ones along the
+arc length (a cubic through the four nearest known points, the base point included); more raise
+:class:`MeasurementError`.
 
-A configuration outside the range the network was trained on is an extrapolation: the estimate
-is still returned, a warning is logged once per range violation and ``extra["extrapolation"]``
-names the offending entry. Configurations that are invalid for the robot raise.
+Inputs outside the checkpoint's training domain (``learn.domain``: a configuration out of range,
+more missing markers than trained, a marker whose deflection from the unloaded shape is far
+beyond the training deflections, as markers in mm or a registration error give) still get an
+estimate; a warning is logged once per kind and ``extra["outside_domain"]`` (and, for
+configurations, ``extra["extrapolation"]``) says why. Configurations that are invalid for the
+robot raise.
+
+A network with an uncertainty head (``learn.fit_uncertainty``) gives ``f_body_std`` per estimate
+(``extra["uncertainty"] == "network"``), and the tracker uses it as the frame's measurement
+noise; otherwise ``f_body_std`` is the checkpoint's validation residual spread. A checkpoint with
+a kinematics table (``ctcr_est.kinematics_table``) serves the unloaded markers without a
+collocation solve when q changes.
 """
 
 from __future__ import annotations
@@ -70,7 +82,10 @@ class EstimatorOptions:
         A DDCA profile peak is significant when its magnitude is at least this fraction of the
         largest one.
     max_missing : int
-        Most missing markers the network tolerates (filled by interpolation).
+        Most missing markers a network trained without them tolerates (filled by interpolation).
+        A model with the ``"masked"`` encoding (the shipped one) takes missing markers as input
+        instead: it warns when more are missing than in its training data and refuses more
+        than half of them.
     prior_scale : float or tuple of float
         Multiplies the prior covariance of the hybrid mode (1 = as learned; larger = weaker);
         a tuple gives one factor per number of loads N (entry N - 1; the last one for larger N).
@@ -344,8 +359,20 @@ class Estimator:
         self._at_q: dict[tuple[float, ...], _AtQ] = {}
         self._warned: set[str] = set()
         self._prior_cov: np.ndarray | None = None
+        self._allow2: np.ndarray | None = None  # squared deflection bounds (mm^2), per marker
+        self._max_missing: int | None = None
+        self._n_outputs = model.n_outputs if model is not None else 1
+        self._k = self._cascade_index()
+        if model is not None and model.domain:
+            from learn.domain import deflection_allowance
+
+            allow = deflection_allowance(model.domain)
+            if allow is not None:
+                self._allow2 = allow**2
+            mm = model.domain.get("max_missing")
+            self._max_missing = None if mm is None else int(mm)
         if model is not None:
-            k = self._cascade_index()
+            k = self._k
             cov = np.asarray(model.residual_cov[k], dtype=float)
             mean = np.asarray(model.residual_mean[k], dtype=float)
             second = cov + np.outer(mean, mean)
@@ -464,9 +491,13 @@ class Estimator:
                 self._at_q.clear()
             self._at_q[key] = st
         for msg in st.extrapolation:
-            if msg not in self._warned:
-                self._warned.add(msg)
-                log.warning("extrapolation: %s; the learned estimate may be unreliable", msg)
+            kind = msg.split(" = ")[0]  # the entry ("q.alpha[1]"): warned once, whatever value
+            if kind not in self._warned:
+                self._warned.add(kind)
+                log.warning(
+                    "extrapolation: %s; the learned estimate may be unreliable (warned once per "
+                    "entry; every estimate lists it in extra['extrapolation'])", msg,
+                )  # fmt: skip
         return st
 
     def _check(self, markers: Any, q: Any, s_markers: Any) -> tuple[np.ndarray, np.ndarray, _AtQ]:
@@ -525,6 +556,14 @@ class Estimator:
 
         domain = self.model.domain if self.model is not None else {}
         if not domain:
+            return []
+        # fast path: nothing to say (every frame inside the domain costs two comparisons)
+        inside = self._max_missing is None or n_missing <= self._max_missing
+        if inside and p0 is not None and self._allow2 is not None and len(y) == len(self._allow2):
+            d = y - p0
+            with np.errstate(invalid="ignore"):
+                inside = not bool(((1e6 * (d * d).sum(axis=1)) > self._allow2).any())
+        if inside:
             return []
         norms = deflection_norms(y, p0) if p0 is not None else np.full(len(y), np.nan)
         msgs = domain_messages(domain, n_missing, norms)
@@ -727,12 +766,12 @@ class Estimator:
                 k, mix, residual, R = best
                 f_body = profiles[k]
         else:
-            k = self._cascade_index()
-            if k == self.model.n_outputs - 1 and self._predictor.has_uncertainty:
+            k = self._k
+            if k == self._n_outputs - 1 and self._predictor.has_uncertainty:
                 f_body, f_std = self._predictor.with_std(filled, qv, ref)
                 f_body, f_std = f_body.astype(float), f_std.astype(float)
                 extra["uncertainty"] = "network"
-            elif k == self.model.n_outputs - 1:
+            elif k == self._n_outputs - 1:
                 f_body = self._predictor(filled, qv, ref).astype(float)
             else:
                 f_body = np.asarray(self._predictor.predict_all(filled, qv, ref)[k], dtype=float)

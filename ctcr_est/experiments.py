@@ -1456,7 +1456,7 @@ def train_model(
         Tabulate the unloaded robot over the training domain's configurations for the
         estimator's per-frame path (``KinematicsTable.build`` options); two tubes only.
     workers : int
-        Processes for the table.
+        Processes for the unloaded shapes and the kinematics table.
 
     The checkpoint also records the training domain (``learn.training_domain``: the
     scenarios' ranges and the training deflections), which the Estimator checks inputs against.
@@ -1508,7 +1508,8 @@ def train_model(
 
         kin = UnloadedKinematics(rob, cache_size=16)
         response = network.encoding == "response"
-        items = [it.with_unloaded(rob, kin, response) for it in items]
+        items = [it.with_unloaded(rob, kin, response, progress=training.progress, workers=workers)
+                 for it in items]  # fmt: skip
     scenario = {
         "datasets": [
             {
@@ -1569,8 +1570,8 @@ def train_model(
         if calibration:
             cal_items = [_td(d, f"calibration {i + 1}", keep) for i, d in enumerate(calibration)]
             if kin is not None:
-                cal_items = [it.with_unloaded(rob, kin, network.encoding == "response")
-                             for it in cal_items]  # fmt: skip
+                cal_items = [it.with_unloaded(rob, kin, network.encoding == "response",
+                                              workers=workers) for it in cal_items]  # fmt: skip
         fit_uncertainty(fm, items, cal_items, progress=training.progress, **dict(uncertainty))
     test_errors = evaluate_model(fm, tests)
     if test_errors:

@@ -178,6 +178,7 @@ class UnloadedKinematics:
         s_markers: Any = None,
         n_markers: int | None = None,
         response: Mapping[str, Any] | None = None,
+        progress: bool = False,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         """Unloaded marker positions and material frames for a batch of configurations.
 
@@ -194,6 +195,8 @@ class UnloadedKinematics:
         response : dict, optional
             Also return :meth:`response_operator` per sample, with these keyword arguments
             (``n_grid``, ``c``, ``penalties``); every marker must then be exposed.
+        progress : bool
+            A progress bar over the distinct configurations (one solve each, about 2 ms).
 
         Returns
         -------
@@ -235,7 +238,14 @@ class UnloadedKinematics:
             ops = np.empty((n, n_rows, 3 * K), dtype=np.float32)
         keys = np.unique(qa, axis=0, return_inverse=True)
         unique_q, inverse = keys[0], np.asarray(keys[1]).reshape(-1)
+        bar = None
+        if progress:
+            from tqdm.auto import tqdm
+
+            bar = tqdm(total=unique_q.shape[0], desc="unloaded shapes", unit="q")
         for u in range(unique_q.shape[0]):
+            if bar is not None:
+                bar.update(1)
             shape = self.shape(Configuration.from_vector(unique_q[u]))
             rows = np.flatnonzero(inverse == u)
             su = s[rows]
@@ -251,4 +261,6 @@ class UnloadedKinematics:
                 qc = Configuration.from_vector(unique_q[u])
                 for i in rows:
                     ops[i] = self.response_operator(qc, s[i], **response)
+        if bar is not None:
+            bar.close()
         return p0, R0, ops

@@ -26,6 +26,7 @@ import numpy as np
 
 __all__ = [
     "DEFLECTION_FACTOR",
+    "deflection_allowance",
     "deflection_norms",
     "domain_messages",
     "q_messages",
@@ -137,6 +138,15 @@ def q_messages(domain: Mapping[str, Any], alpha: Sequence[float], beta: Sequence
     return msgs
 
 
+def deflection_allowance(domain: Mapping[str, Any]) -> np.ndarray | None:
+    """Per-marker deflection (mm) beyond which a marker is outside the domain, or None."""
+    top = (domain.get("deflection_mm") or {}).get("per_marker_max")
+    if top is None:
+        return None
+    noise = domain.get("marker_noise") or [0.0, 0.0]
+    return DEFLECTION_FACTOR * np.asarray(top, float) + 3e3 * float(max(noise))
+
+
 def domain_messages(
     domain: Mapping[str, Any], n_missing: int, norms_mm: np.ndarray
 ) -> list[str]:
@@ -155,11 +165,9 @@ def domain_messages(
     max_missing = domain.get("max_missing")
     if max_missing is not None and n_missing > int(max_missing):
         msgs.append(f"{n_missing} markers missing, the model was trained with at most {max_missing}")
-    dm = domain.get("deflection_mm") or {}
-    top = dm.get("per_marker_max")
-    if top is not None and len(top) == len(norms_mm):
-        noise = domain.get("marker_noise") or [0.0, 0.0]
-        allow = DEFLECTION_FACTOR * np.asarray(top, float) + 3e3 * float(max(noise))
+    top = (domain.get("deflection_mm") or {}).get("per_marker_max")
+    allow = deflection_allowance(domain)
+    if top is not None and allow is not None and len(top) == len(norms_mm):
         with np.errstate(invalid="ignore"):
             ratio = np.asarray(norms_mm, float) / allow
         if np.nanmax(ratio, initial=0.0) > 1.0:

@@ -192,6 +192,8 @@ def unloaded_reference(
     s_markers: Any = None,
     kinematics: Any = None,
     response: bool = False,
+    progress: bool = False,
+    workers: int = 1,
 ) -> UnloadedReference:
     """Unloaded markers and frames at ``q`` from the forward model.
 
@@ -208,6 +210,11 @@ def unloaded_reference(
         A cache to reuse (one is made for ``robot`` otherwise).
     response : bool
         Also the linear-response operators of the ``"response"`` encoding (:data:`RESPONSE`).
+    progress : bool
+        A progress bar over the distinct configurations.
+    workers : int
+        Processes for the solves (``s_markers`` default and no response operators only; the
+        shapes then stay in the workers, not in ``kinematics``' cache).
 
     Returns
     -------
@@ -215,11 +222,51 @@ def unloaded_reference(
     """
     from ctcr_est.kinematics import UnloadedKinematics
 
+    qa = np.atleast_2d(np.asarray(q, dtype=float))
+    if workers > 1 and s_markers is None and not response and qa.shape[0] >= 4 * workers:
+        return _parallel_reference(robot, qa, n_markers, workers, progress)
     kin = kinematics if kinematics is not None else UnloadedKinematics(robot)
     p0, R0, M = kin.at_markers(
-        q, s_markers=s_markers, n_markers=n_markers, response=RESPONSE if response else None
+        q, s_markers=s_markers, n_markers=n_markers, response=RESPONSE if response else None,
+        progress=progress,
     )
     return UnloadedReference(p0, R0, M)
+
+
+def _reference_chunk(args: tuple[dict[str, Any], np.ndarray, int]) -> tuple[Any, Any]:
+    from ctcr_est.kinematics import UnloadedKinematics
+    from ctcr_est.robot import Robot
+
+    robot_dict, q, K = args
+    p0, R0, _ = UnloadedKinematics(Robot.from_dict(robot_dict), cache_size=16).at_markers(
+        q, n_markers=K
+    )
+    return p0, R0
+
+
+def _parallel_reference(
+    robot: Any, q: np.ndarray, K: int, workers: int, progress: bool
+) -> UnloadedReference:
+    """:func:`unloaded_reference` over ``workers`` processes, in chunks of 500 samples."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    chunks = [q[i : i + 500] for i in range(0, q.shape[0], 500)]
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=q.shape[0], desc="unloaded shapes", unit="q")
+    parts = []
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        for chunk, part in zip(chunks, pool.map(_reference_chunk,
+                                                [(robot.to_dict(), c, K) for c in chunks])):  # fmt: skip
+            parts.append(part)
+            if bar is not None:
+                bar.update(chunk.shape[0])
+    if bar is not None:
+        bar.close()
+    return UnloadedReference(np.concatenate([p[0] for p in parts]),
+                             np.concatenate([p[1] for p in parts]))  # fmt: skip
 
 
 def _is_torch(x: Any) -> bool:

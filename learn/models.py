@@ -918,9 +918,17 @@ class Predictor:
                 "this model has no uncertainty head; fit one with learn.fit_uncertainty"
             )
         w1, b1, w2, b2, scale = self._head
-        # clipped: inputs far outside training must give a huge sigma, not an overflow
-        log_sigma = np.clip(np.maximum(x @ w1 + b1, 0.0) @ w2 + b2, -30.0, 30.0)
-        return np.exp(log_sigma) * scale
+        h = x @ w1
+        h += b1
+        np.maximum(h, 0.0, out=h)
+        log_sigma = h @ w2
+        log_sigma += b2
+        # bounded: inputs far outside training must give a huge sigma, not an overflow
+        np.minimum(log_sigma, 30.0, out=log_sigma)
+        np.maximum(log_sigma, -30.0, out=log_sigma)
+        np.exp(log_sigma, out=log_sigma)
+        log_sigma *= scale
+        return log_sigma
 
     def with_std(
         self, markers: Any, q: Any, reference: Any = None

@@ -260,7 +260,12 @@ class TrainingData:
                 )
 
     def with_unloaded(
-        self, robot: Robot, kinematics: Any = None, response: bool = False
+        self,
+        robot: Robot,
+        kinematics: Any = None,
+        response: bool = False,
+        progress: bool = False,
+        workers: int = 1,
     ) -> TrainingData:
         """This dataset with its unloaded reference (computed from ``robot`` if absent).
 
@@ -272,13 +277,18 @@ class TrainingData:
             A shared cache of unloaded shapes (one solve per distinct q).
         response : bool
             The reference must also hold the linear-response operators (``"response"``).
+        progress : bool
+            A progress bar over the solves.
+        workers : int
+            Processes for the solves.
         """
         if self.unloaded is not None and (not response or self.unloaded.response is not None):
             return self
         log.info("%s: solving the unloaded shapes of %d samples", self.name or "data", self.n)
         ref = unloaded_reference(
-            robot, self.q, self.n_markers, kinematics=kinematics, response=response
-        )
+            robot, self.q, self.n_markers, kinematics=kinematics, response=response,
+            progress=progress, workers=workers,
+        )  # fmt: skip
         return dataclasses.replace(self, unloaded=ref)
 
     @classmethod

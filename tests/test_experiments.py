@@ -177,10 +177,16 @@ def test_run_table_rejects_bad_input() -> None:
 # ------------------------------------------------------------------------------ training
 def test_train_config_round_trip_and_unknown_keys(tmp_path) -> None:
     cfg = ex.load_train_config("configs/training/paper_2tube_default.toml")
-    assert [d.n_peaks for d in cfg.datasets] == [1, 2, 3]
-    assert {d.marker_noise for d in cfg.datasets} == {1e-4}
+    # the workspace dataset keeps the scenario's mixed peak counts and noise
+    assert [(d.scenario, d.n_peaks, d.marker_noise) for d in cfg.datasets] == [
+        ("workspace", None, None)
+    ]
+    assert [d.n_peaks for d in cfg.tests] == [1, 2, 3]
     assert not {d.seed for d in cfg.datasets} & {d.seed for d in cfg.tests}
-    assert cfg.mode == "transfer_opt" and cfg.network.encoding == "raw"
+    assert cfg.mode == "single" and cfg.network.encoding == "masked"
+    again = ex.TrainConfig(**{**cfg.__dict__})
+    assert again.to_dict() == cfg.to_dict()
+    assert cfg.to_dict()["kinematics_table"]["n_delta"] == 48
     bad = tmp_path / "bad.toml"
     bad.write_text('robot = "paper_2tube"\nepochs = 3\n')
     with pytest.raises(ce.ConfigurationError, match="epochs"):

@@ -23,15 +23,24 @@ pytestmark = pytest.mark.skipif(not SHIPPED.is_file(), reason="shipped checkpoin
 def test_shipped_checkpoint_loads_for_the_paper_robot() -> None:
     robot = ce.load_robot("paper_2tube")
     model = learn.load_checkpoint(SHIPPED, robot=robot, marker_layout=12)
-    assert model.kind == "ddca" and model.network.encoding == "raw"
+    assert model.kind == "ddca" and model.network.encoding == "masked"
     assert model.robot.hash == robot.hash
-    assert SHIPPED.stat().st_size < 8e6
+    assert SHIPPED.stat().st_size < 20e6
     meta = learn.read_checkpoint_metadata(SHIPPED)
     assert meta["robot"]["hash"] == robot.hash
     cfg = ex.load_train_config(CONFIG)
     # the config that reproduces it: datasets and options as stored
-    trained_on = [(d["scenario"], d["n_peaks"], d["seed"]) for d in model.scenario["datasets"]]
-    assert trained_on == [(Path(s.scenario).stem, s.n_peaks, s.seed) for s in cfg.datasets]
+    trained_on = [(d["scenario"], d["n"], d["seed"]) for d in model.scenario["datasets"]]
+    assert [(sc, seed) for sc, _, seed in trained_on] == [
+        (Path(s.scenario).stem, s.seed) for s in cfg.datasets
+    ]
+    assert sum(n for _, n, _ in trained_on) >= 0.999 * sum(s.n for s in cfg.datasets)
+    # the training domain, the uncertainty head and the kinematics table travel with it
+    dom = meta["domain"]
+    assert dom["alpha_range"] == [0.0, pytest.approx(2 * math.pi)]
+    assert dom["retraction_max"] == 0.5 and dom["directions"] == "d1d2"
+    assert dom["n_peaks"] == [1, 3] and dom["max_missing"] == 3
+    assert model.uncertainty is not None and model.kinematics_table is not None
     # options added since the checkpoint was written take their (compatible) defaults
     assert learn.NetworkOptions.from_dict(meta["network"]) == cfg.network
     assert [t["n"] for t in meta["training"]["test"]] == [s.n for s in cfg.tests]
