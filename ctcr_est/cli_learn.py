@@ -151,8 +151,24 @@ def _run_train(args: argparse.Namespace) -> int:
             )
     for t in res.test_errors:
         rows.append((f"test {t['name']}", f"{t['error']:.4f} ± {t['sem']:.4f} N/m (n = {t['n']})"))
+    info = getattr(m, "uncertainty_info", None)
+    if m.uncertainty is not None and info:
+        rows.append((
+            "uncertainty head",
+            f"scale {info['scale']:.3g}; on {info['n_calibration']} calibration samples "
+            f"+-1 sigma holds {100 * info['coverage_1sigma']:.1f} %, +-2 sigma "
+            f"{100 * info['coverage_2sigma']:.1f} %",
+        ))  # fmt: skip
+    if m.kinematics_table is not None:
+        t_meta = m.kinematics_table.to_meta()
+        rows.append((
+            "kinematics table",
+            f"{'x'.join(str(v) for v in t_meta['shape'][:3])} nodes, "
+            f"{100 * t_meta['trusted_fraction']:.1f} % of the cells within "
+            f"{t_meta['tolerance_mm']:g} mm",
+        ))  # fmt: skip
     rows += [
-        ("time (s)", f"{res.elapsed_s:.1f}"),
+        ("time (s)", f"{res.elapsed_s:.1f} (wall, data generation included)"),
         ("checkpoint", str(res.checkpoint)),
         ("configuration", str(res.config_file)),
     ]

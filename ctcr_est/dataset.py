@@ -571,4 +571,5 @@ def load_dataset(path: str | os.PathLike[str]) -> Dataset:
                 f"shard {s['file']!r} holds {p['index'].shape[0]} samples, manifest says {s['n_ok']}"
             )
     arrays = {k: np.concatenate([p[k] for p in parts]) for k in _FIELDS}
+    meta["folder"] = str(folder)  # where the unloaded-reference cache lives (not written back)
     return Dataset(meta=meta, failures=list(meta.get("failures", [])), **arrays)

@@ -471,7 +471,7 @@ class Estimator:
             key = q.alpha + q.beta
         else:
             try:
-                key = tuple(float(v) for v in np.asarray(q, dtype=float).reshape(-1))
+                key = tuple(np.asarray(q, dtype=float).reshape(-1).tolist())
             except (TypeError, ValueError) as err:
                 raise ConfigurationError(
                     f"q must be a Configuration or (2m,) numbers: {err}"
@@ -561,8 +561,8 @@ class Estimator:
         inside = self._max_missing is None or n_missing <= self._max_missing
         if inside and p0 is not None and self._allow2 is not None and len(y) == len(self._allow2):
             d = y - p0
-            with np.errstate(invalid="ignore"):
-                inside = not bool(((1e6 * (d * d).sum(axis=1)) > self._allow2).any())
+            # NaN rows (missing markers) compare False: no warning, no flag
+            inside = not bool(((1e6 * (d * d).sum(axis=1)) > self._allow2).any())
         if inside:
             return []
         norms = deflection_norms(y, p0) if p0 is not None else np.full(len(y), np.nan)

@@ -431,6 +431,55 @@ def _td(ds: Dataset, name: str, keep_missing: bool = False) -> Any:
     return TrainingData.from_dataset(ds, name=name, missing="keep" if keep_missing else "drop")
 
 
+def _union(items: list[Any]) -> Any:
+    """One TrainingData holding every sample of ``items`` (same K, m, options)."""
+    from learn import TrainingData, UnloadedReference
+
+    def cat(name: str) -> Any:
+        vals = [getattr(it, name) for it in items]
+        return None if any(v is None for v in vals) else np.concatenate(vals)
+
+    refs = [it.unloaded for it in items]
+    ref = UnloadedReference.concatenate(refs) if all(r is not None for r in refs) else None
+    return TrainingData(
+        markers=cat("markers"), q=cat("q"), f_body=cat("f_body"), f_world=cat("f_world"),
+        name=" + ".join(it.name for it in items), unloaded=ref,
+        markers_clean=cat("markers_clean"),
+        marker_noise=max(it.marker_noise for it in items),
+        max_missing=max(it.max_missing for it in items),
+    )  # fmt: skip
+
+
+def _with_cached_reference(item: Any, ds: Dataset, robot: Robot, kin: Any, response: bool,
+                           progress: bool, workers: int) -> Any:  # fmt: skip
+    """``item.with_unloaded(...)``, cached in the dataset folder (``unloaded.npz``: the unloaded
+    markers and frames of every sample, keyed by robot hash and K) so a second training on the
+    same data skips the solves (one per sample, about 13 ms on average for the workspace)."""
+    folder = ds.meta.get("folder")
+    if response or folder is None or item.unloaded is not None:
+        return item.with_unloaded(robot, kin, response, progress=progress, workers=workers)
+    from learn import UnloadedReference
+
+    path = Path(folder) / "unloaded.npz"
+    key = f"{robot.hash}:K{item.n_markers}:n{item.n}"
+    if path.is_file():
+        try:
+            with np.load(path) as z:
+                if str(z["key"]) == key and z["q"].shape == item.q.shape and np.array_equal(
+                    z["q"], item.q
+                ):
+                    log.info("%s: unloaded shapes from %s", item.name or "data", path)
+                    return dataclasses.replace(item, unloaded=UnloadedReference(z["p0"], z["R0"]))
+        except (OSError, KeyError, ValueError) as err:
+            log.info("ignoring the unloaded-shape cache %s: %s", path, err)
+    out = item.with_unloaded(robot, kin, response, progress=progress, workers=workers)
+    try:
+        atomic_savez(path, key=np.asarray(key), q=item.q, p0=out.unloaded.p0, R0=out.unloaded.R0)
+    except OSError as err:  # a read-only dataset folder: just do not cache
+        log.info("could not cache the unloaded shapes in %s: %s", path, err)
+    return out
+
+
 def default_training() -> Any:
     """The training options the tables use by default (:data:`TRAINING_DEFAULTS`)."""
     from learn import TrainingOptions
@@ -1508,8 +1557,10 @@ def train_model(
 
         kin = UnloadedKinematics(rob, cache_size=16)
         response = network.encoding == "response"
-        items = [it.with_unloaded(rob, kin, response, progress=training.progress, workers=workers)
-                 for it in items]  # fmt: skip
+        items = [_with_cached_reference(it, d, rob, kin, response, training.progress, workers)
+                 for it, d in zip(items, loaded, strict=True)]  # fmt: skip
+    if mode == "single" and len(items) > 1:
+        items = [_union(items)]  # several seeds of one scenario: one training set
     scenario = {
         "datasets": [
             {
@@ -1599,7 +1650,10 @@ def train_model(
 
 def _ds_name(ds: Dataset, i: int) -> str:
     sc = ds.meta.get("scenario", {})
-    return f"{sc.get('name', f'dataset {i}')} N={sc.get('n_peaks', '?')}"
+    lo = sc.get("n_peaks_min")
+    peaks = f"{lo}-{sc.get('n_peaks')}" if lo is not None else sc.get("n_peaks", "?")
+    seed = f" seed {sc['seed']}" if "seed" in sc else ""
+    return f"{sc.get('name', f'dataset {i}')} N={peaks}{seed}"
 
 
 def train_from_config(
@@ -1624,6 +1678,7 @@ def train_from_config(
     -------
     TrainResult
     """
+    t_start = time.perf_counter()
     cfg = config if isinstance(config, TrainConfig) else load_train_config(config)
     changes = dict(overrides or {})
     net, tr = cfg.network, cfg.training
@@ -1661,7 +1716,7 @@ def train_from_config(
         cal_ds.append(dataset_for(spec, robot, cfg.data_dir, cfg.workers))
         bar.update(1)
     bar.close()
-    return train_model(
+    result = train_model(
         train_ds,
         model=cfg.model,  # type: ignore[arg-type]
         mode=cfg.mode,  # type: ignore[arg-type]
@@ -1678,6 +1733,8 @@ def train_from_config(
         kinematics_table=cfg.kinematics_table,
         workers=cfg.workers,
     )
+    # the wall time of the whole command: generation (or reuse) of the datasets included
+    return dataclasses.replace(result, elapsed_s=time.perf_counter() - t_start)
 
 
 # ------------------------------------------------------------------------------------- adaptation

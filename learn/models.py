@@ -683,7 +683,9 @@ class ForceModel:
             raise ConfigurationError(
                 "this model has no uncertainty head; fit one with learn.fit_uncertainty"
             )
-        x = self.encode(markers, q, reference)
+        from .uncertainty import head_inputs
+
+        x = head_inputs(self, self.encode(markers, q, reference))
         head = self.uncertainty
         with torch.inference_mode():
             xt = torch.from_numpy(x).to(self.device, self.network.torch_dtype)
@@ -912,13 +914,16 @@ class Predictor:
         """The model carries an uncertainty head (:meth:`with_std` works)."""
         return self._head is not None
 
-    def _sigma(self, x: np.ndarray) -> np.ndarray:
+    def _sigma(self, x: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """The head's sigma for standardised inputs ``x`` and the deepest output ``z``."""
         if self._head is None:
             raise ConfigurationError(
                 "this model has no uncertainty head; fit one with learn.fit_uncertainty"
             )
         w1, b1, w2, b2, scale = self._head
-        h = x @ w1
+        d = x.shape[-1]
+        h = x @ w1[:d]
+        h += z @ w1[d:]
         h += b1
         np.maximum(h, 0.0, out=h)
         log_sigma = h @ w2
@@ -940,7 +945,7 @@ class Predictor:
         x = self._features(markers, q, reference)
         z = self._run(x, keep_all=False)[-1]
         mean = (z * self._y_scale + self._y_mean).reshape(self.n_s, self.n_components)
-        return mean, self._sigma(x).reshape(self.n_s, self.n_components)
+        return mean, self._sigma(x, z).reshape(self.n_s, self.n_components)
 
     def batch(
         self,
@@ -1007,7 +1012,7 @@ class Predictor:
                     buf[:, d + P * k : d + P * (k + 1)] = z
         mean = (z * self._y_scale + self._y_mean).reshape(-1, self.n_s, self.n_components)
         if with_std:
-            return mean, self._sigma(x).reshape(-1, self.n_s, self.n_components)
+            return mean, self._sigma(x, z).reshape(-1, self.n_s, self.n_components)
         return mean
 
     def predict_all(self, markers: Any, q: Any, reference: Any = None) -> np.ndarray:

@@ -52,7 +52,7 @@ import json
 import logging
 import math
 import sys
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -127,6 +127,10 @@ class TrainingOptions:
         in (0, 1).
     seed : int
         Seeds splits, initialisation and shuffling.
+    augment : bool
+        DDCA ReLU cascades: every epoch, draw fresh marker noise and (``"masked"`` encoding)
+        dropout on the training split's clean markers (``TrainingData.markers_clean``) instead
+        of reusing the dataset's one draw; the validation split keeps its recorded noise.
     device : {"cpu", "cuda", "auto"}
         Where to train; "auto" takes CUDA when available. The returned model is on the CPU.
     num_threads : int or None
@@ -149,6 +153,7 @@ class TrainingOptions:
     device: Literal["cpu", "cuda", "auto"] = "cpu"
     num_threads: int | None = None
     progress: bool = True
+    augment: bool = False
 
     def __post_init__(self) -> None:
         check_option_types(self, "training")
@@ -214,6 +219,12 @@ class TrainingData:
         (and response operators) for the ``"deflection"`` and ``"response"`` encodings.
         Training computes them from the robot and ``q`` when
         absent (:meth:`with_unloaded`), so a user never has to.
+    markers_clean : array_like, shape (n, K, 3), optional
+        The noise-free markers (m), for ``TrainingOptions(augment=True)``: the ReLU cascades
+        then see freshly drawn noise (``marker_noise``, m) and, for the ``"masked"``
+        encoding, a fresh dropout of ``0..max_missing`` markers every epoch.
+    marker_noise : float
+    max_missing : int
     """
 
     markers: np.ndarray
@@ -222,6 +233,9 @@ class TrainingData:
     f_world: np.ndarray | None = None
     name: str = ""
     unloaded: UnloadedReference | None = None
+    markers_clean: np.ndarray | None = None
+    marker_noise: float = 0.0
+    max_missing: int = 0
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
@@ -248,6 +262,19 @@ class TrainingData:
                 )
             set_(self, "f_world", fw)
         set_(self, "name", str(self.name))
+        if self.markers_clean is not None:
+            mc = _float_array("markers_clean", self.markers_clean, 3)
+            if mc.shape != mk.shape:
+                raise MeasurementError(
+                    f"markers_clean must have shape {mk.shape} like markers, got {mc.shape}"
+                )
+            set_(self, "markers_clean", mc)
+        if not (math.isfinite(self.marker_noise) and self.marker_noise >= 0):
+            raise MeasurementError(f"marker_noise must be >= 0 m, got {self.marker_noise!r}")
+        if not isinstance(self.max_missing, int) or not 0 <= self.max_missing < mk.shape[1]:
+            raise MeasurementError(
+                f"max_missing must be an integer in 0..{mk.shape[1] - 1}, got {self.max_missing!r}"
+            )
         if self.unloaded is not None:
             if not isinstance(self.unloaded, UnloadedReference):
                 raise MeasurementError(
@@ -334,13 +361,20 @@ class TrainingData:
         unloaded = None
         if p0 is not None and R0 is not None:
             unloaded = UnloadedReference(np.asarray(p0, float), np.asarray(R0, float))
+        clean = getattr(ds, "markers_clean", None)
+        extra: dict[str, Any] = {}
+        if clean is not None and np.shape(clean) == markers.shape and np.isfinite(clean).all():
+            arrays["markers_clean"] = np.asarray(clean, dtype=float)
+            sc = (getattr(ds, "meta", None) or {}).get("scenario", {}) or {}
+            extra["marker_noise"] = float(sc.get("marker_noise", 0.0) or 0.0)
+            extra["max_missing"] = int(sc.get("max_missing", 0) or 0)
         if missing == "drop" and markers.ndim == 3:
             ok = np.isfinite(markers).all(axis=(1, 2))
             if not ok.all():
                 log.info("%s: dropping %d samples with missing markers", name, int((~ok).sum()))
                 arrays = {k: v[ok] for k, v in arrays.items()}
                 unloaded = unloaded.subset(ok) if unloaded is not None else None
-        return cls(**arrays, name=name, unloaded=unloaded)
+        return cls(**arrays, name=name, unloaded=unloaded, **extra)
 
     @property
     def n(self) -> int:
@@ -446,6 +480,7 @@ class _Split:
     ty_tr: torch.Tensor | None = None
     tx_va: torch.Tensor | None = None
     ty_va: torch.Tensor | None = None
+    augment: Callable[[np.random.Generator], np.ndarray] | None = None
 
     def to_tensors(self, norm: Normalization, device: torch.device, dtype: torch.dtype) -> None:
         def t(a: np.ndarray) -> torch.Tensor:
@@ -453,6 +488,15 @@ class _Split:
 
         self.tx_tr, self.ty_tr = t(norm.x(self.x_tr)), t(norm.y(self.y_tr))
         self.tx_va, self.ty_va = t(norm.x(self.x_va)), t(norm.y(self.y_va))
+
+    def augmented(
+        self, norm: Normalization, rng: np.random.Generator
+    ) -> torch.Tensor | None:
+        """Standardised training inputs with fresh noise and dropout (None without)."""
+        if self.augment is None or self.tx_tr is None:
+            return None
+        x = np.ascontiguousarray(norm.x(self.augment(rng)))
+        return torch.from_numpy(x).to(device=self.tx_tr.device, dtype=self.tx_tr.dtype)
 
 
 def _as_list(datasets: TrainingData | Sequence[TrainingData]) -> list[TrainingData]:
@@ -521,7 +565,12 @@ def _with_references(
 
 
 def _split(
-    ds: TrainingData, frame: str, encoding: str, frac: float, gen: torch.Generator
+    ds: TrainingData,
+    frame: str,
+    encoding: str,
+    frac: float,
+    gen: torch.Generator,
+    augment: bool = False,
 ) -> _Split:
     n = ds.n
     n_va = min(max(1, int(round(frac * n))), n - 1)
@@ -536,7 +585,35 @@ def _split(
         )
     x = encode(ds.markers, ds.q, encoding, check=False, reference=ds.unloaded)
     y = ds.target(frame)
-    return _Split(x[tr], y[tr], x[va], y[va], ds.name)
+    aug = None
+    if augment:
+        aug = _augmenter(ds, tr, encoding)
+    return _Split(x[tr], y[tr], x[va], y[va], ds.name, augment=aug)
+
+
+def _augmenter(
+    ds: TrainingData, rows: np.ndarray, encoding: str
+) -> Callable[[np.random.Generator], np.ndarray] | None:
+    """Fresh noise (and dropout, for encodings that take missing markers) on the training rows'
+    clean markers; None when the data carry no clean markers or nothing to draw."""
+    dropout = ds.max_missing if encoding in ALLOWS_MISSING else 0
+    if ds.markers_clean is None or (ds.marker_noise <= 0 and dropout == 0):
+        log.info("%s: nothing to augment (no clean markers, noise or dropout)", ds.name or "data")
+        return None
+    clean, q = ds.markers_clean[rows], ds.q[rows]
+    ref = ds.unloaded.subset(rows) if ds.unloaded is not None else None
+    sigma = ds.marker_noise
+
+    def draw(rng: np.random.Generator) -> np.ndarray:
+        mk = clean + rng.normal(0.0, 1.0, size=clean.shape) * sigma
+        if dropout:
+            n, K = clean.shape[0], clean.shape[1]
+            counts = rng.integers(0, dropout + 1, size=n)
+            ranks = rng.random((n, K)).argsort(axis=1).argsort(axis=1)
+            mk[ranks < counts[:, None]] = np.nan
+        return encode(mk, q, encoding, check=False, reference=ref)
+
+    return draw
 
 
 @contextlib.contextmanager
@@ -572,8 +649,11 @@ def _fit(
     opts: TrainingOptions,
     gen: torch.Generator,
     desc: str,
+    x_tr_fn: Callable[[], torch.Tensor] | None = None,
 ) -> dict[str, Any]:
-    """Adam on ``module``'s parameters with the scikit-learn loss; returns the history."""
+    """Adam on ``module``'s parameters with the scikit-learn loss; returns the history.
+
+    ``x_tr_fn``: fresh training inputs every epoch (augmentation); ``x_tr`` for the first."""
     params = [p for p in module.parameters() if p.requires_grad]
     optim = torch.optim.Adam(
         params, lr=opts.learning_rate, betas=(opts.beta1, opts.beta2), eps=opts.eps
@@ -590,6 +670,8 @@ def _fit(
         range(opts.max_epochs), desc=desc, disable=not opts.progress, file=sys.stderr, leave=False
     )
     for epoch in bar:
+        if x_tr_fn is not None and epoch > 0:
+            x_tr = x_tr_fn()
         module.train()
         perm = torch.randperm(n, generator=gen).to(x_tr.device)
         total = torch.zeros((), device=x_tr.device, dtype=x_tr.dtype)
@@ -690,7 +772,17 @@ def _grow(
                 in_va = net.cascade_inputs(split.tx_va)
             index = net.n_cascades
             desc = f"ddca cascade {index + 1} ({split.name or f'dataset {i}'})"
-            h = _fit(cascade, in_tr, split.ty_tr, in_va, split.ty_va, training, gen, desc)
+            fresh = None
+            if split.augment is not None:
+                rng = np.random.default_rng([training.seed, round_, i, j])
+
+                def fresh(split: _Split = split, rng: np.random.Generator = rng) -> torch.Tensor:
+                    xa = split.augmented(norm, rng)
+                    assert xa is not None
+                    with torch.no_grad():
+                        return net.cascade_inputs(xa)
+
+            h = _fit(cascade, in_tr, split.ty_tr, in_va, split.ty_va, training, gen, desc, fresh)
             net.append(cascade)
             err, rms = _errors(net, split, norm, n_s)
             # the paper keeps at least one cascade per dataset (DDCA-transfer exactly one); our
@@ -879,9 +971,10 @@ def train_ddca(
     with _torch_context(training) as device:
         gen = torch.Generator().manual_seed(training.seed)
         splits = [
-            _split(ds, network.target_frame, network.encoding, training.validation_fraction, gen)
+            _split(ds, network.target_frame, network.encoding, training.validation_fraction, gen,
+                   augment=training.augment)
             for ds in items
-        ]
+        ]  # fmt: skip
         norm = Normalization.fit(
             np.concatenate([s.x_tr for s in splits]), np.concatenate([s.y_tr for s in splits])
         )

@@ -4,8 +4,10 @@ A trained :class:`~learn.models.ForceModel` predicts the mean profile. Many inpu
 information (a retracted, stiff robot; a narrow load of under 1 N/m that moves the markers by
 less than their noise), so the estimate must also say how sure it is, per sample and per
 profile point. The :class:`UncertaintyHead` is a one-hidden-layer ReLU network on the same
-standardised inputs as the mean network that outputs ``log sigma`` for every entry of the flat
-profile ``[f_1(s_0), f_2(s_0), f_1(s_1), ...]`` (N/m). It is fitted by
+standardised inputs as the mean network, followed by the mean network's own (standardised)
+profile, that outputs ``log sigma`` for every entry of the flat profile ``[f_1(s_0), f_2(s_0),
+f_1(s_1), ...]`` (N/m): the predicted load tells the head how large the error is likely to be
+(more and larger loads, larger errors), which the markers alone show only indirectly. It is fitted by
 :func:`fit_uncertainty` with the Gaussian likelihood of the mean model's residuals (the mean
 network is frozen), then **calibrated**: one factor ``scale`` multiplies every sigma so that
 68.3 % of the residuals on calibration data (held out from the head's fit) lie within
@@ -28,7 +30,7 @@ from torch import nn
 
 from ctcr_est.errors import ConfigurationError
 
-__all__ = ["UncertaintyHead", "coverage", "fit_uncertainty"]
+__all__ = ["UncertaintyHead", "coverage", "fit_uncertainty", "head_inputs"]
 
 log = logging.getLogger(__name__)
 
@@ -42,7 +44,8 @@ class UncertaintyHead(nn.Module):
     Parameters
     ----------
     n_inputs : int
-        Width of the standardised input (the mean network's).
+        Width of the head's input: the mean network's standardised input followed by its
+        standardised output (``d + P``).
     n_outputs : int
         Flat profile width ``P`` (100 for the body profile).
     hidden : int
@@ -84,13 +87,23 @@ def coverage(residual: np.ndarray, sigma: np.ndarray, k: float) -> float:
     return float(np.mean(np.abs(residual) <= k * sigma))
 
 
+def head_inputs(model: Any, x: np.ndarray) -> np.ndarray:
+    """The head's input for standardised network inputs ``x (n, d)``: ``[x, z]`` with ``z``
+    the deepest output in standardised units, shape (n, d + P)."""
+    with torch.inference_mode():
+        z = model.net(torch.from_numpy(x).to(model.device, model.network.torch_dtype))
+        if z.ndim == 3:
+            z = z[-1]
+    return np.concatenate([x, z.cpu().numpy().astype(x.dtype)], axis=1)
+
+
 def _residuals(model: Any, data: Any) -> tuple[np.ndarray, np.ndarray]:
-    """Standardised inputs (n, d) and mean-model residuals (n, P) of a TrainingData."""
+    """Head inputs (n, d + P) and mean-model residuals (n, P) of a TrainingData."""
     x = model.encode(data.markers, data.q, data.unloaded)
     pred = model.predict(data.markers, data.q, reference=data.unloaded)
     target = data.target(model.network.target_frame)
     r = target.reshape(target.shape[0], -1) - pred.reshape(pred.shape[0], -1)
-    return x, r
+    return head_inputs(model, x), r
 
 
 def fit_uncertainty(
