@@ -685,8 +685,10 @@ class ForceModel:
             )
         from .uncertainty import head_inputs
 
-        x = head_inputs(self, self.encode(markers, q, reference))
         head = self.uncertainty
+        x = self.encode(markers, q, reference)
+        if head.n_inputs > x.shape[1]:
+            x = head_inputs(self, x)
         with torch.inference_mode():
             xt = torch.from_numpy(x).to(self.device, self.network.torch_dtype)
             sig = head.sigma(xt).cpu().numpy().astype(float)
@@ -923,7 +925,8 @@ class Predictor:
         w1, b1, w2, b2, scale = self._head
         d = x.shape[-1]
         h = x @ w1[:d]
-        h += z @ w1[d:]
+        if w1.shape[0] > d:  # a head that also sees the mean profile (every head since #12)
+            h += z @ w1[d:]
         h += b1
         np.maximum(h, 0.0, out=h)
         log_sigma = h @ w2

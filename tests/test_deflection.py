@@ -125,8 +125,9 @@ def deflection_model(robot, tmp_path_factory, request):
     ds = ce.generate_dataset(robot, "scenario3", n=40, seed=5, marker_noise=1e-4)
     td = TrainingData.from_dataset(ds, name="s3")
     assert td.unloaded is None  # the library computes it, the user does not
-    halves = [dataclasses.replace(td, **{k: getattr(td, k)[rows] for k in ("markers", "q", "f_body")},
-                                  f_world=None) for rows in (slice(0, 20), slice(20, 40))]  # fmt: skip
+    keys = ("markers", "q", "f_body", "markers_clean")
+    halves = [dataclasses.replace(td, **{k: getattr(td, k)[rows] for k in keys}, f_world=None)
+              for rows in (slice(0, 20), slice(20, 40))]  # fmt: skip
     model = train_ddca(
         halves,
         robot=robot,

@@ -40,6 +40,8 @@ def test_ddca_mode_shapes_and_determinism(ddca):
         np.linalg.norm(a.f_world, axis=1), np.linalg.norm(a.f_body, axis=1), rtol=1e-6
     )
     cov = ddca.measurement_covariance
+    if callable(cov):  # a model with an uncertainty head: per frame, from its sigma
+        cov = cov(a)
     assert cov.shape == (100, 100) and np.all(np.linalg.eigvalsh(cov) > 0)
 
 
@@ -93,8 +95,13 @@ def test_missing_markers(ddca):
     y1[[3, 8]] = np.nan
     r = ddca.estimate(y1, q)
     assert r.extra["n_missing"] == 2 and np.all(np.isfinite(r.f_body))
+    assert "outside_domain" not in r.extra  # the shipped model was trained with 0-3 missing
     y1[[1, 5]] = np.nan
-    with pytest.raises(MeasurementError, match="4 of 12 markers are missing"):
+    r4 = ddca.estimate(y1, q)  # more than trained: estimated, and said so
+    assert r4.extra["n_missing"] == 4 and np.all(np.isfinite(r4.f_body))
+    assert any("4 markers missing" in m for m in r4.extra["outside_domain"])
+    y1[[0, 2, 4]] = np.nan
+    with pytest.raises(MeasurementError, match="7 of 12 markers are missing"):
         ddca.estimate(y1, q)
 
 
@@ -117,10 +124,12 @@ def test_bad_input(ddca):
 
 def test_extrapolation_is_flagged(ddca, caplog):
     q, loads, y = _frame()
-    far = ce.Configuration(alpha=(2.5, 0.1), beta=(0.0, 0.0))
+    # the shipped model covers every rotation and up to half retraction: retract more
+    L1, L2 = ROBOT.lengths
+    far = ce.Configuration(alpha=(2.5, 0.1), beta=(-0.6 * L1, -0.6 * L2))
     with caplog.at_level(logging.WARNING, logger="ctcr_est.estimator"):
         r = ddca.estimate(y, far)
-    assert "extrapolation" in r.extra and "q.alpha[0]" in r.extra["extrapolation"][0]
+    assert "extrapolation" in r.extra and "q.beta[0]" in r.extra["extrapolation"][0]
     assert any("extrapolation" in rec.message for rec in caplog.records)
 
 
