@@ -59,7 +59,18 @@ METHODS = ("ddca", "hybrid", "ipopt", "old (scenario 2)", "zero")
 
 
 def new_record() -> dict[str, list[Any]]:
-    keys = ("row", "prof", "prof_body", "res", "cen", "resid", "lat", "lat_same", "failed", "status")
+    keys = (
+        "row",
+        "prof",
+        "prof_body",
+        "res",
+        "cen",
+        "resid",
+        "lat",
+        "lat_same",
+        "failed",
+        "status",
+    )
     return {k: [] for k in keys}
 
 
@@ -283,10 +294,16 @@ def goals(all_res: dict[int, dict[str, Any]]) -> list[list[str]]:
                 row("N=1, largest deflection >= 3 mm: DDCA profile err <= 0.08 N/m",
                     f"{v:.4f} (n={int(sel.sum())})", v <= 0.08)  # fmt: skip
         lat = rec["ddca"]
-        row(f"N={N}: DDCA median latency, same q <= 0.1 ms",
-            f"{1e3 * pct(lat['lat_same'], 50):.3f} ms", pct(lat["lat_same"], 50) <= 1e-4)
-        row(f"N={N}: DDCA median latency, new q every frame <= 1.5 ms",
-            f"{1e3 * pct(lat['lat'], 50):.3f} ms", pct(lat["lat"], 50) <= 1.5e-3)
+        row(
+            f"N={N}: DDCA median latency, same q <= 0.1 ms",
+            f"{1e3 * pct(lat['lat_same'], 50):.3f} ms",
+            pct(lat["lat_same"], 50) <= 1e-4,
+        )
+        row(
+            f"N={N}: DDCA median latency, new q every frame <= 1.5 ms",
+            f"{1e3 * pct(lat['lat'], 50):.3f} ms",
+            pct(lat["lat"], 50) <= 1.5e-3,
+        )
     return out
 
 

@@ -465,8 +465,10 @@ def _with_cached_reference(item: Any, ds: Dataset, robot: Robot, kin: Any, respo
     if path.is_file():
         try:
             with np.load(path) as z:
-                if str(z["key"]) == key and z["q"].shape == item.q.shape and np.array_equal(
-                    z["q"], item.q
+                if (
+                    str(z["key"]) == key
+                    and z["q"].shape == item.q.shape
+                    and np.array_equal(z["q"], item.q)
                 ):
                     log.info("%s: unloaded shapes from %s", item.name or "data", path)
                     return dataclasses.replace(item, unloaded=UnloadedReference(z["p0"], z["R0"]))
@@ -1278,9 +1280,7 @@ class TrainConfig:
 
         if self.uncertainty is not None:
             if not isinstance(self.uncertainty, Mapping):
-                raise ConfigurationError(
-                    f"[uncertainty] must be a table, got {self.uncertainty!r}"
-                )
+                raise ConfigurationError(f"[uncertainty] must be a table, got {self.uncertainty!r}")
             known = set(_UNCERTAINTY_KEYS)
             bad = sorted(set(self.uncertainty) - known)
             if bad:

@@ -291,9 +291,13 @@ class KinematicsTable:
         K = n_markers
         for (i, j, k, q), exact in zip(centres, solved[len(jobs) :], strict=True):
             approx = table._interpolate(q)
-            errors[i, j, k] = 1e3 * np.linalg.norm(
-                approx[: 9 * K].reshape(K, 9)[:, :3] - exact[: 9 * K].reshape(K, 9)[:, :3], axis=1
-            ).max()
+            errors[i, j, k] = (
+                1e3
+                * np.linalg.norm(
+                    approx[: 9 * K].reshape(K, 9)[:, :3] - exact[: 9 * K].reshape(K, 9)[:, :3],
+                    axis=1,
+                ).max()
+            )
         trusted = trusted_cells(errors, tolerance_mm)
         log.info(
             "kinematics table: %d nodes, %.1f %% of the cells within %.3g mm at their centres",
@@ -337,7 +341,9 @@ class KinematicsTable:
     def _weights(self, q: Configuration) -> tuple[np.ndarray, ...]:
         x = self._coordinates(q)
         if x is None:
-            raise ConfigurationError(f"q = {q.as_vector().tolist()} lies outside the kinematics table")
+            raise ConfigurationError(
+                f"q = {q.as_vector().tolist()} lies outside the kinematics table"
+            )
         i_d, w_d = _axis_weights(x[0], self.n_delta, True)
         i_b, w_b = _axis_weights(x[1], self.n_beta, False)
         i_u, w_u = _axis_weights(x[2], self.n_u, False)
@@ -377,7 +383,9 @@ class KinematicsTable:
             ``q`` lies outside the table (:meth:`covers`).
         """
         if not self.covers(q):
-            raise ConfigurationError(f"q = {q.as_vector().tolist()} lies outside the kinematics table")
+            raise ConfigurationError(
+                f"q = {q.as_vector().tolist()} lies outside the kinematics table"
+            )
         v = self._interpolate(q)
         K, P = self.n_markers, self.n_profile
         m = v[: 9 * K].reshape(K, 9)

@@ -196,7 +196,11 @@ class Scenario:
             or isinstance(self.n_peaks_min, bool)
             or not 0 <= self.n_peaks_min <= self.n_peaks
         ):
-            raise bad("n_peaks_min", self.n_peaks_min, f"must be an integer in 0..n_peaks ({self.n_peaks})")
+            raise bad(
+                "n_peaks_min",
+                self.n_peaks_min,
+                f"must be an integer in 0..n_peaks ({self.n_peaks})",
+            )
         if self.c_range is not None:
             c_lo, c_hi = (float(v) for v in self.c_range)
             if not (math.isfinite(c_lo) and math.isfinite(c_hi) and 0 < c_lo <= c_hi):
@@ -208,7 +212,8 @@ class Scenario:
             or not 0 <= self.max_missing < self.markers.n_markers
         ):
             raise bad(
-                "max_missing", self.max_missing,
+                "max_missing",
+                self.max_missing,
                 f"must be an integer in 0..{self.markers.n_markers - 1} (fewer than the markers)",
             )
 

@@ -19,6 +19,7 @@ from .checkpoint import (
     read_checkpoint_metadata,
     save_checkpoint,
 )
+from .domain import domain_messages, training_domain
 from .features import (
     ENCODINGS,
     RESPONSE,
@@ -34,7 +35,6 @@ from .features import (
     response_features,
     unloaded_reference,
 )
-from .domain import domain_messages, training_domain
 from .models import DDCA, MLP, Cascade, ForceModel, NetworkOptions, Normalization, Predictor
 from .train import (
     TrainingData,

@@ -147,9 +147,7 @@ def deflection_allowance(domain: Mapping[str, Any]) -> np.ndarray | None:
     return DEFLECTION_FACTOR * np.asarray(top, float) + 3e3 * float(max(noise))
 
 
-def domain_messages(
-    domain: Mapping[str, Any], n_missing: int, norms_mm: np.ndarray
-) -> list[str]:
+def domain_messages(domain: Mapping[str, Any], n_missing: int, norms_mm: np.ndarray) -> list[str]:
     """Why one frame of markers lies outside the domain (empty when inside).
 
     Parameters
@@ -164,7 +162,9 @@ def domain_messages(
     msgs: list[str] = []
     max_missing = domain.get("max_missing")
     if max_missing is not None and n_missing > int(max_missing):
-        msgs.append(f"{n_missing} markers missing, the model was trained with at most {max_missing}")
+        msgs.append(
+            f"{n_missing} markers missing, the model was trained with at most {max_missing}"
+        )
     top = (domain.get("deflection_mm") or {}).get("per_marker_max")
     allow = deflection_allowance(domain)
     if top is not None and allow is not None and len(top) == len(norms_mm):

@@ -227,7 +227,10 @@ def unloaded_reference(
         return _parallel_reference(robot, qa, n_markers, workers, progress)
     kin = kinematics if kinematics is not None else UnloadedKinematics(robot)
     p0, R0, M = kin.at_markers(
-        q, s_markers=s_markers, n_markers=n_markers, response=RESPONSE if response else None,
+        q,
+        s_markers=s_markers,
+        n_markers=n_markers,
+        response=RESPONSE if response else None,
         progress=progress,
     )
     return UnloadedReference(p0, R0, M)

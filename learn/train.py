@@ -346,9 +346,7 @@ class TrainingData:
         if f_world is not None:
             arrays["f_world"] = np.asarray(f_world, dtype=float)
         if missing not in ("error", "drop", "keep"):
-            raise ConfigurationError(
-                f"missing must be 'error', 'drop' or 'keep', got {missing!r}"
-            )
+            raise ConfigurationError(f"missing must be 'error', 'drop' or 'keep', got {missing!r}")
         if missing == "error" and markers.ndim == 3 and np.isnan(markers).any():
             row = int(np.argwhere(np.isnan(markers))[0][0])
             raise MeasurementError(
@@ -489,9 +487,7 @@ class _Split:
         self.tx_tr, self.ty_tr = t(norm.x(self.x_tr)), t(norm.y(self.y_tr))
         self.tx_va, self.ty_va = t(norm.x(self.x_va)), t(norm.y(self.y_va))
 
-    def augmented(
-        self, norm: Normalization, rng: np.random.Generator
-    ) -> torch.Tensor | None:
+    def augmented(self, norm: Normalization, rng: np.random.Generator) -> torch.Tensor | None:
         """Standardised training inputs with fresh noise and dropout (None without)."""
         if self.augment is None or self.tx_tr is None:
             return None

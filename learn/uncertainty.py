@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -169,13 +168,14 @@ def fit_uncertainty(
         return (log_s + 0.5 * (rb * torch.exp(-log_s)) ** 2).mean()
 
     opt = torch.optim.Adam(head.parameters(), lr=learning_rate)
-    best, best_state, stale, epoch = math.inf, None, 0, 0
+    best, best_state, stale, n_epochs = math.inf, None, 0, 0
     bar = None
     if progress:
         from tqdm.auto import tqdm
 
         bar = tqdm(total=max_epochs, desc="uncertainty head", unit="epoch")
     for epoch in range(1, max_epochs + 1):
+        n_epochs = epoch
         head.train()
         order = torch.randperm(xt.shape[0], generator=gen)
         for start in range(0, xt.shape[0], batch_size):
@@ -217,7 +217,7 @@ def fit_uncertainty(
     info = {
         "hidden": int(hidden),
         "scale": scale,
-        "epochs": int(epoch),
+        "epochs": int(n_epochs),
         "n_fit": int(tr.shape[0]),
         "n_calibration": int(xc.shape[0]),
         "calibration": "held-out data" if calibration is not None else "validation split",
@@ -227,7 +227,7 @@ def fit_uncertainty(
     }
     log.info(
         "uncertainty head: %d epochs, scale %.3f, calibration coverage 1 sigma %.3f, "
-        "2 sigma %.3f", epoch, scale, info["coverage_1sigma"], info["coverage_2sigma"],
+        "2 sigma %.3f", n_epochs, scale, info["coverage_1sigma"], info["coverage_2sigma"],
     )  # fmt: skip
     model.uncertainty = head
     model.uncertainty_info = info
@@ -247,4 +247,3 @@ def head_arrays(head: UncertaintyHead, dtype: Any) -> tuple[np.ndarray, ...]:
         arr(head.out.bias),
         np.asarray(float(head.scale), dtype=dtype),
     )
-

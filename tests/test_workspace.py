@@ -174,8 +174,16 @@ def test_uncertainty_head_follows_heteroscedastic_noise(robot) -> None:
     noisy = ds.f_body + rng.normal(size=ds.f_body.shape) * scale[:, None, None]
     fit = TrainingData(ds.markers[:300], ds.q[:300], noisy[:300])
     cal = TrainingData(ds.markers[300:], ds.q[300:], noisy[300:])
-    info = fit_uncertainty(fm, fit, cal, hidden=16, max_epochs=100, batch_size=32,
-                           learning_rate=3e-3, n_iter_no_change=15)
+    info = fit_uncertainty(
+        fm,
+        fit,
+        cal,
+        hidden=16,
+        max_epochs=100,
+        batch_size=32,
+        learning_rate=3e-3,
+        n_iter_no_change=15,
+    )
     assert abs(info["coverage_1sigma"] - 0.683) < 0.02
     sig = fm.predict_std(ds.markers, ds.q).mean(axis=(1, 2))
     hi, lo = scale > 0.3, scale < 0.3
@@ -302,8 +310,9 @@ def test_kinematics_table_is_exact_at_nodes_and_rotates_rigidly(robot) -> None:
     assert not tab.covers(outside)
     with pytest.raises(ConfigurationError, match="outside the kinematics table"):
         tab.at_markers(outside)
-    strict = KinematicsTable(robot, 6, 0.5, tab.values, tab.n_profile,
-                             trusted=np.zeros_like(tab.trusted))
+    strict = KinematicsTable(
+        robot, 6, 0.5, tab.values, tab.n_profile, trusted=np.zeros_like(tab.trusted)
+    )
     assert not strict.covers(q)
 
 
