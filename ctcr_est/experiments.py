@@ -1621,8 +1621,11 @@ def train_model(
         if calibration:
             cal_items = [_td(d, f"calibration {i + 1}", keep) for i, d in enumerate(calibration)]
             if kin is not None:
-                cal_items = [it.with_unloaded(rob, kin, network.encoding == "response",
-                                              workers=workers) for it in cal_items]  # fmt: skip
+                cal_items = [
+                    _with_cached_reference(it, d, rob, kin, network.encoding == "response",
+                                           training.progress, workers)
+                    for it, d in zip(cal_items, calibration, strict=True)
+                ]  # fmt: skip
         fit_uncertainty(fm, items, cal_items, progress=training.progress, **dict(uncertainty))
     test_errors = evaluate_model(fm, tests)
     if test_errors:
