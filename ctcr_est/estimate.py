@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -51,6 +52,21 @@ class ForceEstimate:
         Covariance of the packed load parameters ``loads.to_vector(include_c=False)``.
     markers_model : ndarray, shape (K, 3), optional
         Model-predicted marker positions (m).
+    outside_domain : tuple of str
+        Why the input lies outside the learned model's training domain (configuration out of
+        range, more missing markers than trained, deflections beyond the training ones); empty
+        when inside, or when no learned model took part.
+    prior : str
+        How the hybrid mode used the learned estimate: ``"kept"`` (the MAP estimate with the
+        DDCA prior is returned), ``"fallback"`` (Ipopt failed or fitted worse: the DDCA estimate
+        is returned, ``converged`` False); ``""`` for the other modes.
+    ddca_residual : float
+        RMS marker residual (m) of the forward solve of the mixture fitted to the learned
+        profile (hybrid, and ddca with ``ddca_frames="fit"``); NaN when not computed.
+    uncertainty : str
+        Where ``f_body_std`` comes from: ``"network"`` (the learned model's uncertainty head, per
+        sample), ``"validation"`` (the checkpoint's validation residual spread, the same for
+        every sample), ``"laplace"`` (the optimisation's Laplace band) or ``""`` (none).
     extra : dict
         Method-specific diagnostics.
     """
@@ -69,6 +85,10 @@ class ForceEstimate:
     covariance: np.ndarray | None = None
     markers_model: np.ndarray | None = None
     extra: dict[str, Any] = field(default_factory=dict)
+    outside_domain: tuple[str, ...] = ()
+    prior: str = ""
+    ddca_residual: float = float("nan")
+    uncertainty: str = ""
 
     @property
     def resultant(self) -> np.ndarray:
@@ -101,6 +121,10 @@ class ForceEstimate:
             "status": self.status,
             "iterations": self.iterations,
             "loads": self.loads.to_dict() if self.loads is not None else None,
+            "outside_domain": list(self.outside_domain),
+            "prior": self.prior,
+            "ddca_residual": self.ddca_residual if math.isfinite(self.ddca_residual) else None,
+            "uncertainty": self.uncertainty,
         }
         arrays["info_json"] = np.array(json.dumps(info))
         return atomic_savez(path, **arrays)

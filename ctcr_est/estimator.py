@@ -32,6 +32,11 @@ A network with an uncertainty head (``learn.fit_uncertainty``) gives ``f_body_st
 noise; otherwise ``f_body_std`` is the checkpoint's validation residual spread. A checkpoint with
 a kinematics table (``ctcr_est.kinematics_table``) serves the unloaded markers without a
 collocation solve when q changes.
+
+Every result says, as typed fields of :class:`ForceEstimate`, which path produced it:
+``outside_domain`` (the reasons above), ``uncertainty`` (``"network"``, ``"validation"`` or
+``"laplace"``), and for the hybrid ``prior`` (``"kept"`` or ``"fallback"``) and
+``ddca_residual`` (the learned mixture's own marker misfit).
 """
 
 from __future__ import annotations
@@ -258,6 +263,13 @@ def fit_mixture(
         return best[1] if best is not None else fit(1)[0]
     significant = [i for i in peaks if mag_f[i] >= threshold * top] if top > 0 else []
     return fit(max(1, min(len(significant), max_loads)))[0]
+
+
+def _uncertainty_kind(extra: dict[str, Any], f_std: Any) -> str:
+    """``ForceEstimate.uncertainty`` of a learned estimate."""
+    if extra.get("uncertainty") == "network":
+        return "network"
+    return "validation" if f_std is not None else ""
 
 
 class _AtQ:
@@ -627,7 +639,11 @@ class Estimator:
                 self.robot, st.q, y, self.options.n_loads, s_markers=s,
                 options=self.inverse_options, max_loads=self.options.max_loads,
             )  # fmt: skip
-            return dataclasses.replace(est, elapsed_s=time.perf_counter() - start)
+            return dataclasses.replace(
+                est,
+                elapsed_s=time.perf_counter() - start,
+                uncertainty="laplace" if est.f_body_std is not None else "",
+            )
         ddca = self._ddca(y, st, s, start, need_fit=self.mode == "hybrid",
                           default_layout=s_markers is None)  # fmt: skip
         if self.mode == "ddca":
@@ -800,6 +816,9 @@ class Estimator:
             iterations=0,
             f_body_std=f_std,
             extra=extra,
+            outside_domain=tuple(extra.get("outside_domain", ())),
+            ddca_residual=residual,
+            uncertainty=_uncertainty_kind(extra, f_std),
         )
 
     def _check_masked(self, y: np.ndarray) -> np.ndarray:
@@ -895,6 +914,8 @@ class Estimator:
                     iterations=0,
                     f_body_std=self._profile_std if f_std is None else f_std[i],
                     extra=extra,
+                    outside_domain=tuple(extra.get("outside_domain", ())),
+                    uncertainty=_uncertainty_kind(extra, self._profile_std),
                 )  # fmt: skip
             )
         return out
@@ -951,7 +972,7 @@ class Estimator:
         mix = ddca.extra.get("mixture")
         if mix is None:
             return dataclasses.replace(
-                ddca, mode="hybrid", converged=False, status="fallback: forward solve of the DDCA mixture failed",
+                ddca, mode="hybrid", converged=False, prior="fallback", status="fallback: forward solve of the DDCA mixture failed",
                 elapsed_s=time.perf_counter() - start,
             )  # fmt: skip
         opts = self.inverse_options
@@ -981,7 +1002,7 @@ class Estimator:
                     est, prior = est2, prior2
         except CtcrError as err:
             return dataclasses.replace(
-                ddca, mode="hybrid", converged=False, status=f"fallback: Ipopt failed ({err})",
+                ddca, mode="hybrid", converged=False, prior="fallback", status=f"fallback: Ipopt failed ({err})",
                 elapsed_s=time.perf_counter() - start,
             )  # fmt: skip
         extra = dict(est.extra)
@@ -989,15 +1010,23 @@ class Estimator:
         extra["prior"] = {"mean": prior[0].tolist()}
         if not est.extra.get("ipopt_success", False):
             return dataclasses.replace(
-                ddca, mode="hybrid", converged=False, status=f"fallback: Ipopt {est.status}",
+                ddca, mode="hybrid", converged=False, prior="fallback", status=f"fallback: Ipopt {est.status}",
                 elapsed_s=time.perf_counter() - start, extra={**ddca.extra, "ipopt": est.status},
             )  # fmt: skip
         if math.isfinite(ddca.residual) and est.residual > ddca.residual:
             return dataclasses.replace(
-                ddca, mode="hybrid", converged=False,
+                ddca, mode="hybrid", converged=False, prior="fallback",
                 status=f"fallback: Ipopt residual {est.residual:.3g} m > DDCA {ddca.residual:.3g} m",
                 elapsed_s=time.perf_counter() - start, extra={**ddca.extra, "ipopt": est.status},
             )  # fmt: skip
         return dataclasses.replace(
-            est, mode="hybrid", converged=True, elapsed_s=time.perf_counter() - start, extra=extra
+            est,
+            mode="hybrid",
+            converged=True,
+            elapsed_s=time.perf_counter() - start,
+            extra=extra,
+            prior="kept",
+            ddca_residual=ddca.residual,
+            outside_domain=ddca.outside_domain,
+            uncertainty="laplace" if est.f_body_std is not None else "",
         )

@@ -229,6 +229,9 @@ def test_estimator_warns_once_and_lists_the_reason(trained, data, caplog) -> Non
         for _ in range(3):
             bad = est.estimate(data.markers[i] * 1000.0, data.q[i])  # mm read as m
     assert any("units" in m for m in bad.extra["outside_domain"])
+    # the same as typed fields of the result
+    assert ok.outside_domain == () and ok.uncertainty == "network"
+    assert bad.outside_domain == tuple(bad.extra["outside_domain"])
     assert sum("outside the training domain" in r.message for r in caplog.records) == 1
     assert np.isfinite(bad.f_body).all() and np.isfinite(bad.f_body_std).all()
 
@@ -274,6 +277,19 @@ def test_estimator_serves_covered_configurations_from_the_table(trained, data) -
         b = no_table.estimate(data.markers[i], data.q[i])
         assert np.abs(a.f_body - b.f_body).max() < 0.05 * b.f_body_std.mean()
         np.testing.assert_allclose(a.f_world, b.f_world, atol=0.05 * b.f_body_std.mean())
+
+
+def test_hybrid_and_ipopt_say_how_they_got_there(trained, data) -> None:
+    _, path = trained
+    i = int(np.flatnonzero(~np.isnan(data.markers[:, :, 0]).any(axis=1))[0])
+    hybrid = ce.Estimator.load(path, mode="hybrid", n_loads=1)
+    r = hybrid.estimate(data.markers[i], data.q[i])
+    assert r.prior in ("kept", "fallback") and np.isfinite(r.ddca_residual)
+    assert (r.prior == "kept") == r.converged
+    ipopt = ce.Estimator(hybrid.robot, "ipopt", n_loads=1)
+    r2 = ipopt.estimate(data.markers[i], data.q[i])
+    assert r2.prior == "" and r2.outside_domain == ()
+    assert r2.uncertainty == ("laplace" if r2.f_body_std is not None else "")
 
 
 def test_tracker_uses_the_per_frame_sigma(trained, data) -> None:
