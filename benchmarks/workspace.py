@@ -70,6 +70,8 @@ def new_record() -> dict[str, list[Any]]:
         "lat_same",
         "failed",
         "status",
+        "cover1",
+        "cover2",
     )
     return {k: [] for k in keys}
 
@@ -185,6 +187,10 @@ def run_n(N: int, ds: ce.Dataset, est: ce.Estimator, old: ce.Estimator | None,
                 continue
             add(recs[name], i, r.f_world, r.f_body, s, truth, r.residual,
                 time.perf_counter() - t0, not r.converged, r.status)  # fmt: skip
+            if r.f_body_std is not None:  # the Laplace band (issue #13 checks its coverage)
+                err = np.abs(r.f_body - ds.f_body[i])
+                recs[name]["cover1"].append(float(np.mean(err <= r.f_body_std)))
+                recs[name]["cover2"].append(float(np.mean(err <= 2 * r.f_body_std)))
         if "old (scenario 2)" in recs and old is not None:
             t0 = time.perf_counter()
             try:
@@ -314,6 +320,13 @@ def report(all_res: dict[int, dict[str, Any]], header: list[str]) -> str:
         cols, rows = binned(res)
         md.append(f"Profile error (N/m) by the sample's largest marker deflection, N = {N}:\n\n"
                   + render(cols, rows))  # fmt: skip
+        for name, r in res["records"].items():
+            if r.get("cover1"):
+                md.append(
+                    f"{name} band (N = {N}): +-1 sigma holds {100 * np.mean(r['cover1']):.1f} % "
+                    f"of the profile points, +-2 sigma {100 * np.mean(r['cover2']):.1f} % "
+                    f"({len(r['cover1'])} samples with a band)."
+                )
         smp = res["samples"]
         if smp["cover1"]:
             md.append(
