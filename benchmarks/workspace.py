@@ -50,6 +50,9 @@ from typing import Any  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+# the estimator-modes benchmark's summary helpers (this script's folder is on sys.path)
+from modes import fmt, mean, pct  # noqa: E402
+
 import ctcr_est as ce  # noqa: E402
 from ctcr_est.metrics import force_centroid, profile_error, resultant_force  # noqa: E402
 
@@ -89,25 +92,6 @@ def add(rec: dict[str, list[Any]], row: int, f_world: np.ndarray, f_body: np.nda
     rec["lat"].append(float(lat))
     rec["failed"].append(bool(failed))
     rec["status"].append(status)
-
-
-def finite(values: list[Any]) -> np.ndarray:
-    a = np.asarray(values, dtype=float)
-    return a[np.isfinite(a)]
-
-
-def mean(values: list[Any]) -> float:
-    a = finite(values)
-    return float(a.mean()) if a.size else math.nan
-
-
-def pct(values: list[Any], q: float) -> float:
-    a = finite(values)
-    return float(np.percentile(a, q)) if a.size else math.nan
-
-
-def fmt(v: float, digits: int = 4) -> str:
-    return "-" if not math.isfinite(v) else f"{v:.{digits}g}"
 
 
 def dataset(N: int, n: int, seed: int, folder: Path | None, workers: int) -> ce.Dataset:

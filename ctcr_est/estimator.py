@@ -503,14 +503,18 @@ class Estimator:
                 self._at_q.clear()
             self._at_q[key] = st
         for msg in st.extrapolation:
-            kind = msg.split(" = ")[0]  # the entry ("q.alpha[1]"): warned once, whatever value
-            if kind not in self._warned:
-                self._warned.add(kind)
-                log.warning(
-                    "extrapolation: %s; the learned estimate may be unreliable (warned once per "
-                    "entry; every estimate lists it in extra['extrapolation'])", msg,
-                )  # fmt: skip
+            # the entry ("q.alpha[1]"): warned once, whatever value
+            self._warn_once(msg.split(" = ")[0], "extrapolation", msg, "extra['extrapolation']")
         return st
+
+    def _warn_once(self, kind: str, what: str, msg: str, where: str) -> None:
+        """Log ``msg`` as a warning the first time a reason of this ``kind`` occurs."""
+        if kind not in self._warned:
+            self._warned.add(kind)
+            log.warning(
+                "%s: %s; the learned estimate may be unreliable (warned once; every estimate "
+                "lists it in %s)", what, msg, where,
+            )  # fmt: skip
 
     def _check(self, markers: Any, q: Any, s_markers: Any) -> tuple[np.ndarray, np.ndarray, _AtQ]:
         st = self._state(q)
@@ -571,22 +575,23 @@ class Estimator:
             return []
         # fast path: nothing to say (every frame inside the domain costs two comparisons)
         inside = self._max_missing is None or n_missing <= self._max_missing
-        if inside and p0 is not None and self._allow2 is not None and len(y) == len(self._allow2):
-            d = y - p0
-            # NaN rows (missing markers) compare False: no warning, no flag
-            inside = not bool(((1e6 * (d * d).sum(axis=1)) > self._allow2).any())
-        if inside:
-            return []
-        norms = deflection_norms(y, p0) if p0 is not None else np.full(len(y), np.nan)
+        with np.errstate(over="ignore", invalid="ignore"):  # huge deflections are flagged below
+            if (
+                inside
+                and p0 is not None
+                and self._allow2 is not None
+                and len(y) == len(self._allow2)
+            ):
+                d = y - p0
+                # NaN rows (missing markers) compare False: no warning, no flag
+                inside = not bool(((1e6 * (d * d).sum(axis=1)) > self._allow2).any())
+            if inside:
+                return []
+            norms = deflection_norms(y, p0) if p0 is not None else np.full(len(y), np.nan)
         msgs = domain_messages(domain, n_missing, norms)
         for msg in msgs:
             kind = "missing" if "missing" in msg.split(",")[0] else "deflection"
-            if kind not in self._warned:
-                self._warned.add(kind)
-                log.warning(
-                    "outside the training domain: %s; the learned estimate may be unreliable "
-                    "(warned once; every estimate lists it in extra['outside_domain'])", msg,
-                )  # fmt: skip
+            self._warn_once(kind, "outside the training domain", msg, "extra['outside_domain']")
         return msgs
 
     def _fill_missing(self, y: np.ndarray, s: np.ndarray) -> np.ndarray:
@@ -762,9 +767,6 @@ class Estimator:
         extra: dict[str, Any] = {"n_missing": n_missing}
         if st.extrapolation:
             extra["extrapolation"] = list(st.extrapolation)
-        outside = self._frame_domain(y, None if ref is None else ref[0], n_missing)
-        if outside or st.extrapolation:
-            extra["outside_domain"] = list(st.extrapolation) + outside
         f_std = self._profile_std
         mix = None
         if sel == "best_fit":
@@ -798,6 +800,10 @@ class Estimator:
                     mix, residual, R = fit
             if R is None:
                 R = self._frames(st)
+        # after the network, which rejects absurd inputs (1e300) before anything is logged
+        outside = self._frame_domain(y, None if ref is None else ref[0], n_missing)
+        if outside or st.extrapolation:
+            extra["outside_domain"] = list(st.extrapolation) + outside
         extra["cascade"] = int(k)
         f_world = R[:, :, 0] * f_body[:, 0:1] + R[:, :, 1] * f_body[:, 1:2]
         if mix is not None:

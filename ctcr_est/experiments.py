@@ -1278,25 +1278,8 @@ class TrainConfig:
     def __post_init__(self) -> None:
         from learn import NetworkOptions, TrainingOptions
 
-        if self.uncertainty is not None:
-            if not isinstance(self.uncertainty, Mapping):
-                raise ConfigurationError(f"[uncertainty] must be a table, got {self.uncertainty!r}")
-            known = set(_UNCERTAINTY_KEYS)
-            bad = sorted(set(self.uncertainty) - known)
-            if bad:
-                raise ConfigurationError(
-                    f"[uncertainty]: unknown key(s) {bad}; known: {sorted(known)}"
-                )
-        if self.kinematics_table is not None:
-            if not isinstance(self.kinematics_table, Mapping):
-                raise ConfigurationError(
-                    f"[kinematics_table] must be a table, got {self.kinematics_table!r}"
-                )
-            bad = sorted(set(self.kinematics_table) - set(_TABLE_KEYS))
-            if bad:
-                raise ConfigurationError(
-                    f"[kinematics_table]: unknown key(s) {bad}; known: {sorted(_TABLE_KEYS)}"
-                )
+        _check_table("uncertainty", self.uncertainty, _UNCERTAINTY_KEYS)
+        _check_table("kinematics_table", self.kinematics_table, _TABLE_KEYS)
 
         if not isinstance(self.cumulative, bool):
             raise ConfigurationError(f"cumulative must be true or false, got {self.cumulative!r}")
@@ -1350,6 +1333,18 @@ _CONFIG_KEYS = {
     "mlp_depth", "workers", "description", "cumulative", "uncertainty", "calibration",
     "kinematics_table",
 }  # fmt: skip
+
+
+def _check_table(name: str, options: Any, known: Sequence[str]) -> None:
+    """Raise unless ``options`` is None or a mapping with only ``known`` keys."""
+    if options is None:
+        return
+    if not isinstance(options, Mapping):
+        raise ConfigurationError(f"[{name}] must be a table, got {options!r}")
+    bad = sorted(set(options) - set(known))
+    if bad:
+        raise ConfigurationError(f"[{name}]: unknown key(s) {bad}; known: {sorted(known)}")
+
 
 _TABLE_KEYS = ("n_delta", "n_beta", "n_u", "n_profile", "tolerance_mm")
 """Keys of a training TOML's ``[kinematics_table]`` table."""
@@ -1546,6 +1541,17 @@ def train_model(
         mode = "transfer" if transfer else ("single" if len(loaded) == 1 else "transfer_opt")
     network = network or NetworkOptions()
     training = training or TrainingOptions()
+    # options used after training are checked before it: a typo must not cost the run
+    _check_table("uncertainty", uncertainty, _UNCERTAINTY_KEYS)
+    _check_table("kinematics_table", kinematics_table, _TABLE_KEYS)
+    if kinematics_table is not None and (
+        rob.n_tubes != 2 or network.encoding not in NEEDS_REFERENCE
+    ):
+        raise ConfigurationError(
+            f"[kinematics_table] serves two-tube robots and encodings with an unloaded reference "
+            f"{NEEDS_REFERENCE}; robot {rob.name!r} has {rob.n_tubes} tubes, encoding "
+            f"{network.encoding!r}"
+        )
     from learn.features import ALLOWS_MISSING
 
     keep = network.encoding in ALLOWS_MISSING

@@ -43,12 +43,13 @@ log = logging.getLogger(__name__)
 TWO_PI = 2.0 * math.pi
 
 
-def _bounds_beta2(robot: Robot, beta1: np.ndarray, retraction_max: float) -> tuple[Any, Any]:
-    """Nested bounds of beta_2 at beta_1 (m): ``[lo, hi]``."""
-    L1, L2 = robot.lengths[0], robot.lengths[1]
-    lo = np.maximum(beta1, -retraction_max * L2)
-    hi = np.minimum(0.0, beta1 + (L1 - L2))
-    return lo, hi
+def _bounds_beta2(
+    lengths: tuple[float, float], beta1: float, retraction_max: float
+) -> tuple[float, float]:
+    """Nested bounds ``[lo, hi]`` of beta_2 (m) at beta_1: the inner tube retracted at least as
+    far as the outer one and reaching at least as far, within ``retraction_max`` of L_2."""
+    L1, L2 = lengths
+    return max(beta1, -retraction_max * L2), min(0.0, beta1 + (L1 - L2))
 
 
 def _catmull_rom(t: np.ndarray) -> np.ndarray:
@@ -264,10 +265,11 @@ class KinematicsTable:
         b1s = np.linspace(-retraction_max * robot.lengths[0], 0.0, n_beta) if retraction_max > 0 \
             else np.zeros(n_beta)  # fmt: skip
         rd = robot.to_dict()
+        lengths = (float(robot.lengths[0]), float(robot.lengths[1]))
         jobs = []
         for d in deltas:
             for b1 in b1s:
-                lo, hi = _bounds_beta2(robot, np.asarray(b1), retraction_max)
+                lo, hi = _bounds_beta2(lengths, float(b1), retraction_max)
                 for u in np.linspace(0.0, 1.0, n_u):
                     b2 = float(lo + u * (hi - lo))
                     jobs.append((rd, float(d), float(b1), b2, n_markers, n_profile))
@@ -277,7 +279,7 @@ class KinematicsTable:
         for i in range(n_delta):
             for j in range(n_beta - 1):
                 b1 = float(0.5 * (b1s[j] + b1s[j + 1]))
-                lo, hi = _bounds_beta2(robot, np.asarray(b1), retraction_max)
+                lo, hi = _bounds_beta2(lengths, float(b1), retraction_max)
                 for k in range(n_u - 1):
                     u = (k + 0.5) / (n_u - 1)
                     q = Configuration((0.0, (i + 0.5) * h_d), (b1, float(lo + u * (hi - lo))))
@@ -317,9 +319,7 @@ class KinematicsTable:
         b1, b2 = q.beta
         if b1 < self._b1_lo - 1e-12 or b1 > 1e-12:
             return None
-        L1, L2 = self._L
-        lo = max(b1, -self.retraction_max * L2)
-        hi = min(0.0, b1 + (L1 - L2))
+        lo, hi = _bounds_beta2(self._L, b1, self.retraction_max)
         if not lo - 1e-12 <= b2 <= hi + 1e-12:
             return None
         xd = ((a2 - a1) % TWO_PI) / TWO_PI * self.n_delta

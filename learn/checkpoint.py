@@ -369,6 +369,12 @@ def load_checkpoint(
         if uinfo is not None:
             from .uncertainty import UncertaintyHead
 
+            P = int(arch["n_s"]) * (2 if network.target_frame == "body" else 3)
+            if int(uinfo["n_inputs"]) != net.n_inputs + P or int(uinfo["n_outputs"]) != P:
+                raise DataFileError(
+                    f"{where}: the uncertainty head takes {uinfo['n_inputs']} inputs and gives "
+                    f"{uinfo['n_outputs']} outputs; the network needs {net.n_inputs} + {P} and {P}"
+                )
             head = UncertaintyHead(
                 int(uinfo["n_inputs"]), int(uinfo["n_outputs"]), int(uinfo["hidden"])
             ).to(network.torch_dtype)

@@ -686,9 +686,7 @@ class ForceModel:
         from .uncertainty import head_inputs
 
         head = self.uncertainty
-        x = self.encode(markers, q, reference)
-        if head.n_inputs > x.shape[1]:
-            x = head_inputs(self, x)
+        x = head_inputs(self, self.encode(markers, q, reference))
         with torch.inference_mode():
             xt = torch.from_numpy(x).to(self.device, self.network.torch_dtype)
             sig = head.sigma(xt).cpu().numpy().astype(float)
@@ -924,9 +922,8 @@ class Predictor:
             )
         w1, b1, w2, b2, scale = self._head
         d = x.shape[-1]
-        h = x @ w1[:d]
-        if w1.shape[0] > d:  # a head that also sees the mean profile (every head since #12)
-            h += z @ w1[d:]
+        h = x @ w1[:d]  # the head's input is [x, z] (learn.uncertainty.head_inputs)
+        h += z @ w1[d:]
         h += b1
         np.maximum(h, 0.0, out=h)
         log_sigma = h @ w2

@@ -89,20 +89,31 @@ def coverage(residual: np.ndarray, sigma: np.ndarray, k: float) -> float:
 def head_inputs(model: Any, x: np.ndarray) -> np.ndarray:
     """The head's input for standardised network inputs ``x (n, d)``: ``[x, z]`` with ``z``
     the deepest output in standardised units, shape (n, d + P)."""
+    return np.concatenate([x, _deepest(model, x)], axis=1)
+
+
+def _deepest(model: Any, x: np.ndarray) -> np.ndarray:
+    """The mean network's deepest output (standardised units), shape (n, P), in batches."""
+    out = []
     with torch.inference_mode():
-        z = model.net(torch.from_numpy(x).to(model.device, model.network.torch_dtype))
-        if z.ndim == 3:
-            z = z[-1]
-    return np.concatenate([x, z.cpu().numpy().astype(x.dtype)], axis=1)
+        for start in range(0, x.shape[0], 65536):
+            xb = torch.from_numpy(x[start : start + 65536]).to(
+                model.device, model.network.torch_dtype
+            )
+            z = model.net(xb)
+            out.append((z[-1] if z.ndim == 3 else z).cpu().numpy().astype(x.dtype))
+    return np.concatenate(out)
 
 
 def _residuals(model: Any, data: Any) -> tuple[np.ndarray, np.ndarray]:
-    """Head inputs (n, d + P) and mean-model residuals (n, P) of a TrainingData."""
+    """Head inputs (n, d + P) and mean-model residuals (n, P) of a TrainingData: one encoding
+    and one network pass."""
     x = model.encode(data.markers, data.q, data.unloaded)
-    pred = model.predict(data.markers, data.q, reference=data.unloaded)
+    z = _deepest(model, x)
+    pred = model.norm.y_inverse(z.astype(float))
     target = data.target(model.network.target_frame)
-    r = target.reshape(target.shape[0], -1) - pred.reshape(pred.shape[0], -1)
-    return head_inputs(model, x), r
+    r = target.reshape(target.shape[0], -1) - pred
+    return np.concatenate([x, z], axis=1), r
 
 
 def fit_uncertainty(

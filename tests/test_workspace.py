@@ -351,3 +351,11 @@ def test_unused_save_roundtrip_without_extras(trained, tmp_path) -> None:
     model2.domain = {}
     back = load_checkpoint(save_checkpoint(model2, tmp_path / "plain"))
     assert back.uncertainty is None and back.kinematics_table is None and back.domain == {}
+
+
+def test_options_used_after_training_are_checked_before_it(data) -> None:
+    net = NetworkOptions(encoding="raw")
+    with pytest.raises(ConfigurationError, match="hiden"):
+        ex.train_model([data], mode="single", network=net, uncertainty={"hiden": 3})
+    with pytest.raises(ConfigurationError, match="unloaded reference"):
+        ex.train_model([data], mode="single", network=net, kinematics_table={"n_delta": 8})
