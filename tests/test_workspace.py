@@ -3,6 +3,7 @@ kinematics table, and the estimator and tracker on top of them."""
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 
 import numpy as np
@@ -359,3 +360,107 @@ def test_options_used_after_training_are_checked_before_it(data) -> None:
         ex.train_model([data], mode="single", network=net, uncertainty={"hiden": 3})
     with pytest.raises(ConfigurationError, match="unloaded reference"):
         ex.train_model([data], mode="single", network=net, kinematics_table={"n_delta": 8})
+
+
+def test_calibrated_scale_is_the_one_the_model_uses(robot) -> None:
+    """The coverage fit_uncertainty reports is that of the stored head (its scale applied)."""
+    ds = ce.generate_dataset(robot, "scenario2", n=200, seed=19, marker_noise=1e-4,
+                             progress=False)  # fmt: skip
+    td = TrainingData.from_dataset(ds)
+    fm = train_ddca(td, robot=robot, mode="single",
+                    network=NetworkOptions(encoding="raw", linear_cascade=True, max_cascades=1),
+                    training=TrainingOptions(max_epochs=1, progress=False))  # fmt: skip
+    cal = TrainingData(ds.markers[150:], ds.q[150:], ds.f_body[150:])
+    fit_uncertainty(fm, TrainingData(ds.markers[:150], ds.q[:150], ds.f_body[:150]), cal,
+                    hidden=8, max_epochs=5)  # fmt: skip
+    sigma = fm.predict_std(cal.markers, cal.q)
+    err = np.abs(fm.predict(cal.markers, cal.q) - cal.f_body)
+    assert abs(float(np.mean(err <= sigma)) - 0.683) < 0.02
+
+
+def test_augmentation_drops_markers_and_redraws_every_epoch(robot, data, monkeypatch) -> None:
+    import learn.train as lt
+
+    td = TrainingData.from_dataset(data, missing="keep").with_unloaded(robot)
+    draw = lt._augmenter(td, np.arange(100), "masked")
+    mask = draw(np.random.default_rng(3))[:, 36:48]
+    assert mask.sum(axis=1).max() == 3 and (mask.sum(axis=1) == 0).any()
+    calls = []
+    real = lt._Split.augmented
+
+    def counted(self, norm, rng):  # type: ignore[no-untyped-def]
+        calls.append(1)
+        return real(self, norm, rng)
+
+    monkeypatch.setattr(lt._Split, "augmented", counted)
+    train_ddca(td, robot=robot, mode="single",
+               network=NetworkOptions(encoding="masked", hidden=8, max_cascades=1),
+               training=TrainingOptions(max_epochs=4, n_iter_no_change=10, progress=False,
+                                        augment=True))  # fmt: skip
+    assert len(calls) == 3  # fresh inputs for every epoch after the first
+
+
+def test_trusted_cells_need_their_rotation_neighbours() -> None:
+    from ctcr_est.kinematics_table import trusted_cells
+
+    err = np.zeros((6, 2, 2))
+    err[3, 1, 0] = 1.0  # one failed centre
+    ok = trusted_cells(err, 0.05)
+    assert not ok[2, 1, 0] and not ok[3, 1, 0] and not ok[4, 1, 0]
+    assert ok[1, 1, 0] and ok[3, 0, 0] and ok[3, 1, 1]
+    err[0, 0, 0] = 1.0  # periodic in the rotation
+    assert not trusted_cells(err, 0.05)[5, 0, 0]
+
+
+def test_covered_configurations_need_no_solve(trained, data, monkeypatch) -> None:
+    _, path = trained
+    model = load_checkpoint(path)
+    model.kinematics_table = KinematicsTable.build(
+        model.robot, 12, 0.5, n_delta=8, n_beta=3, n_u=3, tolerance_mm=1e9
+    )
+    est = ce.Estimator(model.robot, "ddca", model=model)
+
+    def no_solve(*args, **kwargs):  # type: ignore[no-untyped-def]
+        raise AssertionError("the exact unloaded solve ran for a covered configuration")
+
+    monkeypatch.setattr("ctcr_est.kinematics.UnloadedKinematics.shape", no_solve)
+    monkeypatch.setattr("ctcr_est.estimator.Estimator._unloaded", no_solve)
+    r = est.estimate(data.markers[0], data.q[0])
+    assert np.isfinite(r.f_world).all()
+
+
+def test_saved_estimate_keeps_the_typed_diagnostics(trained, data, tmp_path) -> None:
+    import json
+
+    _, path = trained
+    est = ce.Estimator.load(path, mode="ddca")
+    r = est.estimate(data.markers[0] * 1000.0, data.q[0])
+    with np.load(r.save(tmp_path / "e.npz")) as z:
+        info = json.loads(str(z["info_json"]))
+    assert info["outside_domain"] == list(r.outside_domain) and info["outside_domain"]
+    assert info["uncertainty"] == "network" and info["prior"] == ""
+
+
+def test_unloaded_shapes_in_parallel_and_cached_in_the_dataset(
+    robot, tmp_path, monkeypatch
+) -> None:
+    from ctcr_est.kinematics import UnloadedKinematics
+
+    ds = ce.generate_dataset(robot, "workspace", n=24, seed=8, out=tmp_path / "d", progress=False)
+    ds = ce.load_dataset(tmp_path / "d")
+    item = ex._td(ds, "d", True)
+    kin = UnloadedKinematics(robot)
+    first = ex._with_cached_reference(item, ds, robot, kin, False, False, 2)
+    serial = unloaded_reference(robot, item.q, 12)
+    np.testing.assert_allclose(first.unloaded.p0, serial.p0, atol=1e-12)
+    assert (tmp_path / "d" / "unloaded.npz").is_file()
+
+    def no_solve(*args, **kwargs):  # type: ignore[no-untyped-def]
+        raise AssertionError("solved again although the shapes are cached")
+
+    monkeypatch.setattr("ctcr_est.kinematics.UnloadedKinematics.shape", no_solve)
+    again = ex._with_cached_reference(item, ds, robot, kin, False, False, 1)
+    np.testing.assert_array_equal(again.unloaded.p0, first.unloaded.p0)
+    other = dataclasses.replace(item, q=item.q + 1e-3, unloaded=None)
+    with pytest.raises(AssertionError, match="solved again"):  # another q: not from the cache
+        ex._with_cached_reference(other, ds, robot, kin, False, False, 1)
