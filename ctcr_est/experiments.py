@@ -44,6 +44,7 @@ import os
 import platform
 import sys
 import time
+import zipfile
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -472,7 +473,8 @@ def _with_cached_reference(item: Any, ds: Dataset, robot: Robot, kin: Any, respo
                 ):
                     log.info("%s: unloaded shapes from %s", item.name or "data", path)
                     return dataclasses.replace(item, unloaded=UnloadedReference(z["p0"], z["R0"]))
-        except (OSError, KeyError, ValueError) as err:
+        except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile) as err:
+            # a cache cut short (an interrupted run) is recomputed, never trusted
             log.info("ignoring the unloaded-shape cache %s: %s", path, err)
     out = item.with_unloaded(robot, kin, response, progress=progress, workers=workers)
     try:

@@ -464,3 +464,17 @@ def test_unloaded_shapes_in_parallel_and_cached_in_the_dataset(
     other = dataclasses.replace(item, q=item.q + 1e-3, unloaded=None)
     with pytest.raises(AssertionError, match="solved again"):  # another q: not from the cache
         ex._with_cached_reference(other, ds, robot, kin, False, False, 1)
+
+
+def test_a_cut_unloaded_cache_is_recomputed(robot, tmp_path) -> None:
+    from ctcr_est.kinematics import UnloadedKinematics
+
+    ce.generate_dataset(robot, "workspace", n=8, seed=9, out=tmp_path / "d", progress=False)
+    ds = ce.load_dataset(tmp_path / "d")
+    item = ex._td(ds, "d", True)
+    kin = UnloadedKinematics(robot)
+    full = ex._with_cached_reference(item, ds, robot, kin, False, False, 1)
+    cache = tmp_path / "d" / "unloaded.npz"
+    cache.write_bytes(cache.read_bytes()[:500])  # an interrupted write
+    again = ex._with_cached_reference(item, ds, robot, kin, False, False, 1)
+    np.testing.assert_array_equal(again.unloaded.p0, full.unloaded.p0)
