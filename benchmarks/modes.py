@@ -47,6 +47,15 @@ import ctcr_est as ce  # noqa: E402
 from ctcr_est.metrics import force_centroid, profile_error, resultant_force  # noqa: E402
 
 NOISE = 1e-4  # m
+OFFSET = 5e-4  # m: the calibration-offset set's shift of every marker
+CHI2_3 = (3.527, 8.025)  # chi^2 with 3 degrees of freedom: 68.27 % and 95.45 % points
+SETS = {
+    "d1": "scenario 2, loads along d1 (the seed paper's)",
+    "d1d2": "scenario 2 with directions = 'd1d2' (loads in any body direction)",
+    "offset": f"the d1 samples with every marker shifted by {OFFSET * 1e3:g} mm (one random "
+    "direction per sample): a registration error",
+}
+SEED_STEP = {"d1": 0, "d1d2": 10, "offset": 0}  # offset reuses the d1 samples
 
 
 @dataclass
@@ -62,8 +71,27 @@ class Record:
     failed: list[bool] = field(default_factory=list)
     rows: list[int] = field(default_factory=list)
     statuses: list[str] = field(default_factory=list)
+    cover1: list[float] = field(default_factory=list)  # profile points inside +-1 sigma
+    cover2: list[float] = field(default_factory=list)
+    rcover1: list[bool] = field(default_factory=list)  # resultant inside its 68.3 % ellipsoid
+    rcover2: list[bool] = field(default_factory=list)
+    chosen: list[int] = field(default_factory=list)  # the N an estimator chose
+    paths: list[str] = field(default_factory=list)  # the hybrid's prior path
 
     def add(self, r: ce.ForceEstimate, truth: dict[str, np.ndarray], row: int) -> None:
+        if r.f_body_std is not None and r.converged:
+            z = np.abs(r.f_body - truth["f_body"]) / np.maximum(r.f_body_std, 1e-15)
+            self.cover1.append(float(np.mean(z <= 1.0)))
+            self.cover2.append(float(np.mean(z <= 2.0)))
+        if r.resultant_cov is not None and r.converged:
+            e = r.resultant - truth["F"]
+            d2 = float(e @ np.linalg.pinv(r.resultant_cov) @ e)
+            self.rcover1.append(d2 <= CHI2_3[0])
+            self.rcover2.append(d2 <= CHI2_3[1])
+        if r.loads is not None:
+            self.chosen.append(r.loads.n)
+        if r.prior:
+            self.paths.append(r.prior)
         self.prof.append(float(profile_error(r.f_world, truth["f_world"])))
         self.prof_body.append(float(profile_error(r.f_body, truth["f_body"])))
         self.res.append(float(np.linalg.norm(r.resultant - truth["F"])))
@@ -95,18 +123,32 @@ def timed(
     return r, time.perf_counter() - t0
 
 
-def dataset(n_peaks: int, n: int, seed: int, folder: Path, workers: int) -> ce.Dataset:
+def dataset(name: str, n_peaks: int, n: int, seed: int, folder: Path, workers: int) -> ce.Dataset:
+    """The held-out samples of set ``name`` (see ``SETS``) with ``n_peaks`` Gaussians."""
+    sc = ce.load_scenario("scenario2")
+    directions = "d1d2" if name == "d1d2" else "d1"
+    seed += SEED_STEP[name]
+    tag = "" if directions == "d1" else "_d1d2"
     return ce.generate_dataset(
         "paper_2tube",
-        "scenario2",
+        sc.replace(directions=directions),
         n=n,
         seed=seed,
-        out=folder / f"s2_N{n_peaks}_n{n}_seed{seed}",
+        out=folder / f"s2{tag}_N{n_peaks}_n{n}_seed{seed}",
         workers=workers,
         n_peaks=n_peaks,
         marker_noise=NOISE,
         progress=False,
     )
+
+
+def measured_markers(name: str, ds: ce.Dataset, n_peaks: int) -> np.ndarray:
+    """The markers the estimators see: the data's, shifted for the offset set."""
+    y = np.array(ds.markers, dtype=float)
+    if name == "offset":
+        d = np.random.default_rng(7000 + n_peaks).normal(size=(len(y), 1, 3))
+        y = y + OFFSET * d / np.linalg.norm(d, axis=2, keepdims=True)
+    return y
 
 
 def truth_of(ds: ce.Dataset, i: int) -> dict[str, np.ndarray]:
@@ -146,6 +188,7 @@ def rms(values: list[float]) -> float:
 
 
 def run_n(
+    set_name: str,
     n_peaks: int,
     ds: ce.Dataset,
     est: ce.Estimator,
@@ -162,18 +205,22 @@ def run_n(
     )
     hybrid = ce.Estimator(est.robot, "hybrid", model=est.model, n_loads=n_peaks)
     ipopt = ce.Estimator(est.robot, "ipopt", n_loads=n_peaks)
-    recs = {k: Record() for k in ("truth", "ddca", "ddca new q", "hybrid", "ipopt", "baseline",
-                                  "markers CRB")}  # fmt: skip
+    hybrid_free = ce.Estimator(est.robot, "hybrid", model=est.model)  # N from the DDCA profile
+    ipopt_free = ce.Estimator(est.robot, "ipopt")  # N by BIC over 1..3
+    names = ("truth", "ddca", "ddca new q", "hybrid", "ipopt", "hybrid (N chosen)",
+             "ipopt (N chosen)", "baseline", "markers CRB")  # fmt: skip
+    recs = {k: Record() for k in names}
     from solvers.baseline import estimate_baseline
 
-    y0, q0, s0 = ds.markers[0], ce.Configuration.from_vector(ds.q[0]), ds.s_markers[0]
-    for e in (hybrid, ipopt, ddca_fit):  # warm-up: builds the NLP / forward model for this N
+    markers = measured_markers(set_name, ds, n_peaks)
+    y0, q0, s0 = markers[0], ce.Configuration.from_vector(ds.q[0]), ds.s_markers[0]
+    for e in (hybrid, ipopt, ddca_fit, hybrid_free):  # warm-up: builds the NLPs for this N
         e.estimate(y0, q0, s0)
     q_other = ce.Configuration(alpha=tuple(a + 1e-3 for a in q0.alpha), beta=q0.beta)
     ddca_fast.estimate(y0, q_other, s0)  # warm-up at a q not in the data (keeps "new q" new)
     t_start = time.perf_counter()
     for i in range(len(ds)):
-        y, s = ds.markers[i], ds.s_markers[i]
+        y, s = markers[i], ds.s_markers[i]
         q = ce.Configuration.from_vector(ds.q[i])
         truth = truth_of(ds, i)
         seen = ~np.isnan(y).any(axis=1)
@@ -188,8 +235,15 @@ def run_n(
         r = ddca_fit.estimate(y, q, s)
         recs["ddca"].add(r, truth, i)
         recs["ddca"].lat.append(t_seen)
-        for name, e in (("hybrid", hybrid), ("ipopt", ipopt)):
-            r, t = timed(e.estimate, y, q, s)
+        for name, e in (("hybrid", hybrid), ("ipopt", ipopt), ("hybrid (N chosen)", hybrid_free),
+                        ("ipopt (N chosen)", ipopt_free)):  # fmt: skip
+            try:
+                r, t = timed(e.estimate, y, q, s)
+            except ce.CtcrError as err:
+                log(f"  {name} raised on sample {i}: {err}")
+                recs[name].failed.append(True)
+                recs[name].statuses.append(f"raised {type(err).__name__}")
+                continue
             recs[name].add(r, truth, i)
             recs[name].lat.append(t)
         if i < baseline_n:
@@ -203,7 +257,8 @@ def run_n(
                 recs["baseline"].lat.append(t)
         if (i + 1) % 10 == 0 or i + 1 == len(ds):
             log(
-                f"  N = {n_peaks}: {i + 1}/{len(ds)} samples ({time.perf_counter() - t_start:.0f} s)"
+                f"  {set_name} N = {n_peaks}: {i + 1}/{len(ds)} samples "
+                f"({time.perf_counter() - t_start:.0f} s)"
             )
     return recs
 
@@ -216,10 +271,14 @@ COLUMNS = (
     "body mean",
     "resultant err (N)",
     "RMS (N)",
+    "efficiency",
     "centroid err (mm)",
     "residual (mm)",
     "latency median (ms)",
     "p95 (ms)",
+    "+-1 sigma",
+    "+-2 sigma",
+    "F in 68/95 %",
     "not converged",
 )
 
@@ -228,15 +287,31 @@ def fmt(v: float, digits: int = 4) -> str:
     return "-" if not math.isfinite(v) else f"{v:.{digits}g}"
 
 
+def efficiency(r: Record, crb: list[float]) -> float:
+    """Median over samples of |F - F_true| / (the markers' Cramer-Rao RMS bound)."""
+    if not r.res or not crb:
+        return math.nan
+    ratios = [e / crb[j] for e, j in zip(r.res, r.rows) if crb[j] > 0]
+    return float(np.median(ratios)) if ratios else math.nan
+
+
+def share(values: list[Any]) -> str:
+    return "-" if not values else f"{100 * float(np.mean(values)):.1f} %"
+
+
 def table_rows(recs: dict[str, Record]) -> list[list[str]]:
     rows = []
+    crb = recs["markers CRB"].res
     for name, r in recs.items():
         n = len(r.prof) if r.prof else len(r.resid) or len(r.res) or len(r.lat)
         if n == 0 and not r.failed:
             continue
         fallback = "-"
-        if name in ("hybrid", "ipopt", "baseline") and r.failed:
+        if name.startswith(("hybrid", "ipopt", "baseline")) and r.failed:
             fallback = f"{100 * np.mean(r.failed):.1f} %"
+        rcov = "-"
+        if r.rcover1:
+            rcov = f"{100 * np.mean(r.rcover1):.0f}/{100 * np.mean(r.rcover2):.0f}"
         rows.append(
             [
                 name + {"ddca": " (fit frames)", "markers CRB": " (bound)"}.get(name, ""),
@@ -246,14 +321,38 @@ def table_rows(recs: dict[str, Record]) -> list[list[str]]:
                 fmt(mean(r.prof_body)),
                 fmt(mean(r.res)),
                 fmt(rms(r.res)),
+                "-" if name == "markers CRB" else fmt(efficiency(r, crb), 3),
                 fmt(1e3 * mean(r.cen), 3),
                 fmt(1e3 * mean(r.resid), 3),
                 fmt(1e3 * pct(r.lat, 50), 3),
                 fmt(1e3 * pct(r.lat, 95), 3),
+                share(r.cover1),
+                share(r.cover2),
+                rcov,
                 fallback,
             ]
         )
     return rows
+
+
+def selection_rows(recs: dict[str, Record], n_true: int) -> list[str]:
+    """Model selection: how often the chosen N is the true one, and the price of choosing."""
+    out = []
+    for free, fixed in (("hybrid (N chosen)", "hybrid"), ("ipopt (N chosen)", "ipopt")):
+        r = recs[free]
+        if not r.chosen:
+            continue
+        counts = Counter(r.chosen)
+        out.append(
+            f"{free}: chosen N = {n_true} in {100 * counts[n_true] / len(r.chosen):.1f} % "
+            f"({', '.join(f'N={k}: {v}' for k, v in sorted(counts.items()))}); profile error "
+            f"{mean(r.prof):.4f} N/m with the chosen N vs {mean(recs[fixed].prof):.4f} with the "
+            f"true N; resultant {mean(r.res):.4f} vs {mean(recs[fixed].res):.4f} N"
+        )
+    paths = Counter(recs["hybrid"].paths)
+    if paths:
+        out.append("hybrid prior: " + ", ".join(f"{k} {v}" for k, v in sorted(paths.items())))
+    return out
 
 
 def failure_summary(recs: dict[str, Record]) -> str:
@@ -367,17 +466,82 @@ def goals(all_recs: dict[int, dict[str, Record]]) -> list[list[str]]:
     return out
 
 
+def goals_13(all_recs: dict[tuple[str, int], dict[str, Record]]) -> list[list[str]]:
+    """(goal, measured, met) rows of issue #13, per data set and N."""
+    out = []
+
+    def row(goal: str, measured: str, ok: bool | None) -> None:
+        out.append([goal, measured, "-" if ok is None else ("met" if ok else "NOT met")])
+
+    for (name, N), recs in all_recs.items():
+        for key, label, unit in (("prof", "profile", "N/m"), ("res", "resultant", "N")):
+            d, i, h = (mean(getattr(recs[m], key)) for m in ("ddca", "ipopt", "hybrid"))
+            best = min(d, i)
+            row(
+                f"{name} N={N}: hybrid {label} err <= 1.05 x min(DDCA, Ipopt)",
+                f"{h:.4g} / min({d:.4g}, {i:.4g}) {unit} = {h / best:.2f} x",
+                h <= 1.05 * best,
+            )
+    lat = {name: [] for name, _ in all_recs}
+    fail = {name: [] for name, _ in all_recs}
+    for (name, _), recs in all_recs.items():
+        lat[name] += recs["hybrid"].lat
+        fail[name] += recs["hybrid"].failed
+    for name in lat:
+        med, p95 = pct(lat[name], 50), pct(lat[name], 95)
+        row(f"{name}: hybrid latency median <= 20 ms, p95 <= 60 ms",
+            f"{1e3 * med:.1f} / {1e3 * p95:.1f} ms", med <= 0.020 and p95 <= 0.060)  # fmt: skip
+        rate = float(np.mean(fail[name])) if fail[name] else math.nan
+        row(f"{name}: hybrid fallback < 2 %", f"{100 * rate:.1f} % ({sum(fail[name])}"
+            f"/{len(fail[name])})", rate < 0.02)  # fmt: skip
+    for (name, N), recs in all_recs.items():
+        for m in ("ipopt", "hybrid"):
+            c1, c2 = mean(recs[m].cover1), mean(recs[m].cover2)
+            row(f"{name} N={N}: {m} band +-1 sigma in 60-76 %, +-2 sigma in 90-98 %",
+                f"{100 * c1:.1f} % / {100 * c2:.1f} %",
+                0.60 <= c1 <= 0.76 and 0.90 <= c2 <= 0.98)  # fmt: skip
+    for (name, N), recs in all_recs.items():
+        if N == 1:
+            eff = efficiency(recs["ipopt"], recs["markers CRB"].res)
+            row(f"{name} N=1: Ipopt median resultant error <= 1.5 x Cramer-Rao", f"{eff:.2f} x",
+                eff <= 1.5)  # fmt: skip
+    for (name, N), recs in all_recs.items():
+        for m in ("ipopt (N chosen)", "hybrid (N chosen)"):
+            ch = recs[m].chosen
+            rate = float(np.mean(np.asarray(ch) == N)) if ch else math.nan
+            row(f"{name} N={N}: {m}: chosen N correct" + (" >= 80 %" if N == 1 else ""),
+                f"{100 * rate:.1f} %", rate >= 0.8 if N == 1 else None)  # fmt: skip
+    return out
+
+
+def print_goals(title: str, g: list[list[str]], md: list[str]) -> None:
+    width = max(len(r[0]) for r in g)
+    mwidth = max(len(r[1]) for r in g)
+    print(f"\n## {title}")
+    for goal, measured, ok in g:
+        print(f"{goal.ljust(width)}  {measured.ljust(mwidth)}  {ok}")
+    md.append(
+        f"## {title}\n\n| goal | measured | |\n|---|---|---|\n"
+        + "\n".join(f"| {a} | {b} | {c} |" for a, b, c in g)
+    )
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--n", type=int, default=70, help="samples per peak count (default 70)")
     parser.add_argument("--peaks", default="1,2,3", help="peak counts (default 1,2,3)")
+    parser.add_argument("--sets", default="d1,d1d2,offset", help=f"data sets, of {list(SETS)}")
     parser.add_argument("--seed", type=int, default=2601, help="seed of N = 1 (N uses seed+N-1)")
-    parser.add_argument("--baseline-n", type=int, default=10, help="baseline samples per N")
+    parser.add_argument("--baseline-n", type=int, default=10, help="baseline samples per N (d1)")
     parser.add_argument("--data", default=None, help="dataset folder to keep/reuse (default tmp)")
     parser.add_argument("--workers", type=int, default=1, help="dataset generation processes")
     parser.add_argument("--out", default=None, help="write the tables as markdown")
     args = parser.parse_args(argv)
     peaks = [int(v) for v in args.peaks.split(",")]
+    sets = args.sets.split(",")
+    unknown = [s for s in sets if s not in SETS]
+    if unknown:
+        parser.error(f"unknown set(s) {unknown}; known: {list(SETS)}")
 
     def log(msg: str) -> None:
         print(msg, file=sys.stderr, flush=True)
@@ -386,44 +550,49 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.set_num_threads(1)
     header = [
-        f"# Estimator modes on held-out scenario 2 data: N = {args.peaks}, {args.n} samples per N, "
-        f"marker noise {NOISE * 1e3:g} mm, seeds {args.seed}..{args.seed + len(peaks) - 1}",
+        f"# Estimator modes on held-out scenario 2 data: sets {sets}, N = {args.peaks}, "
+        f"{args.n} samples per N, marker noise {NOISE * 1e3:g} mm, seeds {args.seed}.."
+        f"{args.seed + len(peaks) - 1} (d1d2: +10)",
         f"# machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores "
         f"(shared), python {platform.python_version()}, numpy {np.__version__}, one BLAS thread",
         "# model: Estimator.pretrained('paper_2tube'); hybrid/ipopt/baseline given the true N; "
-        f"baseline on the first {args.baseline_n} samples per N",
+        "'(N chosen)': N not given (hybrid: from the DDCA profile; ipopt: BIC over 1..3); "
+        f"baseline on the first {args.baseline_n} samples per N of the d1 set",
         "# DDCA accuracy with ddca_frames='fit' (world frames of the fitted mixture's forward "
         "solve); DDCA latency on the default ddca_frames='unloaded' path",
         "# profile err: mean over samples of |f - f_true| (world frame, N/m), mean and p95 over "
-        "samples; body mean: the same in body components; residual: RMS marker residual; "
+        "samples; body mean: the same in body components; efficiency: median over samples of "
+        "the resultant error over the markers' Cramer-Rao RMS bound (the 'markers CRB' row); "
+        "+-1/2 sigma: profile points whose truth lies inside the band; F in 68/95 %: resultants "
+        "inside the 68.3 / 95.4 % ellipsoid of resultant_cov; residual: RMS marker residual; "
         "'truth' = residual of the true shape (the noise level); not converged: converged=False "
         "(hybrid: fell back to the DDCA estimate)",
     ]
     print("\n".join(header), flush=True)
     est = ce.Estimator.pretrained("paper_2tube", mode="ddca")
-    all_recs: dict[int, dict[str, Record]] = {}
+    all_recs: dict[tuple[str, int], dict[str, Record]] = {}
     md = ["\n".join(h.lstrip("# ") + "  " for h in header)]
     with tempfile.TemporaryDirectory(prefix="ctcr-modes-") as tmp:
         folder = Path(args.data) if args.data else Path(tmp)
-        for N in peaks:
-            t0 = time.perf_counter()
-            ds = dataset(N, args.n, args.seed + N - 1, folder, args.workers)
-            log(f"N = {N}: {len(ds)} samples generated in {time.perf_counter() - t0:.1f} s")
-            all_recs[N] = run_n(N, ds, est, args.baseline_n, log)
-            rows = table_rows(all_recs[N])
-            why = failure_summary(all_recs[N])
-            print(f"\n## N = {N}\n" + render(rows, markdown=False) + why, flush=True)
-            md.append(f"## N = {N}\n\n" + render(rows, markdown=True) + why.replace("\n", "\n\n"))
-    g = goals(all_recs)
-    width = max(len(r[0]) for r in g)
-    mwidth = max(len(r[1]) for r in g)
-    print("\n## Goals (issue #6)")
-    for goal, measured, ok in g:
-        print(f"{goal.ljust(width)}  {measured.ljust(mwidth)}  {ok}")
-    md.append(
-        "## Goals (issue #6)\n\n| goal | measured | |\n|---|---|---|\n"
-        + "\n".join(f"| {a} | {b} | {c} |" for a, b, c in g)
-    )
+        for name in sets:
+            for N in peaks:
+                t0 = time.perf_counter()
+                ds = dataset(name, N, args.n, args.seed + N - 1, folder, args.workers)
+                log(f"{name} N = {N}: {len(ds)} samples ready in {time.perf_counter() - t0:.1f} s")
+                base_n = args.baseline_n if name == "d1" else 0
+                recs = all_recs[(name, N)] = run_n(name, N, ds, est, base_n, log)
+                rows = table_rows(recs)
+                why = failure_summary(recs)
+                sel = selection_rows(recs, N)
+                title = f"{name} ({SETS[name]}), N = {N}"
+                print(f"\n## {title}\n" + render(rows, markdown=False) + why, flush=True)
+                print("\n".join(sel), flush=True)
+                md.append(f"## {title}\n\n" + render(rows, markdown=True)
+                          + why.replace("\n", "\n\n") + "\n\n" + "  \n".join(sel))  # fmt: skip
+    d1 = {N: recs for (name, N), recs in all_recs.items() if name == "d1"}
+    if d1:
+        print_goals("Goals of issue #6 (d1 set)", goals(d1), md)
+    print_goals("Goals of issue #13", goals_13(all_recs), md)
     if args.out:
         Path(args.out).write_text("\n\n".join(md) + "\n")
         print(f"\nmarkdown written to {args.out}")

@@ -309,7 +309,18 @@ def _run_estimate(args: argparse.Namespace) -> int:
         ("time (ms)", f"{r.elapsed_s * 1e3:.1f} (a first call: includes building the solvers)"),
         ("converged", f"{r.converged} ({r.status}, {r.iterations} iterations)"),
     ]  # fmt: skip
-    if r.extra.get("extrapolation"):
+    if r.resultant_cov is not None:
+        sd = np.sqrt(np.clip(np.diag(r.resultant_cov), 0.0, None))
+        rows.append(("resultant std (N)", f"{sd[0]:.5f}, {sd[1]:.5f}, {sd[2]:.5f}"))
+    if r.prior:
+        how = {"kept": "kept", "weakened": f"weakened (covariance x {r.prior_scale:.3g})",
+               "dropped": "dropped (the markers contradict it)", "fallback": "fallback"}[r.prior]  # fmt: skip
+        if math.isfinite(r.marker_noise) and r.marker_noise > 1.01 * est.options.marker_noise:
+            how += f"; marker noise inflated to {r.marker_noise * 1e3:.3f} mm (a misfit no load explains)"
+        rows.append(("learned prior", how))
+    if r.outside_domain:
+        rows.append(("outside training domain", "; ".join(r.outside_domain)))
+    if r.extra.get("extrapolation") and not r.outside_domain:
         rows.append(("warning", "; ".join(r.extra["extrapolation"])))
     if args.out is not None:
         rows.append(("written to", str(r.save(args.out))))

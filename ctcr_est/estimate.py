@@ -58,8 +58,23 @@ class ForceEstimate:
         when inside, or when no learned model took part.
     prior : str
         How the hybrid mode used the learned estimate: ``"kept"`` (the MAP estimate with the
-        DDCA prior is returned), ``"fallback"`` (Ipopt failed or fitted worse: the DDCA estimate
-        is returned, ``converged`` False); ``""`` for the other modes.
+        DDCA prior at its default weight), ``"weakened"`` (the markers' evidence contradicted
+        the prior: its covariance was scaled up by ``prior_scale``), ``"dropped"`` (the prior
+        was contradicted outright: a prior-free fit), ``"fallback"`` (Ipopt failed or fitted
+        worse: the DDCA estimate is returned, ``converged`` False); ``""`` for other modes.
+    prior_scale : float
+        Factor on the hybrid prior's covariance that was used (inf when dropped; NaN for other
+        modes).
+    prior_statistic : float
+        The likelihood-ratio statistic of the prior check (hybrid; NaN otherwise).
+    marker_noise : float
+        Marker noise sigma (m) the optimisation weighted the markers with: the stated one, or
+        in the hybrid mode larger when the markers' evidence shows a misfit no load explains
+        (see ``Estimator``); NaN for learned estimates.
+    ipopt_status : str
+        Ipopt's return status of the optimisation (ipopt, hybrid, also after a fallback).
+    resultant_cov : ndarray, shape (3, 3), optional
+        Laplace covariance of ``resultant`` (N^2), when the optimisation computed one.
     ddca_residual : float
         RMS marker residual (m) of the forward solve of the mixture fitted to the learned
         profile (hybrid, and ddca with ``ddca_frames="fit"``); NaN when not computed.
@@ -89,6 +104,11 @@ class ForceEstimate:
     prior: str = ""
     ddca_residual: float = float("nan")
     uncertainty: str = ""
+    prior_scale: float = float("nan")
+    prior_statistic: float = float("nan")
+    ipopt_status: str = ""
+    marker_noise: float = float("nan")
+    resultant_cov: np.ndarray | None = None
 
     @property
     def resultant(self) -> np.ndarray:
@@ -112,7 +132,7 @@ class ForceEstimate:
             "resultant": self.resultant,
             "centroid": np.array(self.centroid),
         }
-        for name in ("f_body_std", "covariance", "markers_model"):
+        for name in ("f_body_std", "covariance", "markers_model", "resultant_cov"):
             value = getattr(self, name)
             if value is not None:
                 arrays[name] = value
@@ -123,8 +143,19 @@ class ForceEstimate:
             "loads": self.loads.to_dict() if self.loads is not None else None,
             "outside_domain": list(self.outside_domain),
             "prior": self.prior,
-            "ddca_residual": self.ddca_residual if math.isfinite(self.ddca_residual) else None,
+            "ddca_residual": _finite_or_none(self.ddca_residual),
             "uncertainty": self.uncertainty,
+            "prior_scale": _finite_or_none(self.prior_scale),
+            "prior_statistic": _finite_or_none(self.prior_statistic),
+            "ipopt_status": self.ipopt_status,
+            "marker_noise": _finite_or_none(self.marker_noise),
         }
         arrays["info_json"] = np.array(json.dumps(info))
         return atomic_savez(path, **arrays)
+
+
+def _finite_or_none(value: float) -> float | str | None:
+    """A float for JSON: finite as is, inf as ``"inf"``, NaN as None."""
+    if math.isnan(value):
+        return None
+    return value if math.isfinite(value) else ("inf" if value > 0 else "-inf")

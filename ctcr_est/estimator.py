@@ -8,9 +8,15 @@
   least-squares fit of the mixture to the profile; N from the number of significant peaks unless
   given), one forward collocation solve gives the initial state trajectory, and Ipopt refines it
   with the DDCA estimate as a Gaussian **prior** (its covariance mapped from the checkpoint's
-  validation residual covariance): a MAP estimate. If Ipopt fails or ends with a larger marker
-  residual than the DDCA estimate, the DDCA estimate is returned with ``converged=False`` and the
-  status says why.
+  validation residual covariance): a MAP estimate. The prior is **robust**: before the solve,
+  the markers' evidence, linearised at the DDCA mixture, chooses how much the prior and the
+  markers count (:meth:`Estimator._prior_weight`): a prior the markers contradict is
+  *weakened* (its covariance scaled up) or *dropped* (a prior-free fit from the DDCA start and
+  from the cold start, the lower misfit kept), and a misfit no load can explain (a registration
+  offset) inflates the marker noise instead of turning into forces. A start that does not fit
+  the markers gets a second, cold start (the lower posterior objective wins). If Ipopt fails or
+  ends with a larger marker residual than the DDCA mixture, the DDCA estimate is returned with
+  ``converged=False`` and the status says why. See ``docs/hybrid.md``.
 * ``mode="ipopt"`` — the optimisation alone with its cold-start strategy (no checkpoint).
 
 Missing markers (NaN rows): Ipopt simply leaves them out. A network trained with the
@@ -35,7 +41,8 @@ collocation solve when q changes.
 
 Every result says, as typed fields of :class:`ForceEstimate`, which path produced it:
 ``outside_domain`` (the reasons above), ``uncertainty`` (``"network"``, ``"validation"`` or
-``"laplace"``), and for the hybrid ``prior`` (``"kept"`` or ``"fallback"``) and
+``"laplace"``), and for the hybrid ``prior`` (``"kept"``, ``"weakened"``, ``"dropped"`` or
+``"fallback"``), ``prior_scale``, ``prior_statistic``, ``marker_noise``, ``ipopt_status`` and
 ``ddca_residual`` (the learned mixture's own marker misfit).
 """
 
@@ -106,6 +113,23 @@ class EstimatorOptions:
         Gaussians cannot slide along a flat valley). Defaults 3 N/m and 0.05 m, chosen on the
         same validation sets together with ``prior_scale`` (1 N/m and 0.02 m gave a 12 % higher
         N = 1 and a 5 % higher N = 3 resultant error there).
+    prior_covariance : {"network", "validation"}
+        The learned profile's error covariance the hybrid prior is mapped from: the uncertainty
+        head's sigma of the frame with the validation residuals' correlation (``"network"``;
+        models without a head use the other), or the checkpoint's validation residual second
+        moment, the same for every frame.
+    prior_scale_min : float, optional
+        Smallest prior covariance factor the markers' evidence may choose (a prior stronger
+        than ``prior_scale`` when the markers' innovations are small); None: never below
+        ``prior_scale``.
+    prior_conflict : float
+        Likelihood-ratio statistic above which the markers' evidence weakens the prior (see
+        :meth:`Estimator._prior_weight`); default 6.63, the 99 % point of chi^2 with one degree
+        of freedom (a correct prior is weakened in about 1 % of frames).
+    prior_drop_scale : float
+        Prior covariance factor at which the prior counts as contradicted: the evidence still
+        rising there drops it (a prior-free fit from the DDCA start and from the cold start,
+        the lower marker misfit kept).
     c : float
         Concentration (1/m^2) of the fitted Gaussians.
     ddca_frames : {"unloaded", "fit"}
@@ -123,6 +147,10 @@ class EstimatorOptions:
     prior_scale: float | tuple[float, ...] = (16.0, 4.0, 8.0)
     prior_amplitude_std: float = 3.0
     prior_mu_std: float = 0.05
+    prior_covariance: str = "validation"
+    prior_scale_min: float | None = None
+    prior_conflict: float = 6.63
+    prior_drop_scale: float = 1e4
     c: float = 1000.0
     ddca_frames: str = "unloaded"
 
@@ -139,7 +167,8 @@ class EstimatorOptions:
             raise ConfigurationError(
                 f"cascade must be an index, 'deepest' or 'best_fit', got {self.cascade!r}"
             )
-        for name in ("marker_noise", "c", "prior_amplitude_std", "prior_mu_std"):
+        for name in ("marker_noise", "c", "prior_amplitude_std", "prior_mu_std",
+                     "prior_conflict", "prior_drop_scale"):  # fmt: skip
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ConfigurationError(f"{name} must be > 0, got {v!r}")
@@ -159,6 +188,18 @@ class EstimatorOptions:
         if not isinstance(self.max_missing, int) or self.max_missing < 0:
             raise ConfigurationError(
                 f"max_missing must be an integer >= 0, got {self.max_missing!r}"
+            )
+        if self.prior_covariance not in ("network", "validation"):
+            raise ConfigurationError(
+                f"prior_covariance must be 'network' or 'validation', got {self.prior_covariance!r}"
+            )
+        if self.prior_scale_min is not None and not (
+            isinstance(self.prior_scale_min, (int, float))
+            and math.isfinite(self.prior_scale_min)
+            and self.prior_scale_min > 0
+        ):
+            raise ConfigurationError(
+                f"prior_scale_min must be None or > 0, got {self.prior_scale_min!r}"
             )
         if self.ddca_frames not in ("unloaded", "fit"):
             raise ConfigurationError(
@@ -270,6 +311,18 @@ def _uncertainty_kind(extra: dict[str, Any], f_std: Any) -> str:
     if extra.get("uncertainty") == "network":
         return "network"
     return "validation" if f_std is not None else ""
+
+
+@dataclass(frozen=True)
+class _MixtureFit:
+    """The Gaussian mixture fitted to a learned profile and its forward solve: ``loads``, the
+    RMS marker residual (m), the frames on the profile grid ``(50, 3, 3)`` and the collocation
+    unknowns ``w`` of the solve (the hybrid's warm start; None when the solver gave none)."""
+
+    loads: GaussianLoads
+    residual: float
+    frames: np.ndarray
+    w: np.ndarray | None
 
 
 class _AtQ:
@@ -649,11 +702,11 @@ class Estimator:
                 elapsed_s=time.perf_counter() - start,
                 uncertainty="laplace" if est.f_body_std is not None else "",
             )
-        ddca = self._ddca(y, st, s, start, need_fit=self.mode == "hybrid",
-                          default_layout=s_markers is None)  # fmt: skip
+        ddca, fit = self._ddca(y, st, s, start, need_fit=self.mode == "hybrid",
+                               default_layout=s_markers is None)  # fmt: skip
         if self.mode == "ddca":
             return ddca
-        return self._hybrid(ddca, y, st.q, s, start)
+        return self._hybrid(ddca, fit, y, st.q, s, start)
 
     def estimate_batch(self, markers: Any, q: Any, s_markers: Any = None) -> list[ForceEstimate]:
         """:meth:`estimate` for ``markers (n, K, 3)`` and ``q (n, 2m)`` (or one q for all).
@@ -752,7 +805,8 @@ class Estimator:
         return ref
 
     def _ddca(self, y: np.ndarray, st: _AtQ, s: np.ndarray, start: float, need_fit: bool,
-              default_layout: bool = True) -> ForceEstimate:  # fmt: skip
+              default_layout: bool = True) -> tuple[ForceEstimate, _MixtureFit | None]:  # fmt: skip
+        """The learned estimate and, when computed, the forward solve of its mixture fit."""
         if self._predictor is None or self.model is None:  # pragma: no cover - guarded in __init__
             raise ConfigurationError("no learned model")
         missing = np.isnan(y[:, 0])
@@ -768,21 +822,15 @@ class Estimator:
         if st.extrapolation:
             extra["extrapolation"] = list(st.extrapolation)
         f_std = self._profile_std
-        mix = None
+        fit: _MixtureFit | None = None
         if sel == "best_fit":
             profiles = np.asarray(self._predictor.predict_all(filled, qv, ref), dtype=float)
-            best = None
-            for k, prof in enumerate(profiles):
-                fit = self._forward_fit(prof, q, s_grid, y, s)
-                if fit is not None and (best is None or fit[1] < best[2]):
-                    best = (k, fit[0], fit[1], fit[2])
-            if best is None:
-                k = len(profiles) - 1
-                f_body = profiles[k]
-                residual, R = float("nan"), self._frames(st)
-            else:
-                k, mix, residual, R = best
-                f_body = profiles[k]
+            k = len(profiles) - 1
+            for j, prof in enumerate(profiles):
+                fit_j = self._forward_fit(prof, q, s_grid, y, s)
+                if fit_j is not None and (fit is None or fit_j.residual < fit.residual):
+                    k, fit = j, fit_j
+            f_body = profiles[k]
         else:
             k = self._k
             if k == self._n_outputs - 1 and self._predictor.has_uncertainty:
@@ -793,23 +841,19 @@ class Estimator:
                 f_body = self._predictor(filled, qv, ref).astype(float)
             else:
                 f_body = np.asarray(self._predictor.predict_all(filled, qv, ref)[k], dtype=float)
-            residual, R = float("nan"), None
             if need_fit or self.options.ddca_frames == "fit":
                 fit = self._forward_fit(f_body, q, s_grid, y, s)
-                if fit is not None:
-                    mix, residual, R = fit
-            if R is None:
-                R = self._frames(st)
+        residual = fit.residual if fit is not None else float("nan")
+        R = fit.frames if fit is not None else self._frames(st)
         # after the network, which rejects absurd inputs (1e300) before anything is logged
         outside = self._frame_domain(y, None if ref is None else ref[0], n_missing)
         if outside or st.extrapolation:
             extra["outside_domain"] = list(st.extrapolation) + outside
         extra["cascade"] = int(k)
         f_world = R[:, :, 0] * f_body[:, 0:1] + R[:, :, 1] * f_body[:, 1:2]
-        if mix is not None:
-            extra["mixture"] = mix
+        mix = fit.loads if fit is not None else None
         extra["frames"] = "fitted mixture" if mix is not None else "unloaded shape"
-        return ForceEstimate(
+        est = ForceEstimate(
             s=s_grid,
             f_body=f_body,
             f_world=f_world,
@@ -826,6 +870,7 @@ class Estimator:
             ddca_residual=residual,
             uncertainty=_uncertainty_kind(extra, f_std),
         )
+        return est, fit
 
     def _check_masked(self, y: np.ndarray) -> np.ndarray:
         """Missing markers for a model that takes them (the ``"masked"`` encoding): kept as
@@ -927,7 +972,7 @@ class Estimator:
         return out
 
     def _forward_fit(self, f_body: np.ndarray, q: Configuration, s_grid: np.ndarray,
-                     y: np.ndarray, s: np.ndarray) -> tuple[GaussianLoads, float, np.ndarray] | None:  # fmt: skip
+                     y: np.ndarray, s: np.ndarray) -> _MixtureFit | None:  # fmt: skip
         """Mixture fit of a profile, its forward solve, marker residual (m) and frames."""
         from .forward import solve_shape
 
@@ -945,19 +990,28 @@ class Estimator:
         seen = ~np.isnan(y).any(axis=1)
         pred = shape.position(s[seen])
         residual = float(np.sqrt(np.mean(np.sum((pred - y[seen]) ** 2, axis=1))))
-        R = shape.frames(s_grid)
-        self._last_shape = shape
-        return mix, residual, R
+        w = shape.info.extra.get("w")
+        return _MixtureFit(
+            mix, residual, shape.frames(s_grid), w if isinstance(w, np.ndarray) else None
+        )
 
-    def _prior(
-        self, mix: GaussianLoads, s_grid: np.ndarray, directions: str
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """Prior (mean, covariance) on (ax, [ay], mu) from the profile-space residual covariance."""
+    def _prior_profile_cov(self, ddca: ForceEstimate) -> np.ndarray:
+        """Covariance of the learned profile's error, (100, 100) (N/m)^2: the uncertainty
+        head's sigma of this frame with the validation residuals' correlation
+        (``prior_covariance="network"``, when the model has a head), else the checkpoint's
+        validation residual second moment."""
+        if self.options.prior_covariance == "network" and ddca.uncertainty == "network":
+            return self._network_covariance(ddca)
+        return self._profile_cov
+
+    def _prior(self, mix: GaussianLoads, s_grid: np.ndarray, directions: str,
+               cov_f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+        """The prior (mean, covariance) on (ax, [ay], mu) at scale 1: the profile-space error
+        covariance ``cov_f`` mapped to the mixture parameters, plus the precision floor."""
         n = mix.n
         ax, ay, mu = (np.asarray(v) for v in (mix.ax, mix.ay, mix.mu))
         # Jacobian of the flattened profile [fx(s0), fy(s0), fx(s1), ...] w.r.t. theta
         J = mix.profile_jacobian(s_grid, directions).reshape(2 * len(s_grid), -1)
-        cov_f = self._profile_cov * self.options.prior_scale_for(n)
         info = J.T @ np.linalg.solve(cov_f, J)
         # overlapping Gaussians make the profile-space information nearly singular; a floor on
         # the prior precision (amplitudes within prior_amplitude_std, locations within
@@ -969,70 +1023,154 @@ class Estimator:
         )
         cov = np.linalg.inv(info + np.diag(floor))
         mean = np.concatenate([ax] + ([ay] if directions == "d1d2" else []) + [mu])
-        return mean, cov
+        return mean, 0.5 * (cov + cov.T)
 
-    def _hybrid(self, ddca: ForceEstimate, y: np.ndarray, q: Configuration, s: np.ndarray,
-                start: float) -> ForceEstimate:  # fmt: skip
+    def _prior_weight(self, fit: _MixtureFit, cov: np.ndarray, y: np.ndarray, q: Configuration,
+                      s: np.ndarray) -> tuple[str, float, float, float]:  # fmt: skip
+        """``(path, prior scale k, noise scale tau, statistic)``: how the markers' evidence
+        weighs the prior and themselves.
+
+        Linearised at the DDCA mixture ``theta_0``, the markers are ``y ~ N(p(theta_0),
+        sigma^2 (tau I + k B B^T))`` under the prior ``N(theta_0, k Sigma_0)``, with ``B = J
+        chol(Sigma_0)`` (``J``: Jacobian of the markers in units of the stated noise sigma).
+        With the SVD ``B = U S V^T``, ``z = U^T r`` and ``lambda = S^2``, the log evidence is
+        ``-1/2 [sum(z^2 / (tau + k lambda) + log(tau + k lambda)) + |r_perp|^2 / tau +
+        (n - p) log tau]``, ``r_perp`` the residual no load change can explain (a registration
+        offset, a load shape the mixture lacks). It is maximised over ``tau >= 1`` (markers
+        never better than stated) and ``k`` in ``[prior_scale_min, prior_drop_scale]``. A
+        ``k*`` above the default ``k_0 = prior_scale`` whose likelihood ratio ``2 (log ev(k*) -
+        log ev(k_0))`` (``tau`` re-maximised for each) exceeds ``prior_conflict`` weakens the
+        prior to ``k*``, or drops it when ``k*`` reaches ``prior_drop_scale``; otherwise the
+        prior is kept. ``tau`` > 1 inflates the marker noise of the fit (and its band).
+        """
+        from solvers.inverse import marker_linearisation
+
+        o = self.options
+        k0 = o.prior_scale_for(fit.loads.n)
+        k_max = max(o.prior_drop_scale, k0)
+        k_lo = min(k0, o.prior_scale_min) if o.prior_scale_min is not None else k0
+        r, J = marker_linearisation(self.robot, q, fit.loads, y, s, warm_w=fit.w,
+                                    options=self.inverse_options)  # fmt: skip
+        used = np.repeat(~np.isnan(y[:, 0]), 3)
+        r, J = r[used], J[used]
+        try:
+            L = np.linalg.cholesky(cov)
+        except np.linalg.LinAlgError:  # pragma: no cover - the floor keeps it positive definite
+            L = np.linalg.cholesky(cov + 1e-12 * np.trace(cov) * np.eye(len(cov)))
+        U, sv, _ = np.linalg.svd(J @ L, full_matrices=False)
+        z = U.T @ r
+        z2, lam = z**2, sv**2
+        perp2 = max(float(r @ r - z @ z), 0.0)
+        n_perp = max(r.size - z.size, 0)
+        scales = np.unique(np.append(np.geomspace(k_lo, k_max, 49), k0))
+        if k_max <= k_lo:
+            scales = np.array([k0])
+        taus = np.geomspace(1.0, 1e4, 41)
+        kl = scales[:, None, None] * lam[None, None, :]  # (k, 1, p)
+        den = taus[None, :, None] + kl  # (k, tau, p)
+        log_ev = -0.5 * (
+            np.sum(z2 / den + np.log(den), axis=2)
+            + perp2 / taus[None, :]
+            + n_perp * np.log(taus)[None, :]
+        )
+        best_tau = np.argmax(log_ev, axis=1)  # per k
+        profile = log_ev[np.arange(len(scales)), best_tau]
+        j0 = int(np.searchsorted(scales, k0))
+        i = int(np.argmax(profile))
+        stat = float(2.0 * (profile[i] - profile[j0]))
+        tau = float(taus[best_tau[i]])
+        if i <= j0:  # the markers ask for no weaker prior than the default
+            return "kept", float(scales[i]), tau, stat
+        if stat <= o.prior_conflict:
+            return "kept", k0, float(taus[best_tau[j0]]), stat
+        if i == len(scales) - 1:
+            return "dropped", float("inf"), tau, stat
+        return "weakened", float(scales[i]), tau, stat
+
+    def _hybrid(self, ddca: ForceEstimate, fit: _MixtureFit | None, y: np.ndarray,
+                q: Configuration, s: np.ndarray, start: float) -> ForceEstimate:  # fmt: skip
+        """The hybrid refinement of ``ddca`` (see the class docstring and ``docs/estimator.md``)."""
         from solvers.inverse import estimate_loads
 
-        mix = ddca.extra.get("mixture")
-        if mix is None:
-            return dataclasses.replace(
-                ddca, mode="hybrid", converged=False, prior="fallback", status="fallback: forward solve of the DDCA mixture failed",
-                elapsed_s=time.perf_counter() - start,
-            )  # fmt: skip
-        opts = self.inverse_options
-        warm_w = None
-        shape = getattr(self, "_last_shape", None)
-        if shape is not None and "w" in shape.info.extra:
-            warm_w = shape.info.extra["w"]
-
-        def refine(mixture: GaussianLoads, w: Any) -> tuple[ForceEstimate, Any]:
-            prior = self._prior(mixture, ddca.s, opts.directions)
-            est = estimate_loads(
-                self.robot, q, y, mixture.n, s_markers=s, guess=mixture, warm_w=w, prior=prior,
-                options=opts,
-            )  # fmt: skip
-            return est, prior
-
-        try:
-            est, prior = refine(mix, warm_w)
-            # the DDCA profile may hide a peak: with a fit above the noise level and N free,
-            # one more Gaussian (from the profile fitted with N + 1) gets its chance
-            o = self.options
-            if not est.extra.get("fits", True) and o.n_loads is None and mix.n < o.max_loads:
-                mix2 = fit_mixture(ddca.s, ddca.f_body, mix.n + 1, c=o.c, max_loads=o.max_loads,
-                                   S=float(ddca.s[-1]))  # fmt: skip
-                est2, prior2 = refine(mix2, None)
-                if est2.extra.get("ipopt_success") and est2.residual < est.residual:
-                    est, prior = est2, prior2
-        except CtcrError as err:
-            return dataclasses.replace(
-                ddca, mode="hybrid", converged=False, prior="fallback", status=f"fallback: Ipopt failed ({err})",
-                elapsed_s=time.perf_counter() - start,
-            )  # fmt: skip
-        extra = dict(est.extra)
-        extra["ddca_residual"] = ddca.residual
-        extra["prior"] = {"mean": prior[0].tolist()}
-        if not est.extra.get("ipopt_success", False):
-            return dataclasses.replace(
-                ddca, mode="hybrid", converged=False, prior="fallback", status=f"fallback: Ipopt {est.status}",
-                elapsed_s=time.perf_counter() - start, extra={**ddca.extra, "ipopt": est.status},
-            )  # fmt: skip
-        if math.isfinite(ddca.residual) and est.residual > ddca.residual:
+        if fit is None:
             return dataclasses.replace(
                 ddca, mode="hybrid", converged=False, prior="fallback",
-                status=f"fallback: Ipopt residual {est.residual:.3g} m > DDCA {ddca.residual:.3g} m",
-                elapsed_s=time.perf_counter() - start, extra={**ddca.extra, "ipopt": est.status},
+                status="fallback: forward solve of the DDCA mixture failed",
+                elapsed_s=time.perf_counter() - start,
             )  # fmt: skip
+        o, opts = self.options, self.inverse_options
+        mean, cov1 = self._prior(fit.loads, ddca.s, opts.directions, self._prior_profile_cov(ddca))
+        try:
+            path, scale, tau, stat = self._prior_weight(fit, cov1, y, q, s)
+            prior = None if path == "dropped" else (mean, scale * cov1)
+            if tau > 1.0:  # markers the model cannot explain count for less (and widen the band)
+                opts = dataclasses.replace(opts, marker_noise=opts.marker_noise * math.sqrt(tau))
+
+            def solve(guess: GaussianLoads | None, w: Any, n: int) -> ForceEstimate:
+                p = prior if n == fit.loads.n else None
+                if p is None and prior is not None:  # one more Gaussian: its own prior
+                    m2, c2 = self._prior(guess, ddca.s, opts.directions,
+                                         self._prior_profile_cov(ddca))  # fmt: skip
+                    p = (m2, scale * c2)
+                return estimate_loads(self.robot, q, y, n, s_markers=s, guess=guess, warm_w=w,
+                                      prior=p, options=opts, multistart=False)  # fmt: skip
+
+            # the DDCA mixture as the start; a start that does not fit the markers gets a
+            # second one: the cold (linear-response) start, and with N free one more Gaussian
+            # (the DDCA profile may hide a peak). Same N: the lower posterior objective wins
+            # (marker chi^2 plus the prior's -2 log density); N + 1: only a lower residual.
+            est = solve(fit.loads, fit.w, fit.loads.n)
+            tried = 1
+            if path == "dropped" or not est.extra.get("fits", True):
+                cold = solve(None, None, fit.loads.n)
+                tried += 1
+                if _posterior_better(cold, est):
+                    est = cold
+            if not est.extra.get("fits", True) and o.n_loads is None and fit.loads.n < o.max_loads:
+                mix2 = fit_mixture(ddca.s, ddca.f_body, fit.loads.n + 1, c=o.c,
+                                   max_loads=o.max_loads, S=float(ddca.s[-1]))  # fmt: skip
+                est2 = solve(mix2, None, mix2.n)
+                tried += 1
+                if est2.extra.get("ipopt_success") and est2.residual < est.residual:
+                    est = est2
+        except CtcrError as err:
+            return dataclasses.replace(
+                ddca, mode="hybrid", converged=False, prior="fallback",
+                status=f"fallback: Ipopt failed ({err})", elapsed_s=time.perf_counter() - start,
+            )  # fmt: skip
+        diag = {"prior_scale": scale, "prior_statistic": stat, "ipopt_status": est.status,
+                "ddca_residual": fit.residual, "marker_noise": opts.marker_noise}  # fmt: skip
+        if not est.extra.get("ipopt_success", False):
+            return dataclasses.replace(
+                ddca, mode="hybrid", converged=False, prior="fallback",
+                status=f"fallback: Ipopt {est.status}", elapsed_s=time.perf_counter() - start,
+                **diag,
+            )  # fmt: skip
+        if est.residual > fit.residual:
+            return dataclasses.replace(
+                ddca, mode="hybrid", converged=False, prior="fallback",
+                status=f"fallback: Ipopt residual {est.residual:.3g} m > DDCA {fit.residual:.3g} m",
+                elapsed_s=time.perf_counter() - start, **diag,
+            )  # fmt: skip
+        extra = dict(est.extra)
+        extra["starts_hybrid"] = tried
         return dataclasses.replace(
             est,
             mode="hybrid",
             converged=True,
             elapsed_s=time.perf_counter() - start,
             extra=extra,
-            prior="kept",
-            ddca_residual=ddca.residual,
+            prior=path,
             outside_domain=ddca.outside_domain,
             uncertainty="laplace" if est.f_body_std is not None else "",
+            **diag,
         )
+
+
+def _posterior_better(a: ForceEstimate, b: ForceEstimate) -> bool:
+    """``a`` beats ``b`` (same N and prior): Ipopt success first, then the lower posterior
+    objective (``extra["chi2"]``: marker chi^2 plus the penalty and prior terms)."""
+    a_ok, b_ok = bool(a.extra.get("ipopt_success")), bool(b.extra.get("ipopt_success"))
+    if a_ok != b_ok:
+        return a_ok
+    return float(a.extra.get("chi2", math.inf)) < float(b.extra.get("chi2", math.inf))

@@ -103,6 +103,7 @@ class _quiet_casadi:
         if text and log.isEnabledFor(logging.DEBUG):
             log.debug("CasADi: %s", text.strip())
 
+
 Topology = tuple[tuple[bool, ...], ...]
 
 _SCHEMES = ("radau", "legendre")

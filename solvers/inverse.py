@@ -64,6 +64,7 @@ __all__ = [
     "profile_grid",
     "inverse_mesh",
     "marker_information",
+    "marker_linearisation",
 ]
 
 log = logging.getLogger(__name__)
@@ -394,7 +395,8 @@ class InverseProblem:
                 "nlp_hess_l", [x, p, lam_f, lam_g], [ca.triu(H)],
                 ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"],
             )  # fmt: skip
-        self.solver = ca.nlpsol("ctcr_inverse", "ipopt", nlp, nlp_opts)
+        self._nlp_opts = nlp_opts
+        self._solver: Any = None  # both Ipopt instances are built on first use
         # warm starts (a guess close to the answer) get their own instance, built on first use:
         # a monotone barrier from mu = 1e-4 keeps Ipopt near the guess instead of pushing it
         # to the central path (N = 2 warm: 16.8 -> 14.2 ms median, p95 37 -> 18 ms; N = 3
@@ -519,6 +521,15 @@ class InverseProblem:
         return np.concatenate([w, P.T.reshape(-1, order="F"), theta])
 
     # ------------------------------------------------------------------ solving
+    @property
+    def solver(self) -> Any:
+        """The Ipopt instance for cold starts (adaptive barrier), built once on first use."""
+        if self._solver is None:
+            t0 = time.perf_counter()
+            self._solver = ca.nlpsol("ctcr_inverse", "ipopt", self._nlp, self._nlp_opts)
+            self.build_s += time.perf_counter() - t0
+        return self._solver
+
     def warm_solver(self) -> Any:
         """The Ipopt instance for warm starts (monotone barrier from mu = 1e-4), built once."""
         if self._warm_solver is None:
@@ -766,6 +777,7 @@ def estimate_loads(
     prior: tuple[np.ndarray, np.ndarray] | None = None,
     options: InverseOptions | None = None,
     max_loads: int = 3,
+    multistart: bool = True,
 ) -> ForceEstimate:
     """Estimate a Gaussian-mixture load from marker positions with Ipopt.
 
@@ -789,6 +801,9 @@ def estimate_loads(
     prior : (mean, covariance), optional
         Gaussian prior on the SI load parameters ``(ax_1..N, [ay_1..N], mu_1..N, [c_1..N])``.
     options : InverseOptions, optional
+    multistart : bool
+        When the first start does not fit, try a grid of starts (up to 6 more solves). False
+        bounds the call to one solve (the hybrid mode, which has its own fallbacks).
 
     Returns
     -------
@@ -886,6 +901,8 @@ def estimate_loads(
         if best is not None and best.success and best.rms <= fit_tol:
             break
         if attempt == 0:
+            if not multistart:
+                break
             starts = [(g, None) for g in _multistart(n_loads, S, opts)]
     if best is None:
         raise SolverError(
@@ -946,6 +963,56 @@ def marker_information(
     p = prob.pack(params0, y, np.ones(len(s)), weights, None, opts.c, 0.0, opts.marker_noise)
     J = prob.residual_jacobian(x, p)
     return J.T @ J
+
+
+def marker_linearisation(
+    robot: Robot,
+    q: Configuration,
+    loads: GaussianLoads,
+    markers: Any,
+    s_markers: Any = None,
+    *,
+    warm_w: np.ndarray | None = None,
+    options: InverseOptions | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The markers' weighted residual at ``loads`` and its Jacobian: the linearised model.
+
+    Parameters
+    ----------
+    robot, q
+        Valid configuration.
+    loads : GaussianLoads
+        Where to linearise; ``c`` must be ``options.c`` (the NLP's fixed concentration).
+    markers : array_like, shape (K, 3)
+        Measured markers (m); NaN rows are missing (their residual and Jacobian rows are 0).
+    s_markers : array_like, shape (K,), optional
+        Marker arc lengths (m); default K evenly spaced on (0, S].
+    warm_w : ndarray, optional
+        Collocation unknowns of a forward solve at ``loads`` on the inverse mesh (skips it).
+    options : InverseOptions, optional
+        Noise level ``sigma``, mesh and ``directions``.
+
+    Returns
+    -------
+    r : ndarray, shape (3K,)
+        ``(p(s_k; loads) - y_k) / sigma``, marker by marker.
+    J : ndarray, shape (3K, n_theta)
+        ``d r / d theta`` with respect to the SI load parameters ``(ax, [ay], mu)`` (the states
+        follow the loads through the model equations).
+    """
+    opts = options or InverseOptions()
+    S = robot.length(q)
+    y, s = check_markers(markers, s_markers, S)
+    mask = (~np.isnan(y).any(axis=1)).astype(float)
+    prob, weights, params0 = get_problem(robot, q, loads.n, s, opts)
+    w = warm_w
+    if w is None or np.shape(w) != (prob.nw,):
+        w = prob.model.solve(q, loads).w
+    x = prob.initial_x(w, prob.model.pack_params(q, loads), prob.theta_from_loads(loads, S))
+    p = prob.pack(params0, y, mask, weights, None, opts.c, 0.0, opts.marker_noise)
+    model_markers = np.asarray(prob._markers_fn(x, p)).T
+    r = ((model_markers - np.nan_to_num(y)) * mask[:, None] / opts.marker_noise).reshape(-1)
+    return r, prob.residual_jacobian(x, p)
 
 
 def fit_tol_of(opts: InverseOptions) -> float:
@@ -1024,7 +1091,7 @@ def _make_estimate(prob: InverseProblem, robot: Robot, q: Configuration, best: _
     )
     R = shape.frames(s_grid)
     f_world = np.einsum("kij,kj->ki", R[:, :, :2], f_body)
-    cov = band = None
+    cov = band = res_cov = None
     if opts.covariance and best.success:
         try:
             cov_unsorted = prob.laplace(best)
@@ -1033,6 +1100,7 @@ def _make_estimate(prob: InverseProblem, robot: Robot, q: Configuration, best: _
             perm = np.concatenate([b * prob.n + order for b in range(n_blocks)])
             cov = cov_unsorted[np.ix_(perm, perm)]
             band = profile_band(loads, cov, s_grid, opts)
+            res_cov = resultant_covariance(loads, cov, s_grid, R, opts)
         except (RuntimeError, ValueError, np.linalg.LinAlgError) as err:  # pragma: no cover
             log.warning("inverse: Laplace covariance failed: %s", err)
     # the NLP's objective is rho = (sigma / SIGMA_REF)^2 times the true one
@@ -1051,6 +1119,9 @@ def _make_estimate(prob: InverseProblem, robot: Robot, q: Configuration, best: _
         f_body_std=band,
         covariance=cov,
         markers_model=best.markers_model,
+        ipopt_status=best.status,
+        marker_noise=opts.marker_noise,
+        resultant_cov=res_cov,
         extra={
             "starts": tried,
             "chi2": chi2,
@@ -1070,6 +1141,18 @@ def profile_band(loads: GaussianLoads, cov: np.ndarray, s: np.ndarray,
     vx = np.einsum("ij,jk,ik->i", Jx, cov, Jx)
     vy = np.einsum("ij,jk,ik->i", Jy, cov, Jy)
     return np.sqrt(np.maximum(np.column_stack([vx, vy]), 0.0))
+
+
+def resultant_covariance(loads: GaussianLoads, cov: np.ndarray, s: np.ndarray, frames: np.ndarray,
+                         opts: InverseOptions) -> np.ndarray:  # fmt: skip
+    """Covariance (3, 3) (N^2) of the world-frame resultant from the parameter covariance
+    (linearised; ``frames (n, 3, 3)`` of the estimate at the profile arc lengths ``s``)."""
+    from ctcr_est.metrics import resultant_force
+
+    J = loads.profile_jacobian(s, opts.directions, with_c=opts.estimate_c)  # (n, 2, P)
+    dF = np.einsum("kij,kjp->pki", frames[:, :, :2], J)  # (P, n, 3): world profile per theta
+    G = resultant_force(s, dF).T  # (3, P)
+    return G @ cov @ G.T
 
 
 def _replace_elapsed(est: ForceEstimate, elapsed: float) -> ForceEstimate:

@@ -63,7 +63,7 @@ def test_hybrid_fits_markers_at_least_as_well_as_ddca(ddca):
         assert r.mode == "hybrid"
         assert np.isfinite(r.residual)
         if r.converged:
-            assert r.residual <= r.extra["ddca_residual"] + 1e-12
+            assert r.residual <= r.ddca_residual + 1e-12
             assert r.loads is not None and r.f_body_std is not None
         else:
             assert r.status.startswith("fallback")

@@ -285,8 +285,10 @@ def test_hybrid_and_ipopt_say_how_they_got_there(trained, data) -> None:
     i = int(np.flatnonzero(~np.isnan(data.markers[:, :, 0]).any(axis=1))[0])
     hybrid = ce.Estimator.load(path, mode="hybrid", n_loads=1)
     r = hybrid.estimate(data.markers[i], data.q[i])
-    assert r.prior in ("kept", "fallback") and np.isfinite(r.ddca_residual)
-    assert (r.prior == "kept") == r.converged
+    assert r.prior in ("kept", "weakened", "dropped", "fallback")
+    assert np.isfinite(r.ddca_residual)
+    assert (r.prior != "fallback") == r.converged
+    assert r.ipopt_status and np.isfinite(r.prior_statistic)
     ipopt = ce.Estimator(hybrid.robot, "ipopt", n_loads=1)
     r2 = ipopt.estimate(data.markers[i], data.q[i])
     assert r2.prior == "" and r2.outside_domain == ()

@@ -1,0 +1,34 @@
+"""benchmarks/modes.py runs end to end on a tiny set and reports what issue #13 asks for."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+BENCH = Path(__file__).resolve().parent.parent / "benchmarks"
+
+
+def test_modes_benchmark_reports_efficiency_coverage_and_model_selection(tmp_path, capsys):
+    sys.path.insert(0, str(BENCH))
+    try:
+        import modes
+    finally:
+        sys.path.remove(str(BENCH))
+    out = tmp_path / "modes.md"
+    args = ["--n", "2", "--peaks", "1", "--sets", "offset", "--baseline-n", "0",
+            "--data", str(tmp_path / "data"), "--out", str(out)]  # fmt: skip
+    assert modes.main(args) == 0
+    text = capsys.readouterr().out
+    assert "efficiency" in text and "+-1 sigma" in text and "F in 68/95 %" in text
+    assert "ipopt (N chosen): chosen N = 1 in" in text and "hybrid prior:" in text
+    assert "offset N=1: hybrid profile err <= 1.05 x min(DDCA, Ipopt)" in text
+    report = out.read_text()
+    assert "## Goals of issue #13" in report and "## Goals of issue #6" not in report
+    # the offset set shifts every marker by 0.5 mm
+    ds = __import__("ctcr_est").load_dataset(next((tmp_path / "data").iterdir()))
+    shifted = modes.measured_markers("offset", ds, 1)
+    dist = shifted - ds.markers
+    assert abs(float(dist.std())) > 0 and abs(float(abs(dist).max())) <= 5e-4 + 1e-12
+    import numpy as np
+
+    np.testing.assert_allclose(np.linalg.norm(dist, axis=2), 5e-4, rtol=1e-9)

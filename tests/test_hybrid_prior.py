@@ -1,0 +1,157 @@
+"""The hybrid's robust prior (issue #13): the markers' evidence keeps, weakens or drops the
+learned prior; typed diagnostics; the Laplace covariance of the resultant."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+import ctcr_est as ce
+from ctcr_est.metrics import profile_error
+from solvers.inverse import InverseOptions, marker_linearisation
+
+ROBOT = ce.load_robot("paper_2tube")
+Q = ce.Configuration((0.3, 0.9), (0.0, 0.0))
+S = ROBOT.length(Q)
+S_MARKERS = S * np.arange(1, 13) / 12
+
+
+def _markers(loads, noise=1e-4, seed=0):
+    y = ce.solve_shape(ROBOT, Q, loads).position(S_MARKERS)
+    return y + np.random.default_rng(seed).normal(0.0, noise, y.shape)
+
+
+@pytest.fixture(scope="module")
+def shipped():
+    return ce.Estimator.pretrained("paper_2tube", mode="ddca")
+
+
+class _Negated:
+    """A predictor whose profile is the negative of the real one: a prior the markers contradict."""
+
+    def __init__(self, inner):
+        self._inner = inner
+
+    def __getattr__(self, name):
+        return getattr(self._inner, name)
+
+    def __call__(self, *args, **kwargs):
+        return -self._inner(*args, **kwargs)
+
+    def with_std(self, *args, **kwargs):
+        f, std = self._inner.with_std(*args, **kwargs)
+        return -f, std
+
+
+def test_marker_linearisation_matches_finite_differences():
+    loads = ce.GaussianLoads((0.4,), (-0.2,), (0.6 * S,), (1000.0,))
+    y = _markers(loads, noise=1e-4)
+    opts = InverseOptions()
+    r, J = marker_linearisation(ROBOT, Q, loads, y, S_MARKERS, options=opts)
+    assert r.shape == (36,) and J.shape == (36, 3)
+    theta = np.array([0.4, -0.2, 0.6 * S])
+    fd = np.empty_like(J)
+    for j, h in enumerate((1e-4, 1e-4, 1e-5)):
+        up, dn = theta.copy(), theta.copy()
+        up[j] += h
+        dn[j] -= h
+        r_up = marker_linearisation(ROBOT, Q, _loads(up), y, S_MARKERS, options=opts)[0]
+        r_dn = marker_linearisation(ROBOT, Q, _loads(dn), y, S_MARKERS, options=opts)[0]
+        fd[:, j] = (r_up - r_dn) / (2 * h)
+    np.testing.assert_allclose(J, fd, rtol=2e-3, atol=1e-3 * np.abs(fd).max())
+    # a missing marker has no residual and no Jacobian row
+    y2 = y.copy()
+    y2[4] = np.nan
+    r2, J2 = marker_linearisation(ROBOT, Q, loads, y2, S_MARKERS, options=opts)
+    assert np.all(r2[12:15] == 0) and np.all(J2[12:15] == 0)
+
+
+def _loads(theta):
+    return ce.GaussianLoads((theta[0],), (theta[1],), (theta[2],), (1000.0,))
+
+
+def test_a_prior_the_markers_agree_with_is_kept(shipped):
+    loads = ce.GaussianLoads((0.5,), (0.0,), (0.55 * S,), (1000.0,))
+    y = _markers(loads, seed=1)
+    hybrid = ce.Estimator(ROBOT, "hybrid", model=shipped.model, n_loads=1)
+    r = hybrid.estimate(y, Q)
+    assert r.converged and r.prior == "kept"
+    assert r.prior_scale == hybrid.options.prior_scale_for(1)
+    assert np.isfinite(r.prior_statistic) and r.prior_statistic <= hybrid.options.prior_conflict
+    assert r.ipopt_status == "Solve_Succeeded" and r.marker_noise >= 1e-4
+    assert r.resultant_cov is not None and r.resultant_cov.shape == (3, 3)
+
+
+def test_a_contradicted_prior_is_weakened_or_dropped_and_the_markers_win(shipped, monkeypatch):
+    loads = ce.GaussianLoads((0.9,), (0.4,), (0.6 * S,), (1000.0,))
+    y = _markers(loads, seed=2)
+    f_true = loads.profile(np.linspace(0.0, S, 50))
+    robust = ce.Estimator(ROBOT, "hybrid", model=shipped.model, n_loads=1)
+    gaussian = ce.Estimator(
+        ROBOT, "hybrid", model=shipped.model,
+        options=ce.EstimatorOptions(n_loads=1, prior_conflict=1e12),
+    )  # fmt: skip
+    for est in (robust, gaussian):
+        monkeypatch.setattr(est, "_predictor", _Negated(est._predictor))
+    r = robust.estimate(y, Q)
+    r_gauss = gaussian.estimate(y, Q)
+    ipopt = ce.Estimator(ROBOT, "ipopt", n_loads=1).estimate(y, Q)
+    assert r_gauss.prior == "kept"  # the plain Gaussian prior never notices
+    assert r.prior in ("weakened", "dropped") and r.converged
+    assert r.prior_statistic > robust.options.prior_conflict
+    assert r.prior_scale > robust.options.prior_scale_for(1)
+    err = profile_error(r.f_body, f_true)
+    assert err < 0.5 * profile_error(r_gauss.f_body, f_true)
+    assert err <= 1.5 * profile_error(ipopt.f_body, f_true) + 0.02
+
+
+def test_markers_no_load_explains_inflate_the_noise_not_the_forces(shipped):
+    loads = ce.GaussianLoads((0.5,), (0.0,), (0.55 * S,), (1000.0,))
+    y = _markers(loads, seed=3)
+    hybrid = ce.Estimator(ROBOT, "hybrid", model=shipped.model, n_loads=1)
+    plain = hybrid.estimate(y, Q)
+    shifted = hybrid.estimate(y + np.array([5e-4, 0.0, 0.0]), Q)  # a registration offset
+    assert shifted.marker_noise > 1.5 * plain.marker_noise
+    assert shifted.f_body_std.mean() > 1.3 * plain.f_body_std.mean()  # the band widens
+
+
+def test_the_resultant_covariance_matches_the_spread_over_noise():
+    loads = ce.GaussianLoads((0.6,), (0.3,), (0.5 * S,), (1000.0,))
+    clean = ce.solve_shape(ROBOT, Q, loads).position(S_MARKERS)
+    est = ce.Estimator(ROBOT, "ipopt", n_loads=1)
+    rng = np.random.default_rng(5)
+    results = [est.estimate(clean + rng.normal(0.0, 1e-4, clean.shape), Q) for _ in range(30)]
+    F = np.array([r.resultant for r in results])
+    predicted = np.mean([r.resultant_cov for r in results], axis=0)
+    ratio = np.trace(np.cov(F.T)) / np.trace(predicted)
+    assert 0.5 < ratio < 2.0, ratio
+
+
+def test_diagnostics_are_saved(shipped, tmp_path):
+    import json
+
+    loads = ce.GaussianLoads((0.5,), (0.0,), (0.55 * S,), (1000.0,))
+    r = ce.Estimator(ROBOT, "hybrid", model=shipped.model, n_loads=1).estimate(_markers(loads), Q)
+    with np.load(r.save(tmp_path / "r.npz")) as z:
+        info = json.loads(str(z["info_json"]))
+        assert z["resultant_cov"].shape == (3, 3)
+    assert info["prior"] == r.prior and info["ipopt_status"] == r.ipopt_status
+    assert info["prior_scale"] == r.prior_scale and info["marker_noise"] == r.marker_noise
+
+
+def test_bad_prior_options_are_refused():
+    for kw in ({"prior_conflict": -1.0}, {"prior_drop_scale": 0.0}, {"prior_scale_min": -2.0},
+               {"prior_covariance": "magic"}):  # fmt: skip
+        with pytest.raises(ce.CtcrError, match=next(iter(kw))):
+            ce.EstimatorOptions(**kw)
+
+
+def test_hybrid_with_the_network_prior_covariance(shipped):
+    loads = ce.GaussianLoads((0.5,), (0.0,), (0.55 * S,), (1000.0,))
+    opts = dataclasses.replace(ce.EstimatorOptions(n_loads=1), prior_covariance="network")
+    r = ce.Estimator(ROBOT, "hybrid", model=shipped.model, options=opts).estimate(
+        _markers(loads), Q
+    )
+    assert r.converged and r.prior in ("kept", "weakened")
