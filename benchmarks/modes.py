@@ -1,11 +1,20 @@
 """Estimator modes side by side: DDCA, hybrid (DDCA -> Ipopt), Ipopt and the least-squares baseline.
 
-Held-out data: seed scenario 2 (beta = 0, 0 <= alpha_i < pi/2) with N = 1, 2, 3 Gaussian loads
-and 0.1 mm marker noise, ``--n`` samples per N (default 70, 210 in all), seeds ``--seed + N - 1``
-(default 2601..2603; the shipped model was trained on 2101..2103 and tested on 2201..2203).
-The model is ``Estimator.pretrained("paper_2tube")``; hybrid and ipopt are given the true N; the
-baseline (``solvers.baseline.estimate_baseline``, the seed paper's reference [6]) runs on the
-first ``--baseline-n`` samples per N because it is slow.
+Held-out data sets (``--sets``, default all three), each with N = 1, 2, 3 Gaussian loads and
+0.1 mm marker noise, ``--n`` samples per N (default 70):
+
+* ``d1``: seed scenario 2 (beta = 0, 0 <= alpha_i < pi/2, loads along d1), seeds ``--seed + N -
+  1`` (default 2601..2603);
+* ``d1d2``: the same with loads in any body direction (``directions = "d1d2"``), seeds
+  2611..2613;
+* ``offset``: the ``d1`` samples with every marker shifted by 0.5 mm in one random direction
+  per sample (a registration error the model cannot represent).
+
+The model is ``Estimator.pretrained("paper_2tube")`` (trained on the workspace scenario, seeds
+12/13; calibrated on 1012). Hybrid and ipopt are given the true N; the ``(N chosen)`` rows are
+not (hybrid: N from the DDCA profile's BIC; ipopt: BIC over 1..3). The baseline
+(``solvers.baseline.estimate_baseline``, the seed paper's reference [6]) runs on the first
+``--baseline-n`` samples per N of the ``d1`` set because it is slow.
 
 Per mode and N: profile error (the paper's "RMSE", mean over samples of |f - f_true|, world
 frame, N/m; mean and p95 over samples; also the body-frame mean), resultant-force error
@@ -17,9 +26,16 @@ path, at a configuration seen before (the frames are cached per q) and, separate
 one. Hybrid and ipopt are timed after one untimed warm-up solve per N (which builds and caches
 the NLP). The "truth" row's residual is that of the true shape: the noise level.
 
-Figures, never pass/fail: the goals of issue #6 are printed beside them.
+Also per mode: the efficiency (median over samples of the resultant error divided by the markers'
+Cramer-Rao RMS bound at the truth, ``solvers.inverse.marker_information``), the Laplace band's
+coverage (profile points whose truth is inside +-1 / +-2 sigma) and the resultant covariance's
+(resultants inside its 68.3 / 95.4 % ellipsoid), and for the hybrid how it used the prior.
 
-Run: ``python benchmarks/modes.py [--n 70] [--baseline-n 10] [--out modes.md]``. One BLAS thread.
+Figures, never pass/fail: the goals of issues #6 (d1 set) and #13 are printed beside them.
+
+Run: ``python benchmarks/modes.py [--sets d1,d1d2,offset] [--n 70] [--baseline-n 10]
+[--out modes.md]``; the sets can run in separate processes (``--data`` shares the samples).
+One BLAS thread.
 """
 
 from __future__ import annotations
