@@ -45,6 +45,7 @@ import math  # noqa: E402
 import platform  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
+from collections import Counter  # noqa: E402
 from pathlib import Path  # noqa: E402
 from typing import Any  # noqa: E402
 
@@ -75,6 +76,7 @@ def new_record() -> dict[str, list[Any]]:
         "status",
         "cover1",
         "cover2",
+        "prior",
     )
     return {k: [] for k in keys}
 
@@ -171,6 +173,8 @@ def run_n(N: int, ds: ce.Dataset, est: ce.Estimator, old: ce.Estimator | None,
                 continue
             add(recs[name], i, r.f_world, r.f_body, s, truth, r.residual,
                 time.perf_counter() - t0, not r.converged, r.status)  # fmt: skip
+            if r.prior:
+                recs[name]["prior"].append(r.prior)
             if r.f_body_std is not None:  # the Laplace band (issue #13 checks its coverage)
                 err = np.abs(r.f_body - ds.f_body[i])
                 recs[name]["cover1"].append(float(np.mean(err <= r.f_body_std)))
@@ -311,6 +315,10 @@ def report(all_res: dict[int, dict[str, Any]], header: list[str]) -> str:
                     f"of the profile points, +-2 sigma {100 * np.mean(r['cover2']):.1f} % "
                     f"({len(r['cover1'])} samples with a band)."
                 )
+            if r.get("prior"):
+                counts = Counter(r["prior"])
+                md.append(f"{name} prior (N = {N}): "
+                          + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())) + ".")  # fmt: skip
         smp = res["samples"]
         if smp["cover1"]:
             md.append(

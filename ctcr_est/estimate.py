@@ -59,14 +59,15 @@ class ForceEstimate:
     prior : str
         How the hybrid mode used the learned estimate: ``"kept"`` (the MAP estimate with the
         DDCA prior at its default weight), ``"weakened"`` (the markers' evidence contradicted
-        the prior: its covariance was scaled up by ``prior_scale``), ``"dropped"`` (the prior
+        the prior in some directions: its covariance was scaled up there), ``"dropped"`` (the prior
         was contradicted outright: a prior-free fit), ``"fallback"`` (Ipopt failed or fitted
         worse: the DDCA estimate is returned, ``converged`` False); ``""`` for other modes.
     prior_scale : float
-        Factor on the hybrid prior's covariance that was used (inf when dropped; NaN for other
-        modes).
+        Largest factor on the hybrid prior's covariance over its directions (the default
+        ``EstimatorOptions.prior_scale`` when kept, inf when dropped; NaN for other modes).
     prior_statistic : float
-        The likelihood-ratio statistic of the prior check (hybrid; NaN otherwise).
+        The largest likelihood-ratio statistic of the prior check over the prior's directions
+        (hybrid; NaN otherwise).
     marker_noise : float
         Marker noise sigma (m) the optimisation weighted the markers with: the stated one, or
         in the hybrid mode larger when the markers' evidence shows a misfit no load explains
@@ -81,7 +82,8 @@ class ForceEstimate:
     uncertainty : str
         Where ``f_body_std`` comes from: ``"network"`` (the learned model's uncertainty head, per
         sample), ``"validation"`` (the checkpoint's validation residual spread, the same for
-        every sample), ``"laplace"`` (the optimisation's Laplace band) or ``""`` (none).
+        every sample), ``"laplace"`` (the optimisation's Laplace band), ``"fused"`` (the hybrid:
+        the Laplace band and the learned sigma combined, see ``Estimator._fuse``) or ``""``.
     extra : dict
         Method-specific diagnostics.
     """

@@ -14,7 +14,9 @@
   *weakened* (its covariance scaled up) or *dropped* (a prior-free fit from the DDCA start and
   from the cold start, the lower misfit kept), and a misfit no load can explain (a registration
   offset) inflates the marker noise instead of turning into forces. A start that does not fit
-  the markers gets a second, cold start (the lower posterior objective wins). If Ipopt fails or
+  the markers gets a second, cold start (the lower posterior objective wins). With the prior
+  kept, the returned profile combines the MAP mixture's and the learned one point by point by
+  their precisions (:meth:`Estimator._fuse`). If Ipopt fails or
   ends with a larger marker residual than the DDCA mixture, the DDCA estimate is returned with
   ``converged=False`` and the status says why. See ``docs/hybrid.md``.
 * ``mode="ipopt"`` — the optimisation alone with its cold-start strategy (no checkpoint).
@@ -49,6 +51,7 @@ Every result says, as typed fields of :class:`ForceEstimate`, which path produce
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 import math
 import os
@@ -101,12 +104,10 @@ class EstimatorOptions:
     prior_scale : float or tuple of float
         Multiplies the prior covariance of the hybrid mode (1 = as learned; larger = weaker);
         a tuple gives one factor per number of loads N (entry N - 1; the last one for larger N).
-        Default ``(16, 4, 8)``: chosen on validation sets (scenario 2, 0.1 mm noise, seeds
-        2801..2803, 200 samples per N; not the benchmark's data) among 0.25..1000 by the hybrid's
-        mean resultant-force error (0.51x / 0.87x / 0.87x the DDCA's there, against 0.57x /
-        0.91x / 0.91x with 1 and the old floor). With N = 1 the markers carry more information
-        on the resultant than the network (their Cramer-Rao bound is half the DDCA's error), so
-        a weaker prior wins.
+        It is the default weight the markers' evidence may weaken further (see
+        ``docs/hybrid.md``). Default ``(16, 4, 8)``, chosen on validation sets (scenario 2,
+        0.1 mm noise, seeds 2801..2803): with one load the markers carry more information on
+        the resultant than the network, so a weaker prior wins.
     prior_amplitude_std, prior_mu_std : float
         Widest the hybrid prior may be: amplitudes within this many N/m, peak locations within
         this many m of the DDCA mixture (a floor on the prior precision, so overlapping
@@ -118,14 +119,19 @@ class EstimatorOptions:
         head's sigma of the frame with the validation residuals' correlation (``"network"``;
         models without a head use the other), or the checkpoint's validation residual second
         moment, the same for every frame.
+    hybrid_fusion : bool
+        Combine the hybrid's MAP profile with the learned one point by point by their
+        precisions (:meth:`Estimator._fuse`; only when the prior was kept); False returns the
+        MAP mixture's profile.
     prior_scale_min : float, optional
         Smallest prior covariance factor the markers' evidence may choose (a prior stronger
         than ``prior_scale`` when the markers' innovations are small); None: never below
         ``prior_scale``.
     prior_conflict : float
-        Likelihood-ratio statistic above which the markers' evidence weakens the prior (see
-        :meth:`Estimator._prior_weight`); default 6.63, the 99 % point of chi^2 with one degree
-        of freedom (a correct prior is weakened in about 1 % of frames).
+        Significance level of the test that weakens the prior (see
+        :meth:`Estimator._prior_weight`): a correct prior is weakened in about this fraction of
+        frames (Bonferroni over the prior's directions: each direction's likelihood ratio is
+        compared with the chi^2(1) point at ``prior_conflict / p``). Default 0.01.
     prior_drop_scale : float
         Prior covariance factor at which the prior counts as contradicted: the evidence still
         rising there drops it (a prior-free fit from the DDCA start and from the cold start,
@@ -148,8 +154,9 @@ class EstimatorOptions:
     prior_amplitude_std: float = 3.0
     prior_mu_std: float = 0.05
     prior_covariance: str = "validation"
+    hybrid_fusion: bool = True
     prior_scale_min: float | None = None
-    prior_conflict: float = 6.63
+    prior_conflict: float = 0.01
     prior_drop_scale: float = 1e4
     c: float = 1000.0
     ddca_frames: str = "unloaded"
@@ -168,7 +175,7 @@ class EstimatorOptions:
                 f"cascade must be an index, 'deepest' or 'best_fit', got {self.cascade!r}"
             )
         for name in ("marker_noise", "c", "prior_amplitude_std", "prior_mu_std",
-                     "prior_conflict", "prior_drop_scale"):  # fmt: skip
+                     "prior_drop_scale"):  # fmt: skip
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ConfigurationError(f"{name} must be > 0, got {v!r}")
@@ -188,6 +195,14 @@ class EstimatorOptions:
         if not isinstance(self.max_missing, int) or self.max_missing < 0:
             raise ConfigurationError(
                 f"max_missing must be an integer >= 0, got {self.max_missing!r}"
+            )
+        if not (isinstance(self.prior_conflict, (int, float)) and 0.0 <= self.prior_conflict < 1.0):
+            raise ConfigurationError(
+                f"prior_conflict must be a significance level in [0, 1), got {self.prior_conflict!r}"
+            )
+        if not isinstance(self.hybrid_fusion, bool):
+            raise ConfigurationError(
+                f"hybrid_fusion must be True or False, got {self.hybrid_fusion!r}"
             )
         if self.prior_covariance not in ("network", "validation"):
             raise ConfigurationError(
@@ -702,8 +717,12 @@ class Estimator:
                 elapsed_s=time.perf_counter() - start,
                 uncertainty="laplace" if est.f_body_std is not None else "",
             )
+        # explicit arc lengths equal to the default layout keep its cached and tabulated path
+        default = s_markers is None or bool(
+            np.allclose(s, st.default_arc_lengths(len(s)), rtol=0.0, atol=1e-12)
+        )
         ddca, fit = self._ddca(y, st, s, start, need_fit=self.mode == "hybrid",
-                               default_layout=s_markers is None)  # fmt: skip
+                               default_layout=default)  # fmt: skip
         if self.mode == "ddca":
             return ddca
         return self._hybrid(ddca, fit, y, st.q, s, start)
@@ -1026,22 +1045,24 @@ class Estimator:
         return mean, 0.5 * (cov + cov.T)
 
     def _prior_weight(self, fit: _MixtureFit, cov: np.ndarray, y: np.ndarray, q: Configuration,
-                      s: np.ndarray) -> tuple[str, float, float, float]:  # fmt: skip
-        """``(path, prior scale k, noise scale tau, statistic)``: how the markers' evidence
-        weighs the prior and themselves.
+                      s: np.ndarray) -> tuple[str, np.ndarray | None, float, float, float]:  # fmt: skip
+        """``(path, prior covariance or None, largest scale, noise scale tau, statistic)``: how
+        the markers' evidence weighs the prior, direction by direction, and themselves.
 
-        Linearised at the DDCA mixture ``theta_0``, the markers are ``y ~ N(p(theta_0),
-        sigma^2 (tau I + k B B^T))`` under the prior ``N(theta_0, k Sigma_0)``, with ``B = J
-        chol(Sigma_0)`` (``J``: Jacobian of the markers in units of the stated noise sigma).
-        With the SVD ``B = U S V^T``, ``z = U^T r`` and ``lambda = S^2``, the log evidence is
-        ``-1/2 [sum(z^2 / (tau + k lambda) + log(tau + k lambda)) + |r_perp|^2 / tau +
-        (n - p) log tau]``, ``r_perp`` the residual no load change can explain (a registration
-        offset, a load shape the mixture lacks). It is maximised over ``tau >= 1`` (markers
-        never better than stated) and ``k`` in ``[prior_scale_min, prior_drop_scale]``. A
-        ``k*`` above the default ``k_0 = prior_scale`` whose likelihood ratio ``2 (log ev(k*) -
-        log ev(k_0))`` (``tau`` re-maximised for each) exceeds ``prior_conflict`` weakens the
-        prior to ``k*``, or drops it when ``k*`` reaches ``prior_drop_scale``; otherwise the
-        prior is kept. ``tau`` > 1 inflates the marker noise of the fit (and its band).
+        Linearised at the DDCA mixture ``theta_0``, with ``B = J chol(Sigma_0)`` (``J``: the
+        markers' Jacobian in units of the stated noise sigma) and the eigenvectors ``v_i`` of
+        ``B^T B`` (eigenvalues ``lambda_i``, ``z_i = (B v_i)^T r / sqrt(lambda_i)``), the prior
+        ``N(theta_0, L V diag(k) V^T L^T)`` makes the markers ``N(p(theta_0), sigma^2 (tau I +
+        B V diag(k) V^T B^T))``. Their log evidence separates: ``-1/2 [sum_i z_i^2 / (tau + k_i
+        lambda_i) + log(tau + k_i lambda_i) + |r_perp|^2 / tau + (n - p) log tau]``, ``r_perp``
+        the residual no load change can explain (a registration offset, a load shape the
+        mixture lacks). Each ``k_i`` has its optimum ``(z_i^2 - tau) / lambda_i`` (within
+        ``[prior_scale_min, prior_drop_scale]``), ``tau >= 1`` is then maximised on a grid. A
+        direction whose likelihood ratio against the default ``k_0 = prior_scale`` exceeds
+        the chi^2(1) point at ``prior_conflict / p`` (``p`` seen directions) is weakened to its
+        ``k_i``; the others keep ``k_0``, so directions the markers cannot see (overlapping
+        loads) keep the learned prior. "dropped": every seen direction at ``prior_drop_scale``. ``tau`` > 1 inflates the marker noise of the fit (and
+        its band). The statistic returned is the largest direction's.
         """
         from solvers.inverse import marker_linearisation
 
@@ -1057,35 +1078,45 @@ class Estimator:
             L = np.linalg.cholesky(cov)
         except np.linalg.LinAlgError:  # pragma: no cover - the floor keeps it positive definite
             L = np.linalg.cholesky(cov + 1e-12 * np.trace(cov) * np.eye(len(cov)))
-        U, sv, _ = np.linalg.svd(J @ L, full_matrices=False)
-        z = U.T @ r
-        z2, lam = z**2, sv**2
-        perp2 = max(float(r @ r - z @ z), 0.0)
-        n_perp = max(r.size - z.size, 0)
-        scales = np.unique(np.append(np.geomspace(k_lo, k_max, 49), k0))
-        if k_max <= k_lo:
-            scales = np.array([k0])
-        taus = np.geomspace(1.0, 1e4, 41)
-        kl = scales[:, None, None] * lam[None, None, :]  # (k, 1, p)
-        den = taus[None, :, None] + kl  # (k, tau, p)
-        log_ev = -0.5 * (
-            np.sum(z2 / den + np.log(den), axis=2)
-            + perp2 / taus[None, :]
-            + n_perp * np.log(taus)[None, :]
+        B = J @ L
+        lam, V = np.linalg.eigh(B.T @ B)
+        lam = np.clip(lam, 0.0, None)
+        seen = lam > 1e-12 * max(float(lam.max()), 1e-300)
+        z = np.zeros_like(lam)
+        z[seen] = (B @ V[:, seen]).T @ r / np.sqrt(lam[seen])
+        z2 = z**2
+        perp2 = max(float(r @ r - z2.sum()), 0.0)
+        n_perp = max(r.size - int(seen.sum()), 0)
+
+        def log_ev_i(k: np.ndarray, tau: np.ndarray) -> np.ndarray:
+            den = tau + k * lam
+            return -0.5 * (z2 / den + np.log(den))
+
+        taus = np.geomspace(1.0, 1e4, 41)[:, None]  # (t, 1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            k_opt = np.where(seen, (z2 - taus) / np.where(seen, lam, 1.0), k0)
+        k_opt = np.clip(k_opt, k_lo, k_max)
+        total = np.sum(np.where(seen, log_ev_i(k_opt, taus), 0.0), axis=1)
+        total -= 0.5 * (perp2 / taus[:, 0] + n_perp * np.log(taus[:, 0]))
+        j = int(np.argmax(total))
+        tau, k_best = float(taus[j, 0]), k_opt[j]
+        stat = np.where(
+            seen, 2.0 * (log_ev_i(k_best, tau) - log_ev_i(np.full_like(lam, k0), tau)), 0.0
         )
-        best_tau = np.argmax(log_ev, axis=1)  # per k
-        profile = log_ev[np.arange(len(scales)), best_tau]
-        j0 = int(np.searchsorted(scales, k0))
-        i = int(np.argmax(profile))
-        stat = float(2.0 * (profile[i] - profile[j0]))
-        tau = float(taus[best_tau[i]])
-        if i <= j0:  # the markers ask for no weaker prior than the default
-            return "kept", float(scales[i]), tau, stat
-        if stat <= o.prior_conflict:
-            return "kept", k0, float(taus[best_tau[j0]]), stat
-        if i == len(scales) - 1:
-            return "dropped", float("inf"), tau, stat
-        return "weakened", float(scales[i]), tau, stat
+        limit = _conflict_limit(o.prior_conflict, max(int(seen.sum()), 1))
+        weaken = seen & (k_best > k0) & (stat > limit)
+        k = np.where(weaken, k_best, np.where(k_best < k0, k_best, k0))
+        statistic = float(stat.max()) if stat.size else 0.0
+        if weaken.any() and np.all(k[seen] >= k_max * (1 - 1e-9)):
+            return "dropped", None, float("inf"), tau, statistic
+        cov_k = (L @ V) @ np.diag(k) @ (L @ V).T
+        return (
+            ("weakened" if weaken.any() else "kept"),
+            0.5 * (cov_k + cov_k.T),
+            float(k.max()),
+            tau,
+            statistic,
+        )
 
     def _hybrid(self, ddca: ForceEstimate, fit: _MixtureFit | None, y: np.ndarray,
                 q: Configuration, s: np.ndarray, start: float) -> ForceEstimate:  # fmt: skip
@@ -1101,8 +1132,8 @@ class Estimator:
         o, opts = self.options, self.inverse_options
         mean, cov1 = self._prior(fit.loads, ddca.s, opts.directions, self._prior_profile_cov(ddca))
         try:
-            path, scale, tau, stat = self._prior_weight(fit, cov1, y, q, s)
-            prior = None if path == "dropped" else (mean, scale * cov1)
+            path, cov, scale, tau, stat = self._prior_weight(fit, cov1, y, q, s)
+            prior = None if cov is None else (mean, cov)
             if tau > 1.0:  # markers the model cannot explain count for less (and widen the band)
                 opts = dataclasses.replace(opts, marker_noise=opts.marker_noise * math.sqrt(tau))
 
@@ -1133,6 +1164,14 @@ class Estimator:
                 tried += 1
                 if est2.extra.get("ipopt_success") and est2.residual < est.residual:
                     est = est2
+            if path != "kept" and self._at_amplitude_bound(est):
+                # opposing loads at the amplitude bound cancelling each other: markers that
+                # cannot separate the loads misled the linearised evidence; the learned prior
+                # at its default weight decides instead
+                path, scale = "kept", o.prior_scale_for(fit.loads.n)
+                prior = (mean, scale * cov1)
+                est = solve(fit.loads, fit.w, fit.loads.n)
+                tried += 1
         except CtcrError as err:
             return dataclasses.replace(
                 ddca, mode="hybrid", converged=False, prior="fallback",
@@ -1154,6 +1193,9 @@ class Estimator:
             )  # fmt: skip
         extra = dict(est.extra)
         extra["starts_hybrid"] = tried
+        fields: dict[str, Any] = {"uncertainty": "laplace" if est.f_body_std is not None else ""}
+        if o.hybrid_fusion and path == "kept" and est.f_body_std is not None:
+            fields.update(self._fuse(ddca, est, fit))
         return dataclasses.replace(
             est,
             mode="hybrid",
@@ -1162,9 +1204,54 @@ class Estimator:
             extra=extra,
             prior=path,
             outside_domain=ddca.outside_domain,
-            uncertainty="laplace" if est.f_body_std is not None else "",
             **diag,
+            **fields,
         )
+
+    def _fuse(self, ddca: ForceEstimate, est: ForceEstimate, fit: _MixtureFit) -> dict[str, Any]:
+        """The MAP profile and the learned one combined point by point by their precisions.
+
+        Only for a prior the markers' evidence kept (a contradicted learned estimate is not
+        mixed back in: even a small weight of a wrong profile costs more than it brings). The
+        two are estimates of the same profile with their own uncertainty: the Laplace band
+        ``sigma_h`` of the MAP mixture and the learned sigma ``sigma_d`` (the uncertainty head,
+        or the validation spread). ``f = f_h + w (f_d - f_h)`` with ``w = sigma_h^2 /
+        (sigma_d^2 + sigma_h^2)``: where the markers pin the mixture down the MAP counts, where
+        the mixture cannot represent the profile (other contact widths, overlapping loads) or
+        the markers say little, the learned profile does. The MAP already holds the learned prior, so the
+        two are positively correlated; the band is the conservative ``w sigma_d + (1 - w)
+        sigma_h`` (their errors fully correlated). ``loads``, ``residual`` and
+        ``resultant_cov`` stay those of the MAP mixture.
+        """
+        if ddca.f_body_std is None:
+            return {}
+        var_d = ddca.f_body_std**2
+        var_h = np.maximum(est.f_body_std**2, 1e-18)
+        w = var_h / (var_d + var_h)
+        delta = w * (ddca.f_body - est.f_body)
+        band = w * np.sqrt(var_d) + (1.0 - w) * est.f_body_std
+        # the difference goes to the world frame with the DDCA mixture's frames (the MAP
+        # shape's differ from them by the small change of the deflection: second order)
+        f_world = est.f_world + np.einsum("kij,kj->ki", fit.frames[:, :, :2], delta)
+        return {"f_body": est.f_body + delta, "f_world": f_world, "f_body_std": band,
+                "uncertainty": "fused"}  # fmt: skip
+
+    def _at_amplitude_bound(self, est: ForceEstimate) -> bool:
+        """Whether an amplitude of ``est``'s mixture sits at ``InverseOptions.amplitude_max``."""
+        if est.loads is None:
+            return False
+        amps = np.abs(np.concatenate([est.loads.ax, est.loads.ay]))
+        return bool(np.any(amps >= 0.99 * self.inverse_options.amplitude_max))
+
+
+@functools.lru_cache(maxsize=64)
+def _conflict_limit(level: float, n_directions: int) -> float:
+    """The chi^2(1) point at ``level / n_directions`` (Bonferroni); inf for level 0."""
+    if level <= 0:
+        return math.inf
+    from scipy.stats import chi2
+
+    return float(chi2.isf(level / n_directions, 1))
 
 
 def _posterior_better(a: ForceEstimate, b: ForceEstimate) -> bool:

@@ -7,6 +7,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+from scipy.stats import chi2
 
 import ctcr_est as ce
 from ctcr_est.metrics import profile_error
@@ -79,7 +80,7 @@ def test_a_prior_the_markers_agree_with_is_kept(shipped):
     r = hybrid.estimate(y, Q)
     assert r.converged and r.prior == "kept"
     assert r.prior_scale == hybrid.options.prior_scale_for(1)
-    assert np.isfinite(r.prior_statistic) and r.prior_statistic <= hybrid.options.prior_conflict
+    assert np.isfinite(r.prior_statistic) and r.prior_statistic <= chi2.isf(0.01 / 3, 1)
     assert r.ipopt_status == "Solve_Succeeded" and r.marker_noise >= 1e-4
     assert r.resultant_cov is not None and r.resultant_cov.shape == (3, 3)
 
@@ -91,7 +92,7 @@ def test_a_contradicted_prior_is_weakened_or_dropped_and_the_markers_win(shipped
     robust = ce.Estimator(ROBOT, "hybrid", model=shipped.model, n_loads=1)
     gaussian = ce.Estimator(
         ROBOT, "hybrid", model=shipped.model,
-        options=ce.EstimatorOptions(n_loads=1, prior_conflict=1e12),
+        options=ce.EstimatorOptions(n_loads=1, prior_conflict=0.0),
     )  # fmt: skip
     for est in (robust, gaussian):
         monkeypatch.setattr(est, "_predictor", _Negated(est._predictor))
@@ -100,7 +101,7 @@ def test_a_contradicted_prior_is_weakened_or_dropped_and_the_markers_win(shipped
     ipopt = ce.Estimator(ROBOT, "ipopt", n_loads=1).estimate(y, Q)
     assert r_gauss.prior == "kept"  # the plain Gaussian prior never notices
     assert r.prior in ("weakened", "dropped") and r.converged
-    assert r.prior_statistic > robust.options.prior_conflict
+    assert r.prior_statistic > chi2.isf(0.01 / 3, 1)
     assert r.prior_scale > robust.options.prior_scale_for(1)
     err = profile_error(r.f_body, f_true)
     assert err < 0.5 * profile_error(r_gauss.f_body, f_true)
@@ -142,7 +143,7 @@ def test_diagnostics_are_saved(shipped, tmp_path):
 
 
 def test_bad_prior_options_are_refused():
-    for kw in ({"prior_conflict": -1.0}, {"prior_drop_scale": 0.0}, {"prior_scale_min": -2.0},
+    for kw in ({"prior_conflict": -1.0}, {"prior_conflict": 1.5}, {"prior_drop_scale": 0.0}, {"prior_scale_min": -2.0},
                {"prior_covariance": "magic"}):  # fmt: skip
         with pytest.raises(ce.CtcrError, match=next(iter(kw))):
             ce.EstimatorOptions(**kw)
@@ -155,3 +156,64 @@ def test_hybrid_with_the_network_prior_covariance(shipped):
         _markers(loads), Q
     )
     assert r.converged and r.prior in ("kept", "weakened")
+
+
+def test_fusion_combines_the_map_and_the_learned_profile_by_precision(shipped):
+    # a contact wider than the mixture's c: neither the MAP mixture nor the network is exact
+    loads = ce.GaussianLoads((0.6,), (0.2,), (0.5 * S,), (400.0,))
+    y = _markers(loads, seed=4)
+    fused = ce.Estimator(ROBOT, "hybrid", model=shipped.model, n_loads=1).estimate(y, Q)
+    opts = ce.EstimatorOptions(n_loads=1, hybrid_fusion=False)
+    plain = ce.Estimator(ROBOT, "hybrid", model=shipped.model, options=opts).estimate(y, Q)
+    learned = shipped.estimate(y, Q)
+    assert plain.prior == fused.prior == "kept"
+    assert plain.uncertainty == "laplace" and fused.uncertainty == "fused"
+    np.testing.assert_allclose(plain.f_body, plain.loads.profile(plain.s), atol=1e-12)
+    var_h, var_d = plain.f_body_std**2, learned.f_body_std**2
+    w = var_h / (var_h + var_d)
+    np.testing.assert_allclose(fused.f_body, plain.f_body + w * (learned.f_body - plain.f_body),
+                               rtol=1e-9, atol=1e-12)  # fmt: skip
+    lo = np.minimum(plain.f_body_std, learned.f_body_std)
+    hi = np.maximum(plain.f_body_std, learned.f_body_std)
+    assert np.all(fused.f_body_std >= lo - 1e-15) and np.all(fused.f_body_std <= hi + 1e-15)
+    assert fused.loads == plain.loads and fused.residual == plain.residual
+    # the world profile carries the same change, rotated into the robot's frames
+    np.testing.assert_allclose(np.linalg.norm(fused.f_world, axis=1),
+                               np.linalg.norm(fused.f_body, axis=1), rtol=1e-3, atol=1e-6)  # fmt: skip
+
+
+def test_a_weakened_fit_at_the_amplitude_bound_falls_back_to_the_default_prior(
+    shipped, monkeypatch
+):
+    loads = ce.GaussianLoads((0.5,), (0.0,), (0.55 * S,), (1000.0,))
+    y = _markers(loads, seed=6)
+    hybrid = ce.Estimator(ROBOT, "hybrid", model=shipped.model, n_loads=1)
+    real = hybrid._prior_weight
+
+    def weakened(fit, cov, *args):
+        path, cov_k, scale, tau, stat = real(fit, cov, *args)
+        return "weakened", 50.0 * cov, 50.0 * scale, tau, 99.0
+
+    calls = []
+    monkeypatch.setattr(hybrid, "_prior_weight", weakened)
+    monkeypatch.setattr(hybrid, "_at_amplitude_bound", lambda est: calls.append(est) or True)
+    r = hybrid.estimate(y, Q)
+    assert len(calls) == 1 and r.extra["starts_hybrid"] == 2
+    assert r.prior == "kept" and r.prior_scale == hybrid.options.prior_scale_for(1)
+    assert r.uncertainty == "fused"
+
+
+def test_explicit_default_arc_lengths_use_the_kinematics_table(shipped, monkeypatch):
+    kin = shipped.model.kinematics
+
+    def no_solve(*args, **kwargs):
+        raise AssertionError("the unloaded shape was solved although the table covers q")
+
+    q = ce.Configuration((0.41, 1.23), (0.0, 0.0))
+    assert shipped.model.kinematics_table.covers(q)
+    y = ce.solve_shape(ROBOT, q, None).position(S_MARKERS)
+    monkeypatch.setattr(kin, "shape", no_solve)
+    est = ce.Estimator(ROBOT, "ddca", model=shipped.model)
+    a = est.estimate(y, q, s_markers=S_MARKERS)
+    b = est.estimate(y, q)
+    np.testing.assert_array_equal(a.f_body, b.f_body)
