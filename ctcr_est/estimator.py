@@ -1105,6 +1105,7 @@ class Estimator:
         )
         limit = _conflict_limit(o.prior_conflict, max(int(seen.sum()), 1))
         weaken = seen & (k_best > k0) & (stat > limit)
+
         k = np.where(weaken, k_best, np.where(k_best < k0, k_best, k0))
         statistic = float(stat.max()) if stat.size else 0.0
         if weaken.any() and np.all(k[seen] >= k_max * (1 - 1e-9)):
@@ -1121,7 +1122,7 @@ class Estimator:
     def _hybrid(self, ddca: ForceEstimate, fit: _MixtureFit | None, y: np.ndarray,
                 q: Configuration, s: np.ndarray, start: float) -> ForceEstimate:  # fmt: skip
         """The hybrid refinement of ``ddca`` (see the class docstring and ``docs/estimator.md``)."""
-        from solvers.inverse import estimate_loads
+        from solvers.inverse import estimate_loads, fit_tol_of
 
         if fit is None:
             return dataclasses.replace(
@@ -1164,10 +1165,14 @@ class Estimator:
                 tried += 1
                 if est2.extra.get("ipopt_success") and est2.residual < est.residual:
                     est = est2
-            if path != "kept" and self._at_amplitude_bound(est):
-                # opposing loads at the amplitude bound cancelling each other: markers that
-                # cannot separate the loads misled the linearised evidence; the learned prior
-                # at its default weight decides instead
+            if path != "kept" and (
+                self._at_amplitude_bound(est) or est.residual > fit_tol_of(self.inverse_options)
+            ):
+                # the linearised evidence misled: the fit with the prior weakened or dropped
+                # still misses the markers at their stated noise (the misfit is the model's,
+                # e.g. a registration offset, not the prior's), or it put opposing loads at the
+                # amplitude bound (markers that cannot separate the loads); the learned prior at
+                # its default weight decides instead
                 path, scale = "kept", o.prior_scale_for(fit.loads.n)
                 prior = (mean, scale * cov1)
                 est = solve(fit.loads, fit.w, fit.loads.n)

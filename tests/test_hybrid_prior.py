@@ -115,6 +115,7 @@ def test_markers_no_load_explains_inflate_the_noise_not_the_forces(shipped):
     plain = hybrid.estimate(y, Q)
     shifted = hybrid.estimate(y + np.array([5e-4, 0.0, 0.0]), Q)  # a registration offset
     assert shifted.marker_noise > 1.5 * plain.marker_noise
+    assert shifted.prior == "kept" and shifted.uncertainty == "fused"  # the prior is not blamed
     assert shifted.f_body_std.mean() > 1.3 * plain.f_body_std.mean()  # the band widens
 
 
