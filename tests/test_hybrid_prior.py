@@ -218,3 +218,22 @@ def test_explicit_default_arc_lengths_use_the_kinematics_table(shipped, monkeypa
     a = est.estimate(y, q, s_markers=S_MARKERS)
     b = est.estimate(y, q)
     np.testing.assert_array_equal(a.f_body, b.f_body)
+
+
+def test_a_weakened_fit_that_misses_the_markers_keeps_the_default_prior(shipped, monkeypatch):
+    loads = ce.GaussianLoads((0.5,), (0.0,), (0.55 * S,), (1000.0,))
+    y = _markers(loads, seed=7)
+    hybrid = ce.Estimator(ROBOT, "hybrid", model=shipped.model, n_loads=1)
+    real = hybrid._prior_weight
+
+    def weakened(fit, cov, *args):
+        path, cov_k, scale, tau, stat = real(fit, cov, *args)
+        return "weakened", 50.0 * cov, 50.0 * scale, 1.0, 99.0  # tau 1: the stated noise
+
+    monkeypatch.setattr(hybrid, "_prior_weight", weakened)
+    fitting = hybrid.estimate(y, Q)  # the weakened fit explains the markers: it stays
+    assert fitting.prior == "weakened" and fitting.extra["starts_hybrid"] == 1
+    assert fitting.uncertainty == "laplace"  # a contradicted learned profile is not mixed in
+    offset = hybrid.estimate(y + np.array([0.0, 6e-4, 0.0]), Q)  # no load explains a shift
+    assert offset.prior == "kept" and offset.extra["starts_hybrid"] >= 2
+    assert offset.uncertainty == "fused"
