@@ -1121,7 +1121,7 @@ class Estimator:
 
     def _hybrid(self, ddca: ForceEstimate, fit: _MixtureFit | None, y: np.ndarray,
                 q: Configuration, s: np.ndarray, start: float) -> ForceEstimate:  # fmt: skip
-        """The hybrid refinement of ``ddca`` (see the class docstring and ``docs/estimator.md``)."""
+        """The hybrid refinement of ``ddca`` (see the module docstring and ``docs/hybrid.md``)."""
         from solvers.inverse import estimate_loads, fit_tol_of
 
         if fit is None:
