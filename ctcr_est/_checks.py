@@ -112,3 +112,42 @@ def check_markers(markers: Any, s_markers: Any, S: float) -> tuple[np.ndarray, n
         k = int(np.flatnonzero(np.isinf(y).any(axis=1))[0])
         raise MeasurementError(f"markers[{k}] = {y[k].tolist()} is not finite")
     return y, s
+
+
+def check_marker_reach(markers: np.ndarray, S: float, name: str = "markers") -> None:
+    """Refuse markers the robot cannot reach, naming the likely unit.
+
+    A marker on a robot of length ``S`` lies at most ``S`` from the base; farther than ``1.2 S
+    + 10 mm`` (room for a registration error) is a unit or frame problem, found before any
+    solve. If the positions fit the robot once read as millimetres or centimetres, the error
+    says so.
+
+    Parameters
+    ----------
+    markers : ndarray, shape (K, 3) or (T, K, 3)
+        Positions (m); NaN rows are ignored.
+    S : float
+        Robot length (m) at the configuration.
+
+    Raises
+    ------
+    MeasurementError
+    """
+    dist = np.linalg.norm(markers, axis=-1)
+    dist = dist[np.isfinite(dist)]
+    if not dist.size:
+        return
+    far = float(dist.max())
+    limit = 1.2 * S + 0.01
+    if far <= limit:
+        return
+    for unit, factor in (("millimetres", 1e-3), ("centimetres", 1e-2)):
+        if far * factor <= limit:
+            raise MeasurementError(
+                f"{name}: a marker lies {far:.4g} m from the robot base but the robot is only "
+                f"{S:.4g} m long; the positions look like {unit}: convert them to metres"
+            )
+    raise MeasurementError(
+        f"{name}: a marker lies {far:.4g} m from the robot base but the robot is only {S:.4g} m "
+        "long: check the units and that the markers are registered to the robot base frame"
+    )

@@ -3,8 +3,9 @@
 Register it in :data:`ctcr_est.cli._COMMANDS` with :func:`add_estimate`. Marker files:
 
 * ``.npz`` with ``markers`` of shape (K, 3) in metres, or (T, K, 3) together with ``--frame``
-  (optionally ``s_markers`` (K,) in metres); a marker recording written by
-  :meth:`MarkerTrajectory.to_npz` is read with :func:`ctcr_est.read_markers`;
+  (optionally ``s_markers`` (K,) in metres); a marker recording (``times``, ``positions``,
+  optionally ``labels``: the README's layout, as :meth:`MarkerTrajectory.to_npz` writes it) is
+  read with :func:`ctcr_est.read_markers`;
 * ``.csv`` with K rows ``x,y,z`` in metres (an optional non-numeric header line), or a Motive
   CSV export (recognised by its ``Format Version`` first cell; read with
   :func:`ctcr_est.read_markers`, converted to metres, then ``--frame``).
@@ -146,7 +147,7 @@ def read_marker_frame(path: str | Path, frame: int | None = None) -> MarkerFrame
                 if "markers" in keys:
                     arr = np.asarray(data["markers"], dtype=float)
                     s = np.asarray(data["s_markers"], dtype=float) if "s_markers" in keys else None
-                elif {"times", "positions", "meta"} <= keys:
+                elif {"times", "positions"} <= keys:  # a recording (read_markers' layout)
                     arr, s = None, None
                 else:
                     raise DataFileError(

@@ -45,7 +45,14 @@ def add_track(sub: Any) -> None:
     )
     p.add_argument("--mode", default="ddca", choices=["ddca", "hybrid"], help="per-frame estimator")
     p.add_argument("--alpha", help="tube rotations A1,A2,... (rad), constant over the recording")
-    p.add_argument("--beta", help="tube translations B1,B2,... (m), constant over the recording")
+    p.add_argument(
+        "--beta", help="tube translations B1,B2,... (m, <= 0), constant over the recording"
+    )
+    p.add_argument(
+        "--labels",
+        help="the backbone markers' column labels, base to tip (default: the labeled columns "
+        "when there are as many as the model's markers)",
+    )
     p.add_argument(
         "--smooth", action="store_true", help="offline RTS smoothing of the whole recording"
     )
@@ -54,6 +61,54 @@ def add_track(sub: Any) -> None:
     p.add_argument("--spawn", action="store_true", help="also open the rerun viewer")
     p.add_argument("--out", default="tracked.npz", help="output .npz (default tracked.npz)")
     p.set_defaults(func=run_track)
+
+
+def _configuration(args: argparse.Namespace, m: int) -> Any:
+    """``--alpha`` / ``--beta`` as a Configuration of ``m`` tubes (defaults 0); a count that is
+    not ``m`` is named for the option that has it."""
+    import ctcr_est as ce
+
+    values = {}
+    for name in ("alpha", "beta"):
+        text = getattr(args, name)
+        vals = _floats(text, f"--{name}") if text else (0.0,) * m
+        if len(vals) != m:
+            raise ConfigurationError(
+                f"--{name}: expected {m} comma-separated values (the robot has {m} tubes), got "
+                f"{len(vals)} ({text!r})"
+            )
+        values[name] = vals
+    return ce.Configuration(alpha=values["alpha"], beta=values["beta"])
+
+
+def _backbone(traj: Any, args: argparse.Namespace, K: int | None) -> tuple[Any, str]:
+    """The backbone markers of ``traj`` (``--labels``, or the labeled columns when the
+    recording has extra unlabeled ones) and a line saying which were used."""
+    if args.labels:
+        labels = [v.strip() for v in args.labels.split(",") if v.strip()]
+        return traj.select(labels), f"{len(labels)} given by --labels"
+    n = traj.positions.shape[1]
+    if K is None or n == K:
+        return traj, f"all {n} columns"
+    labeled = [lab for lab in traj.labels if not lab.lower().startswith("unlabeled")]
+    if len(labeled) == K:
+        return traj.select(labeled), f"the {K} labeled columns ({n - K} unlabeled ignored)"
+    return traj, f"all {n} columns"  # the tracker names the mismatch
+
+
+def _force_rows(tracked: Any) -> list[tuple[str, str]]:
+    """Console summary of the tracked force: mean and peak resultant, where and when."""
+    F = tracked.resultant
+    if F is None:
+        return []
+    mag = np.linalg.norm(F, axis=1)
+    k = int(np.argmax(mag))
+    where = tracked.centroid[k]
+    at = f"{1e3 * where:.1f} mm along the robot" if np.isfinite(where) else "no force"
+    return [
+        ("mean |F| (N)", f"{float(mag.mean()):.4f}"),
+        ("peak |F| (N)", f"{mag[k]:.4f} at t = {tracked.times[k]:.3f} s, centroid {at}"),
+    ]
 
 
 def run_track(args: argparse.Namespace) -> int:
@@ -68,11 +123,9 @@ def run_track(args: argparse.Namespace) -> int:
     else:
         est = ce.Estimator.pretrained(args.pretrained, mode=args.mode)
     robot = est.robot
-    m = robot.n_tubes
-    alpha = _floats(args.alpha, "--alpha") if args.alpha else (0.0,) * m
-    beta = _floats(args.beta, "--beta") if args.beta else (0.0,) * m
-    q = ce.Configuration(alpha=alpha, beta=beta)
+    q = _configuration(args, robot.n_tubes)
     robot.check_configuration(q)
+    traj, used = _backbone(traj, args, est.model.n_markers if est.model is not None else None)
     opts: dict[str, Any] = {}
     if args.process_noise is not None:
         opts["process_noise"] = args.process_noise
@@ -96,10 +149,18 @@ def run_track(args: argparse.Namespace) -> int:
     T = len(tracked)
     lat = tracked.latency_s[np.isfinite(tracked.latency_s)]
     dropped = int(np.isnan(traj.positions).any(axis=2).sum())
+    reasons = tracked.metadata.get("missing_reasons") or {}
     rows = [
         ("recording", f"{args.recording} ({T} frames, {traj.frame_rate:.1f} Hz)"),
+        ("markers", used),
         ("estimator", f"{args.mode} ({robot.name})"),
         ("frames", f"{T}, missing {int(tracked.missing.sum())}, gated {int(tracked.gated.sum())}"),
+    ]
+    if reasons:
+        why, count = next(iter(reasons.items()))
+        rows.append(("most common skip", f"{why} (x{count})"))
+    rows += _force_rows(tracked)
+    rows += [
         ("dropped markers", str(dropped)),
         ("mean latency (ms)", f"{1e3 * float(lat.mean()):.3f}" if lat.size else "n/a"),
         ("frames/s", f"{T / wall:.0f} (estimate + filter{' + smoother' if args.smooth else ''})"),

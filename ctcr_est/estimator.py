@@ -62,7 +62,7 @@ from typing import Any
 
 import numpy as np
 
-from ._checks import check_markers
+from ._checks import check_marker_reach, check_markers
 from .configuration import Configuration
 from .errors import CheckpointMismatchError, ConfigurationError, CtcrError, MeasurementError
 from .estimate import ForceEstimate
@@ -544,6 +544,17 @@ class Estimator:
             return self._profile_cov
         return np.eye(2 * N_PROFILE) * 1.0
 
+    def profile_frames(self, q: Any) -> tuple[np.ndarray, np.ndarray]:
+        """The profile arc lengths ``linspace(0, S, 50)`` (m) and the unloaded robot's frames
+        there ``(50, 3, 3)`` at ``q`` (the learned model's kinematics table when it covers q;
+        cached per q): how a body-frame profile becomes a base-frame one."""
+        st = self._state(q)
+        if st.frames is None and self.model is not None:
+            table = self.model.kinematics_table
+            if table is not None and table.covers(st.q):
+                st.frames = table.at_markers(st.q)[2]
+        return st.s_grid, self._frames(st)
+
     # ------------------------------------------------------------------ checks
     def _state(self, q: Any) -> _AtQ:
         """The checked configuration and what depends on it alone (cached per q)."""
@@ -595,6 +606,7 @@ class Estimator:
             y, s = check_markers(markers, s_markers, st.S)
         else:
             s = st.default_arc_lengths(y.shape[0])
+        check_marker_reach(y, st.S)  # before any solve: markers in mm, a missing registration
         K = y.shape[0]
         if self.model is not None and self.mode != "ipopt" and K != self.model.n_markers:
             raise MeasurementError(

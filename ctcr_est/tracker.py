@@ -58,6 +58,7 @@ import math
 import os
 import sys
 import time
+from collections import Counter
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -65,6 +66,7 @@ from typing import Any, NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 
+from ._checks import check_marker_reach
 from ._io import atomic_savez
 from .configuration import Configuration
 from .errors import ConfigurationError, CtcrError, DataFileError, MeasurementError
@@ -153,6 +155,10 @@ class TrackerOptions:
         the measurement covariance is constant, else ``"dense"``.
     max_smoother_bytes : int
         Memory the dense smoother may use for stored covariances (bytes).
+    max_missing_fraction : float
+        :meth:`ForceTracker.run` raises when more than this fraction of the frames gave no
+        estimate (a marker layout, unit or frame the estimator cannot use), naming the most
+        common reasons, instead of returning a profile that is mostly the prior. In [0, 1].
     """
 
     model: str = "random_walk"
@@ -164,6 +170,7 @@ class TrackerOptions:
     max_gated_run: int = 12
     structure: str = "auto"
     max_smoother_bytes: int = 1 << 30
+    max_missing_fraction: float = 0.5
 
     def __post_init__(self) -> None:
         if self.model not in _MODELS:
@@ -190,6 +197,10 @@ class TrackerOptions:
                     f"tracker gate_probability must be in (0, 1) or None, got {gp!r}"
                 )
             object.__setattr__(self, "gate_probability", float(gp))
+        mf = self.max_missing_fraction
+        if isinstance(mf, bool) or not isinstance(mf, (int, float)) or not 0.0 <= mf <= 1.0:
+            raise ConfigurationError(f"tracker max_missing_fraction must be in [0, 1], got {mf!r}")
+        object.__setattr__(self, "max_missing_fraction", float(mf))
         for name in ("max_gated_run", "max_smoother_bytes"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
@@ -295,6 +306,14 @@ class TrackedProfile:
         True when ``mean``/``std`` are RTS-smoothed.
     filtered_mean, filtered_std : ndarray, shape (T, 50, 2), optional
         The causal (filtered) profile and band when ``smoothed``; None otherwise.
+    s : ndarray, shape (T, 50), optional
+        Profile arc lengths of each frame (m), when the estimator gives its frames.
+    f_world : ndarray, shape (T, 50, 3), optional
+        ``mean`` in the base frame (N/m), rotated by the robot's unloaded frames at each frame's
+        configuration (:meth:`Estimator.profile_frames`); with ``s``, the source of
+        :attr:`resultant` and :attr:`centroid`.
+    q : ndarray, shape (T, 2m), optional
+        The configuration used at each frame (rad, m).
     """
 
     times: np.ndarray
@@ -309,10 +328,33 @@ class TrackedProfile:
     smoothed: bool = False
     filtered_mean: np.ndarray | None = None
     filtered_std: np.ndarray | None = None
+    s: np.ndarray | None = None
+    f_world: np.ndarray | None = None
+    q: np.ndarray | None = None
 
     def __len__(self) -> int:
         """Number of frames ``T``."""
         return int(self.times.shape[0])
+
+    @property
+    def resultant(self) -> np.ndarray | None:
+        """Base-frame resultant of the tracked profile per frame (N), ``(T, 3)``; None without
+        ``f_world``."""
+        if self.f_world is None or self.s is None:
+            return None
+        from .metrics import resultant_force
+
+        return resultant_force(self.s, self.f_world)
+
+    @property
+    def centroid(self) -> np.ndarray | None:
+        """Arc length of the tracked force's centroid per frame (m), ``(T,)``; NaN for a zero
+        profile; None without ``f_world``."""
+        if self.f_world is None or self.s is None:
+            return None
+        from .metrics import force_centroid
+
+        return np.asarray(force_centroid(self.s, self.f_world), dtype=float)
 
     def save(self, path: str | os.PathLike[str]) -> Path:
         """Write every array and the metadata (JSON) to ``path`` (``.npz``), atomically."""
@@ -332,6 +374,12 @@ class TrackedProfile:
         if self.filtered_mean is not None and self.filtered_std is not None:
             arrays["filtered_mean"] = self.filtered_mean
             arrays["filtered_std"] = self.filtered_std
+        for name in ("s", "f_world", "q"):
+            if getattr(self, name) is not None:
+                arrays[name] = getattr(self, name)
+        if self.f_world is not None and self.s is not None:
+            arrays["resultant"] = self.resultant
+            arrays["centroid"] = self.centroid
         info = {
             "format": _TRACKED_FORMAT,
             "format_version": _TRACKED_VERSION,
@@ -367,7 +415,8 @@ class TrackedProfile:
                 if missing:
                     raise DataFileError(f"{p}: not a tracked-profile file, missing keys {missing}")
                 arrays = {k: data[k] for k in keys}
-                extra = {k: data[k] for k in ("filtered_mean", "filtered_std") if k in data}
+                optional = ("filtered_mean", "filtered_std", "s", "f_world", "q")
+                extra = {k: data[k] for k in optional if k in data}
                 info = json.loads(str(data["info_json"]))
         except (OSError, ValueError, zipfile.BadZipFile, EOFError) as err:
             if isinstance(err, DataFileError):
@@ -384,7 +433,18 @@ class TrackedProfile:
             smoothed=bool(info.get("smoothed", False)),
             filtered_mean=extra.get("filtered_mean"),
             filtered_std=extra.get("filtered_std"),
+            s=extra.get("s"),
+            f_world=extra.get("f_world"),
+            q=extra.get("q"),
         )
+
+
+def _in_world(mean: np.ndarray, world: Any) -> dict[str, Any]:
+    """``s`` and ``f_world`` of a body-frame ``mean (T, 50, 2)`` for the frames ``world``."""
+    if world is None:
+        return {}
+    s, R = world
+    return {"s": s, "f_world": np.einsum("tkij,tkj->tki", R[:, :, :, :2], mean)}
 
 
 def _jsonable(value: Any) -> Any:
@@ -981,6 +1041,7 @@ class ForceTracker:
             raise ConfigurationError(f"traj must be a MarkerTrajectory, got {type(traj).__name__}")
         n = len(traj)
         q_at = _per_frame_configurations(q, n)
+        self._check_recording(traj, q_at)
         if smooth:
             need = n * self._filter.snapshot_bytes()
             if need > self.options.max_smoother_bytes:
@@ -998,6 +1059,7 @@ class ForceTracker:
         latency = np.zeros(n)
         d2 = np.full(n, np.nan)
         snaps: list[tuple[np.ndarray, ...]] = []
+        reasons: Counter[str] = Counter()
         bar = _progress(progress, n)
         times = traj.times
         positions = traj.positions
@@ -1009,15 +1071,28 @@ class ForceTracker:
             latency[i], d2[i] = flags.latency_s, flags.mahalanobis_sq
             if flags.estimate is not None and not flags.missing:
                 raw[i] = flags.estimate.f_body
+            elif flags.missing:
+                reasons[flags.reason[:160]] += 1
             if smooth:
                 snaps.append(self._filter.snapshot())
             if bar is not None:
                 bar.update(1)
         if bar is not None:
             bar.close()
+        n_missing = int(missing.sum())
+        if n and n_missing > self.options.max_missing_fraction * n:
+            top = "; ".join(f"{why} (x{k})" for why, k in reasons.most_common(3))
+            raise MeasurementError(
+                f"{n_missing} of {n} frames gave no estimate (more than max_missing_fraction = "
+                f"{self.options.max_missing_fraction:g}): {top}"
+            )
         meta = self._metadata()
+        meta["missing_reasons"] = dict(reasons.most_common(10))
+        qs = np.stack([q_at(i).as_vector() for i in range(n)]) if n else None
+        world = self._world_frames(q_at, n)
         if not smooth or n == 0:
-            return TrackedProfile(times.copy(), mean, std, gated, missing, raw, latency, d2, meta)
+            return TrackedProfile(times.copy(), mean, std, gated, missing, raw, latency, d2, meta,
+                                  **_in_world(mean, world), q=qs)  # fmt: skip
         t0 = time.perf_counter()
         dts = np.concatenate([[0.0], np.diff(times)])
         s_mean, s_std = self._filter.smooth(dts, snaps)
@@ -1035,7 +1110,55 @@ class ForceTracker:
             smoothed=True,
             filtered_mean=mean,
             filtered_std=std,
+            **_in_world(s_mean.reshape(n, N_SAMPLES, 2), world),
+            q=qs,
         )
+
+    def _world_frames(self, q_at: Callable[[int], Configuration], n: int) -> Any:
+        """``(s (T, 50), R (T, 50, 3, 3))`` from the estimator's ``profile_frames`` (one call
+        per distinct configuration), or None for an estimator without them."""
+        frames_of = getattr(self.estimator, "profile_frames", None)
+        if frames_of is None or n == 0:
+            return None
+        s = np.empty((n, N_SAMPLES))
+        R = np.empty((n, N_SAMPLES, 3, 3))
+        last: tuple[Any, Any] = (None, None)
+        try:
+            for i in range(n):
+                qi = q_at(i)
+                if qi is not last[0]:
+                    last = (qi, frames_of(qi))
+                s[i], R[i] = last[1]
+        except CtcrError as err:
+            logger.warning("tracked profile kept in body components only: %s", err)
+            return None
+        return s, R
+
+    def _check_recording(
+        self, traj: MarkerTrajectory, q_at: Callable[[int], Configuration]
+    ) -> None:
+        """What can be checked before any estimate: the configuration against the robot, the
+        marker count against the learned model, and the markers' distance from the base (mm or
+        an unregistered frame). Raises naming what is wrong."""
+        est = self.estimator
+        robot = getattr(est, "robot", None)
+        if robot is None or len(traj) == 0:
+            return
+        q0 = q_at(0)
+        robot.check_configuration(q0)
+        K = traj.positions.shape[1]
+        model = getattr(est, "model", None)
+        if model is not None and getattr(est, "mode", "") != "ipopt" and K != model.n_markers:
+            labels = ", ".join(traj.labels[:4]) + (", ..." if K > 4 else "")
+            raise MeasurementError(
+                f"the recording has {K} markers per frame ({labels}) but the model was trained "
+                f"with K = {model.n_markers}: select the {model.n_markers} backbone markers in "
+                "order (MarkerTrajectory.select(labels), or `ctcr-est track --labels`)"
+            )
+        seen = np.flatnonzero(~np.isnan(traj.positions[:, :, 0]).all(axis=1))
+        for i in seen[:10]:
+            check_marker_reach(traj.positions[i], robot.length(q_at(int(i))),
+                               name=f"recording frame {int(i)} (t = {traj.times[i]:.4g} s)")  # fmt: skip
 
     def _metadata(self) -> dict[str, Any]:
         est = self.estimator

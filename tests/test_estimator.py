@@ -127,6 +127,8 @@ def test_extrapolation_is_flagged(ddca, caplog):
     # the shipped model covers every rotation and up to half retraction: retract more
     L1, L2 = ROBOT.lengths
     far = ce.Configuration(alpha=(2.5, 0.1), beta=(-0.6 * L1, -0.6 * L2))
+    S = ROBOT.length(far)
+    y = ce.solve_shape(ROBOT, far, loads).position(S * np.arange(1, 13) / 12)
     with caplog.at_level(logging.WARNING, logger="ctcr_est.estimator"):
         r = ddca.estimate(y, far)
     assert "extrapolation" in r.extra and "q.beta[0]" in r.extra["extrapolation"][0]

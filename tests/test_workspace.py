@@ -226,9 +226,12 @@ def test_estimator_warns_once_and_lists_the_reason(trained, data, caplog) -> Non
     i = int(np.flatnonzero(~np.isnan(data.markers[:, :, 0]).any(axis=1))[0])
     ok = est.estimate(data.markers[i], data.q[i])
     assert "outside_domain" not in ok.extra and ok.extra["uncertainty"] == "network"
+    with pytest.raises(MeasurementError, match="look like millimetres"):
+        est.estimate(data.markers[i] * 1000.0, data.q[i])  # mm read as m: refused before work
+    shifted = data.markers[i] + np.array([0.0, 0.02, 0.0])  # a 20 mm registration error
     with caplog.at_level(logging.WARNING, logger="ctcr_est.estimator"):
         for _ in range(3):
-            bad = est.estimate(data.markers[i] * 1000.0, data.q[i])  # mm read as m
+            bad = est.estimate(shifted, data.q[i])
     assert any("units" in m for m in bad.extra["outside_domain"])
     # the same as typed fields of the result
     assert ok.outside_domain == () and ok.uncertainty == "network"
@@ -436,7 +439,7 @@ def test_saved_estimate_keeps_the_typed_diagnostics(trained, data, tmp_path) -> 
 
     _, path = trained
     est = ce.Estimator.load(path, mode="ddca")
-    r = est.estimate(data.markers[0] * 1000.0, data.q[0])
+    r = est.estimate(data.markers[0] + np.array([0.0, 0.02, 0.0]), data.q[0])  # far deflected
     with np.load(r.save(tmp_path / "e.npz")) as z:
         info = json.loads(str(z["info_json"]))
     assert info["outside_domain"] == list(r.outside_domain) and info["outside_domain"]

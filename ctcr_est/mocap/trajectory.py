@@ -257,7 +257,9 @@ class MarkerTrajectory:
 
     @classmethod
     def from_npz(cls, path: str | os.PathLike[str]) -> MarkerTrajectory:
-        """Read a file written by :meth:`to_npz` (no pickles).
+        """Read a file written by :meth:`to_npz`, or any ``.npz`` with ``times (T,)`` s and
+        ``positions (T, K, 3)`` m (NaN rows missing), optionally ``labels (K,)`` (default
+        ``marker_1..K``) and a JSON ``meta`` (no pickles).
 
         Raises
         ------
@@ -269,17 +271,29 @@ class MarkerTrajectory:
             raise DataFileError(f"marker file {str(p)!r} does not exist")
         try:
             with np.load(p, allow_pickle=False) as data:
-                missing = [k for k in ("times", "positions", "labels", "meta") if k not in data]
+                missing = [k for k in ("times", "positions") if k not in data]
                 if missing:
-                    raise DataFileError(f"{p}: not a ctcr-est marker file, missing keys {missing}")
+                    raise DataFileError(
+                        f"{p}: not a marker file, missing keys {missing} (expected times (T,) s "
+                        f"and positions (T, K, 3) m, optionally labels (K,)); found "
+                        f"{sorted(data.files)}"
+                    )
                 times = data["times"]
                 positions = data["positions"]
-                labels = [str(x) for x in data["labels"].tolist()]
-                meta_text = str(data["meta"])
+                labels = [str(x) for x in data["labels"].tolist()] if "labels" in data else None
+                meta_text = str(data["meta"]) if "meta" in data else None
         except (OSError, ValueError, zipfile.BadZipFile, EOFError) as err:
             if isinstance(err, DataFileError):
                 raise
             raise DataFileError(f"{p}: cannot read as .npz ({err})") from err
+        if labels is None:
+            k = positions.shape[1] if positions.ndim == 3 else 0
+            labels = [f"marker_{i + 1}" for i in range(k)]
+        if meta_text is None:  # the plain layout: times, positions[, labels]
+            try:
+                return cls(times, positions, labels, {"loaded_from": str(p), "format": "npz"})
+            except MeasurementError as err:
+                raise DataFileError(f"{p}: {err}") from err
         try:
             meta = json.loads(meta_text)
         except json.JSONDecodeError as err:
