@@ -49,6 +49,19 @@ def add_track(sub: Any) -> None:
         "--beta", help="tube translations B1,B2,... (m, <= 0), constant over the recording"
     )
     p.add_argument(
+        "--q-log",
+        metavar="Q.csv",
+        help="actuator log 'time, alpha_1..alpha_m, beta_1..beta_m' (s, rad, m), interpolated at "
+        "the frame times (instead of --alpha/--beta)",
+    )
+    p.add_argument(
+        "--register",
+        metavar="model|FILE.toml",
+        help="markers not in the robot base frame: 'model' fits the first frames rigidly to the "
+        "unloaded robot at q (robust to an outlier marker; the first frames should be unloaded), "
+        "FILE.toml is a fixed transform (rotation/quaternion, translation, units)",
+    )
+    p.add_argument(
         "--labels",
         help="the backbone markers' column labels, base to tip (default: the labeled columns "
         "when there are as many as the model's markers)",
@@ -96,6 +109,25 @@ def _backbone(traj: Any, args: argparse.Namespace, K: int | None) -> tuple[Any, 
     return traj, f"all {n} columns"  # the tracker names the mismatch
 
 
+def _register(traj: Any, how: str, est: Any, q0: Any) -> tuple[Any, str]:
+    """``--register``: the trajectory in the robot base frame and a line saying how."""
+    import ctcr_est as ce
+
+    if how == "model":
+        K = traj.positions.shape[1]
+        S = est.robot.length(q0)
+        model = ce.solve_shape(est.robot, q0).position(S * np.arange(1, K + 1) / K)
+        reg = ce.mocap.register_to_shape(traj, model)
+        left = [lab for lab, r in zip(reg.labels, reg.residuals) if not np.isfinite(r)]
+        note = f"; left out {', '.join(left)}" if left else ""
+        return reg.transform.apply(traj), (
+            f"fit of the first frames to the unloaded robot: RMS {1e3 * reg.rms:.3f} mm over "
+            f"{int(np.isfinite(reg.residuals).sum())} markers{note}"
+        )
+    transform = ce.RigidTransform.from_toml(how)
+    return transform.apply(traj), f"fixed transform from {how}"
+
+
 def _force_rows(tracked: Any) -> list[tuple[str, str]]:
     """Console summary of the tracked force: mean and peak resultant, where and when."""
     F = tracked.resultant
@@ -123,9 +155,21 @@ def run_track(args: argparse.Namespace) -> int:
     else:
         est = ce.Estimator.pretrained(args.pretrained, mode=args.mode)
     robot = est.robot
-    q = _configuration(args, robot.n_tubes)
-    robot.check_configuration(q)
     traj, used = _backbone(traj, args, est.model.n_markers if est.model is not None else None)
+    if args.q_log:
+        if args.alpha or args.beta:
+            raise ConfigurationError("give either --q-log or --alpha/--beta, not both")
+        log = ce.mocap.read_q_log(args.q_log, robot.n_tubes)
+        q: Any = log.at(traj.times)
+        q0 = ce.Configuration.from_vector(q[0])
+        q_text = f"{args.q_log} ({len(log.times)} rows, interpolated at {len(traj)} frames)"
+    else:
+        q = q0 = _configuration(args, robot.n_tubes)
+        q_text = f"alpha {list(q0.alpha)}, beta {list(q0.beta)} (constant)"
+    robot.check_configuration(q0)
+    registered = None
+    if args.register:
+        traj, registered = _register(traj, args.register, est, q0)
     opts: dict[str, Any] = {}
     if args.process_noise is not None:
         opts["process_noise"] = args.process_noise
@@ -137,11 +181,11 @@ def run_track(args: argparse.Namespace) -> int:
     rrd = None
     if args.rerun or args.spawn:
         rec = viz.open_recording(args.rerun, spawn=args.spawn)
-        shape = ce.solve_shape(robot, q)
+        shape = ce.solve_shape(robot, q0)
         for i in range(len(tracked)):
             raw = tracked.raw[i]
             viz.log_frame(
-                rec, i, float(tracked.times[i]), robot, q, shape, traj.positions[i],
+                rec, i, float(tracked.times[i]), robot, q0, shape, traj.positions[i],
                 estimate=None if np.isnan(raw).any() else raw, tracked=tracked.mean[i],
             )  # fmt: skip
         viz.close_recording(rec)
@@ -153,6 +197,11 @@ def run_track(args: argparse.Namespace) -> int:
     rows = [
         ("recording", f"{args.recording} ({T} frames, {traj.frame_rate:.1f} Hz)"),
         ("markers", used),
+        ("configuration", q_text),
+    ]
+    if registered:
+        rows.append(("registration", registered))
+    rows += [
         ("estimator", f"{args.mode} ({robot.name})"),
         ("frames", f"{T}, missing {int(tracked.missing.sum())}, gated {int(tracked.gated.sum())}"),
     ]

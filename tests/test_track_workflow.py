@@ -121,3 +121,61 @@ def test_tracker_run_refuses_a_mostly_unusable_recording(recording):
     relaxed = ce.ForceTracker.from_estimator(est, max_missing_fraction=1.0).run(bad, Q)
     assert relaxed.missing.sum() == int(0.7 * len(pos))
     assert relaxed.metadata["missing_reasons"] == {"no markers in this frame": int(0.7 * len(pos))}
+
+
+def test_q_log_is_read_checked_and_interpolated_with_unwrapped_rotations(tmp_path):
+    from ctcr_est.mocap import read_q_log
+
+    p = tmp_path / "q.csv"
+    p.write_text("time,alpha_1,alpha_2,beta_1,beta_2\n0,3.0,0.1,-0.01,0\n1,-3.0,0.3,-0.03,0\n")
+    log = read_q_log(p, 2)
+    q = log.at(np.array([0.0, 0.5, 1.0]))
+    # 3.0 -> -3.0 rad wraps through pi (0.28 rad apart), not through 0 (6 rad apart)
+    assert q[1, 0] == pytest.approx(3.0 + (2 * np.pi - 6.0) / 2)
+    np.testing.assert_allclose(q[:, 1], [0.1, 0.2, 0.3])
+    np.testing.assert_allclose(q[:, 2], [-0.01, -0.02, -0.03])
+    with pytest.raises(ce.MeasurementError, match="q log only"):
+        log.at(np.array([0.0, 2.0]))
+    with pytest.raises(ce.DataFileError, match="2 tube"):
+        read_q_log(p, 3)
+    bad = tmp_path / "bad.csv"
+    for text, needle in (("t,a,b\n0,1\n", "line 2: 2 values"),
+                         ("time,a1,a2,b1,b2\n0,0,0,0,0\n0,0,0,0,0\n", "line 3: times"),
+                         ("alpha,beta\n", "line 1"), ("time,a,b\n0,x,0\n", "not a number")):  # fmt: skip
+        bad.write_text(text)
+        with pytest.raises(ce.DataFileError, match=needle):
+            read_q_log(bad)
+
+
+def test_registration_to_the_model_shape_recovers_the_transform_and_drops_an_outlier(recording):
+    from ctcr_est.mocap import register_to_shape
+
+    S = ROBOT.length(Q)
+    model = ce.solve_shape(ROBOT, Q).position(S * np.arange(1, 13) / 12)
+    R = ce.RigidTransform(np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]),
+                          np.array([0.3, 0.1, -0.2]))  # fmt: skip
+    still = np.repeat(model[None], 5, axis=0)
+    still[:, 7] += np.array([0.0, 0.006, 0.0])  # one knocked marker, 6 mm off
+    tracker = np.einsum("ij,tkj->tki", R.R.T, still - R.t)  # base = R tracker + t
+    traj = ce.MarkerTrajectory(np.arange(5) / 30.0, tracker, [f"M{k}" for k in range(12)])
+    reg = register_to_shape(traj, model)
+    assert np.isnan(reg.residuals[7]) and np.nanmax(reg.residuals) < 1e-9
+    np.testing.assert_allclose(reg.transform.apply(tracker[0])[[0, 11]], model[[0, 11]],
+                               atol=1e-9)  # fmt: skip
+
+
+def test_a_raw_take_through_the_command_line_matches_registered_markers(capsys):
+    import sys
+    from pathlib import Path
+
+    bench = Path(__file__).resolve().parent.parent / "benchmarks"
+    sys.path.insert(0, str(bench))
+    try:
+        import track_workflow
+    finally:
+        sys.path.remove(str(bench))
+    assert track_workflow.main(["--duration", "1", "--rate", "30"]) == 0
+    out = capsys.readouterr().out
+    ratio = float(out.split("ratio take / reference:")[1].split()[0])
+    assert 0.8 < ratio < 1.2, out
+    assert "RMS" in out and "over 12 markers" in out

@@ -18,9 +18,11 @@ from .geometry import (
     assign_trajectory,
     order_along_backbone,
     register_from_trajectory,
+    register_to_shape,
 )
 from .motive import read_motive_csv
 from .natnet import NatNetFrame, NatNetSource, StreamTimeoutError, parse_frame_packet
+from .qlog import QLog, read_q_log
 from .readers import MARKER_SUFFIXES, read_markers
 from .simulate import (
     RotationSweep,
@@ -33,6 +35,8 @@ from .sources import MarkerFrame, MarkerSource, TrajectorySource, record
 from .trajectory import MarkerTrajectory
 
 __all__ = [
+    "assign_markers",
+    "assign_trajectory",
     "Assignment",
     "MARKER_SUFFIXES",
     "MarkerFrame",
@@ -40,22 +44,23 @@ __all__ = [
     "MarkerTrajectory",
     "NatNetFrame",
     "NatNetSource",
-    "Registration",
-    "RotationSweep",
-    "SimulatedSource",
-    "SimulationTruth",
-    "SlidingContact",
-    "RigidTransform",
-    "StreamTimeoutError",
-    "TrajectorySource",
-    "assign_markers",
-    "assign_trajectory",
     "order_along_backbone",
     "parse_frame_packet",
+    "QLog",
     "read_c3d",
     "read_markers",
     "read_motive_csv",
+    "read_q_log",
     "record",
     "register_from_trajectory",
+    "register_to_shape",
+    "Registration",
+    "RigidTransform",
+    "RotationSweep",
     "simulate_recording",
+    "SimulatedSource",
+    "SimulationTruth",
+    "SlidingContact",
+    "StreamTimeoutError",
+    "TrajectorySource",
 ]

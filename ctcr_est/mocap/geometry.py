@@ -324,6 +324,72 @@ def register_from_trajectory(
     return RigidTransform.fit(mean, base, labels=labels)
 
 
+def register_to_shape(
+    trajectory: MarkerTrajectory,
+    model_points: Any,
+    *,
+    frames: int = 30,
+    max_outliers: int = 2,
+) -> Registration:
+    """Fit the tracker-to-base transform by matching the backbone markers to a model shape.
+
+    For takes without base-plate markers: each marker's mean position over the first
+    ``frames`` frames where it is seen (tracker frame) is fitted rigidly to ``model_points``
+    (e.g. the unloaded robot's markers at the take's configuration, base frame). The worst
+    marker is left out and the fit repeated while its residual exceeds 3x the median residual
+    and 1 mm (at most ``max_outliers`` times, keeping at least 4 markers): one knocked or
+    swapped marker does not tilt the registration. The first frames should be unloaded or
+    nearly so: a deflection there becomes part of the transform.
+
+    Parameters
+    ----------
+    trajectory : MarkerTrajectory
+        Backbone markers in backbone order (tracker frame, m), ``K`` of them.
+    model_points : array_like, shape (K, 3)
+        Where the same markers are in the base frame (m).
+    frames : int
+        Leading frames averaged (>= 1).
+    max_outliers : int
+        Most markers left out as outliers (>= 0).
+
+    Returns
+    -------
+    Registration
+        The transform, RMS residual over the markers kept (m), per-marker residuals (NaN for
+        the ones left out or never seen).
+    """
+    pts = np.asarray(model_points, dtype=float)
+    K = trajectory.positions.shape[1]
+    if pts.shape != (K, 3) or not np.isfinite(pts).all():
+        raise MeasurementError(
+            f"model_points must be finite with shape ({K}, 3) like the trajectory's markers, got "
+            f"{pts.shape}"
+        )
+    if not isinstance(frames, int) or isinstance(frames, bool) or frames < 1:
+        raise ConfigurationError(f"frames must be an integer >= 1, got {frames!r}")
+    head = trajectory.positions[:frames]
+    seen = ~np.isnan(head[:, :, 0])
+    mean = np.full((K, 3), np.nan)
+    for k in range(K):
+        if seen[:, k].any():
+            mean[k] = head[seen[:, k], k].mean(axis=0)
+    labels = list(trajectory.labels)
+    keep = np.isfinite(mean).all(axis=1)
+    reg = RigidTransform.fit(np.where(keep[:, None], mean, np.nan), pts, labels=labels)
+    for _ in range(max(int(max_outliers), 0)):
+        res = reg.residuals
+        ok = np.isfinite(res)
+        if ok.sum() <= 4:
+            break
+        worst = int(np.nanargmax(res))
+        if res[worst] <= max(3.0 * float(np.nanmedian(res[ok])), 1e-3):
+            break
+        keep[worst] = False
+        reg = RigidTransform.fit(np.where(keep[:, None], mean, np.nan), pts, labels=labels)
+    residuals = np.where(keep, reg.residuals, np.nan)
+    return Registration(reg.transform, reg.rms, residuals, reg.labels)
+
+
 @dataclass(frozen=True)
 class Assignment:
     """Result of :func:`assign_markers` for one frame.
