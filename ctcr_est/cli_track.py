@@ -128,6 +128,24 @@ def _register(traj: Any, how: str, est: Any, q0: Any) -> tuple[Any, str]:
     return transform.apply(traj), f"fixed transform from {how}"
 
 
+def _tracked_shape(robot: Any, tracked: Any, i: int, previous: Any) -> Any:
+    """The robot's shape under frame ``i``'s tracked profile (a Gaussian mixture fitted to it,
+    one forward solve warm from ``previous``); the previous shape when that solve fails."""
+    import ctcr_est as ce
+    from ctcr_est.estimator import fit_mixture
+
+    q = ce.Configuration.from_vector(tracked.q[i]) if tracked.q is not None else None
+    if q is None:  # pragma: no cover - run_track always records q
+        return previous
+    S = robot.length(q)
+    s = np.linspace(0.0, S, tracked.mean.shape[1])
+    try:
+        loads = fit_mixture(s, tracked.mean[i], S=S)
+        return ce.solve_shape(robot, q, loads, warm=previous)
+    except ce.CtcrError:
+        return previous if previous is not None else ce.solve_shape(robot, q)
+
+
 def _force_rows(tracked: Any) -> list[tuple[str, str]]:
     """Console summary of the tracked force: mean and peak resultant, where and when."""
     F = tracked.resultant
@@ -181,11 +199,15 @@ def run_track(args: argparse.Namespace) -> int:
     rrd = None
     if args.rerun or args.spawn:
         rec = viz.open_recording(args.rerun, spawn=args.spawn)
-        shape = ce.solve_shape(robot, q0)
+        every = max(1, int(round(traj.frame_rate / 10.0)))  # the drawn shape at about 10 Hz
+        shape = None
         for i in range(len(tracked)):
+            if shape is None or i % every == 0:
+                shape = _tracked_shape(robot, tracked, i, shape)
+            q = ce.Configuration.from_vector(tracked.q[i]) if tracked.q is not None else q0
             raw = tracked.raw[i]
             viz.log_frame(
-                rec, i, float(tracked.times[i]), robot, q0, shape, traj.positions[i],
+                rec, i, float(tracked.times[i]), robot, q, shape, traj.positions[i],
                 estimate=None if np.isnan(raw).any() else raw, tracked=tracked.mean[i],
             )  # fmt: skip
         viz.close_recording(rec)

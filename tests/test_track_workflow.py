@@ -179,3 +179,18 @@ def test_a_raw_take_through_the_command_line_matches_registered_markers(capsys):
     ratio = float(out.split("ratio take / reference:")[1].split()[0])
     assert 0.8 < ratio < 1.2, out
     assert "RMS" in out and "over 12 markers" in out
+
+
+def test_the_recording_draws_the_shape_under_the_tracked_profile(recording):
+    from ctcr_est.cli_track import _tracked_shape
+
+    est = ce.Estimator.pretrained("paper_2tube", mode="ddca")
+    tracked = ce.ForceTracker.from_estimator(est).run(recording, Q)
+    i = len(tracked) - 1
+    shape = _tracked_shape(ROBOT, tracked, i, None)
+    S = ROBOT.length(Q)
+    tip = shape.position(np.array([S]))[0]
+    unloaded = ce.solve_shape(ROBOT, Q).position(np.array([S]))[0]
+    measured = np.nanmean(recording.positions[-5:, -1], axis=0)
+    assert np.linalg.norm(tip - unloaded) > 1e-4  # deformed, not the unloaded robot
+    assert np.linalg.norm(tip - measured) < 0.8 * np.linalg.norm(unloaded - measured)
