@@ -71,6 +71,9 @@ def add_track(sub: Any) -> None:
     )
     p.add_argument("--process-noise", type=float, default=None, help="(N/m)^2/s, random walk")
     p.add_argument("--rerun", metavar="OUT.rrd", help="write a rerun recording")
+    p.add_argument(
+        "--plot", metavar="OUT.png", help="write a figure of the resultant and centroid over time"
+    )
     p.add_argument("--spawn", action="store_true", help="also open the rerun viewer")
     p.add_argument("--out", default="tracked.npz", help="output .npz (default tracked.npz)")
     p.set_defaults(func=run_track)
@@ -146,6 +149,34 @@ def _tracked_shape(robot: Any, tracked: Any, i: int, previous: Any) -> Any:
         return previous if previous is not None else ce.solve_shape(robot, q)
 
 
+def _plot(path: str, tracked: Any, est: Any) -> Any:
+    """``--plot``: |F| (N) and centroid (mm) of the per-frame estimates and the tracked profile."""
+    import ctcr_est as ce
+    from ctcr_est.metrics import force_centroid, resultant_force
+
+    from .figures import plot_tracking
+
+    if tracked.f_world is None or tracked.q is None:
+        raise ConfigurationError("--plot needs the tracked profile in the base frame")
+    raw_world = np.full(tracked.f_world.shape, np.nan)
+    frames: dict[bytes, Any] = {}
+    for i in np.flatnonzero(~np.isnan(tracked.raw[:, 0, 0])):
+        key = tracked.q[i].tobytes()
+        if key not in frames:
+            frames[key] = est.profile_frames(ce.Configuration.from_vector(tracked.q[i]))[1]
+        raw_world[i] = np.einsum("kij,kj->ki", frames[key][:, :, :2], tracked.raw[i])
+
+    def panels(f_world: np.ndarray) -> np.ndarray:
+        F = np.linalg.norm(resultant_force(tracked.s, f_world), axis=1)
+        return np.column_stack([F, 1e3 * np.asarray(force_centroid(tracked.s, f_world))])
+
+    tracked_panels = panels(tracked.f_world)
+    return plot_tracking(
+        tracked.times, panels(raw_world), None if tracked.smoothed else tracked_panels,
+        tracked_panels if tracked.smoothed else None, None, path=path,
+    )  # fmt: skip
+
+
 def _force_rows(tracked: Any) -> list[tuple[str, str]]:
     """Console summary of the tracked force: mean and peak resultant, where and when."""
     F = tracked.resultant
@@ -212,6 +243,7 @@ def run_track(args: argparse.Namespace) -> int:
             )  # fmt: skip
         viz.close_recording(rec)
         rrd = args.rerun
+    plotted = _plot(args.plot, tracked, est) if args.plot else None
     T = len(tracked)
     lat = tracked.latency_s[np.isfinite(tracked.latency_s)]
     dropped = int(np.isnan(traj.positions).any(axis=2).sum())
@@ -235,7 +267,7 @@ def run_track(args: argparse.Namespace) -> int:
         ("dropped markers", str(dropped)),
         ("mean latency (ms)", f"{1e3 * float(lat.mean()):.3f}" if lat.size else "n/a"),
         ("frames/s", f"{T / wall:.0f} (estimate + filter{' + smoother' if args.smooth else ''})"),
-        ("written", str(written) + (f", {rrd}" if rrd else "")),
+        ("written", ", ".join(str(x) for x in (written, rrd, plotted) if x)),
     ]
     print(_table(rows))
     return 0

@@ -590,12 +590,41 @@ def plot_tracking(
                     lw=0,
                     label="tracked ±1σ",
                 )
+        _robust_limits(ax, given, j)
         ax.set_ylabel(labels[j])
         ax.grid(True, alpha=0.3)
     axes[0, 0].legend(loc="best", fontsize="small")
     axes[-1, 0].set_xlabel("time (s)")
     fig.suptitle(title or "Force tracking over time")
     return _save(fig, target)
+
+
+def _robust_limits(ax: Any, given: dict[str, np.ndarray], j: int) -> None:
+    """Y limits that one outlier frame cannot flatten: the filtered series (tracked, smoothed,
+    truth), widened towards the per-frame estimates' 5-95 % range by at most half their span
+    (or the per-frame 1-99 % range alone); per-frame points off scale are counted on the panel."""
+    parts = [v[:, j][np.isfinite(v[:, j])] for k, v in given.items() if k != "raw"]
+    parts = [p for p in parts if p.size]
+    raw = given.get("raw")
+    r = raw[:, j][np.isfinite(raw[:, j])] if raw is not None else np.zeros(0)
+    if parts:
+        values = np.concatenate(parts)
+        lo, hi = float(values.min()), float(values.max())
+        if r.size:
+            span = max(hi - lo, 1e-12)
+            r_lo, r_hi = np.percentile(r, [5.0, 95.0])
+            lo, hi = max(min(lo, r_lo), lo - 0.5 * span), min(max(hi, r_hi), hi + 0.5 * span)
+    elif r.size:
+        lo, hi = (float(v) for v in np.percentile(r, [1.0, 99.0]))
+    else:
+        return
+    pad = 0.08 * (hi - lo) if hi > lo else max(abs(hi), 1e-9) * 0.1
+    lo, hi = lo - pad, hi + pad
+    ax.set_ylim(lo, hi)
+    off = int(np.sum((r < lo) | (r > hi)))
+    if off:
+        ax.text(0.99, 0.02, f"{off} per-frame point(s) off scale", transform=ax.transAxes,
+                ha="right", va="bottom", fontsize="x-small", color="0.4")  # fmt: skip
 
 
 def _panel_series(name: str, value: Any, T: int) -> np.ndarray:

@@ -194,3 +194,25 @@ def test_the_recording_draws_the_shape_under_the_tracked_profile(recording):
     measured = np.nanmean(recording.positions[-5:, -1], axis=0)
     assert np.linalg.norm(tip - unloaded) > 1e-4  # deformed, not the unloaded robot
     assert np.linalg.norm(tip - measured) < 0.8 * np.linalg.norm(unloaded - measured)
+
+
+def test_track_plot_keeps_its_axes_despite_an_outlier_frame(recording, tmp_path, capsys,
+                                                            monkeypatch):  # fmt: skip
+    from ctcr_est import figures
+
+    pos = recording.positions.copy()
+    pos[5] = np.nan  # a frame without markers: a gap, not an error
+    rec = _write(tmp_path / "take.npz", recording.times, pos)
+    png = tmp_path / "t.png"
+    code = main(["track", rec, "--alpha", "0.3,0.9", "--beta", "-0.01,0", "--plot", str(png),
+                 "--out", str(tmp_path / "t.npz")])  # fmt: skip
+    assert code == 0 and png.stat().st_size > 0 and str(png) in capsys.readouterr().out
+    captured = []
+    monkeypatch.setattr(figures, "_save", lambda fig, target: captured.append(fig) or target)
+    t = np.arange(20) / 10.0
+    raw = np.full(20, 0.05)
+    raw[7] = 50.0  # one wild frame
+    figures.plot_tracking(t, raw, np.full(20, 0.05), None, None, path=tmp_path / "x.png")
+    ax = captured[0].axes[0]
+    assert ax.get_ylim()[1] < 1.0
+    assert any("off scale" in txt.get_text() for txt in ax.texts)
