@@ -10,6 +10,7 @@ from .configuration import Configuration
 from .dataset import Dataset, generate_dataset, load_dataset
 from .errors import (
     CheckpointMismatchError,
+    ConfigNotFoundError,
     ConfigurationError,
     CtcrError,
     DataFileError,
@@ -31,6 +32,7 @@ __version__ = "0.1.0"
 
 __all__ = [
     "CheckpointMismatchError",
+    "ConfigNotFoundError",
     "Configuration",
     "Dataset",
     "ConfigurationError",

@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from ._toml import tomllib
-from .errors import DataFileError
+from .errors import ConfigNotFoundError, DataFileError
 
 
 def search_paths(kind: str) -> list[Path]:
@@ -44,8 +44,10 @@ def read_config(
 
     Raises
     ------
+    ConfigNotFoundError
+        Not found or not a file (a :class:`DataFileError` and a :class:`ConfigurationError`).
     DataFileError
-        Not found, not a file, or not valid TOML.
+        Not valid TOML.
     """
     text = os.fspath(name_or_path)
     path = Path(text)
@@ -56,11 +58,11 @@ def read_config(
                 path = candidate
                 break
         else:
-            raise DataFileError(
+            raise ConfigNotFoundError(
                 f"{label} {text!r} not found: not a file, and not one of {available(kind)}"
             )
     if not path.is_file():
-        raise DataFileError(f"{label} file {str(path)!r} does not exist")
+        raise ConfigNotFoundError(f"{label} file {str(path)!r} does not exist")
     try:
         data = tomllib.loads(path.read_text())
     except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as err:

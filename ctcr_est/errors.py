@@ -8,6 +8,7 @@ offending field and value.
 from __future__ import annotations
 
 __all__ = [
+    "ConfigNotFoundError",
     "CtcrError",
     "ConfigurationError",
     "LoadError",
@@ -36,6 +37,11 @@ class MeasurementError(CtcrError):
 
 class DataFileError(CtcrError):
     """A file (robot TOML, dataset, marker recording) is missing, truncated or malformed."""
+
+
+class ConfigNotFoundError(DataFileError, ConfigurationError):
+    """A robot, scenario or other configuration named that is neither a file nor a shipped
+    name: a data-file error for the API, a usage error (exit code 2) on the command line."""
 
 
 class CheckpointMismatchError(CtcrError):

@@ -216,3 +216,13 @@ def test_track_plot_keeps_its_axes_despite_an_outlier_frame(recording, tmp_path,
     ax = captured[0].axes[0]
     assert ax.get_ylim()[1] < 1.0
     assert any("off scale" in txt.get_text() for txt in ax.texts)
+
+
+def test_a_robot_or_scenario_not_found_is_a_usage_error(tmp_path, capsys):
+    assert main(["simulate", "--robot", "no_such_robot"]) == 2
+    assert "no_such_robot" in capsys.readouterr().err
+    assert main(["generate", "nope", "-n", "2", "--out", str(tmp_path / "g")]) == 2
+    with pytest.raises(ce.DataFileError):  # and still a data-file error for the API
+        ce.load_robot("no_such_robot")
+    with pytest.raises(ce.ConfigNotFoundError):
+        ce.load_scenario("nope")
