@@ -37,7 +37,19 @@ def add_track(sub: Any) -> None:
         "robot base frame, in backbone order) and track the profile with a Kalman filter; "
         "optionally smooth offline (RTS) and write a rerun recording.",
     )
-    p.add_argument("recording", help="marker recording: .csv (Motive), .c3d or .npz")
+    p.add_argument("recording", nargs="?", help="marker recording: .csv (Motive), .c3d or .npz")
+    live = p.add_argument_group("live NatNet stream (instead of a recording)")
+    live.add_argument("--natnet", metavar="HOST[:PORT]", help="Motive host (command port 1510)")
+    live.add_argument("--local", default="127.0.0.1", help="this machine's interface address")
+    live.add_argument(
+        "--multicast", default="239.255.42.99", help="multicast group, or 'none' for unicast"
+    )
+    live.add_argument("--data-port", type=int, default=1511, help="NatNet data port")
+    live.add_argument("--frames", type=int, default=None, help="stop after this many frames")
+    live.add_argument("--duration", type=float, default=None, help="stop after this many s")
+    live.add_argument(
+        "--stream-timeout", type=float, default=5.0, help="longest wait for a frame (s)"
+    )
     src = p.add_mutually_exclusive_group()
     src.add_argument("--checkpoint", help="a trained checkpoint (.safetensors)")
     src.add_argument(
@@ -177,6 +189,117 @@ def _plot(path: str, tracked: Any, est: Any) -> Any:
     )  # fmt: skip
 
 
+def _run_live(args: argparse.Namespace) -> int:
+    """``ctcr-est track --natnet``: track a live stream until ``--frames``, ``--duration``,
+    the end of the stream or Ctrl-C, then save what was tracked."""
+    import ctcr_est as ce
+
+    from . import viz
+
+    if args.q_log or args.register == "model":
+        raise ConfigurationError(
+            "a live stream takes --alpha/--beta and --register FILE.toml (not --q-log or "
+            "--register model, which need the whole recording)"
+        )
+    host, _, port = args.natnet.partition(":")
+    try:
+        command_port = int(port) if port else 1510
+    except ValueError as err:
+        raise ConfigurationError(f"--natnet: bad port in {args.natnet!r}") from err
+    est = _estimator(args)
+    robot = est.robot
+    q = _configuration(args, robot.n_tubes)
+    robot.check_configuration(q)
+    transform = ce.RigidTransform.from_toml(args.register) if args.register else None
+    K = est.model.n_markers if est.model is not None else None
+    wanted = [v.strip() for v in args.labels.split(",") if v.strip()] if args.labels else None
+    tracker = ce.ForceTracker.from_estimator(
+        est, keep_history=True,
+        **({"process_noise": args.process_noise} if args.process_noise is not None else {}),
+    )  # fmt: skip
+    rec = viz.open_recording(args.rerun, spawn=args.spawn) if (args.rerun or args.spawn) else None
+    shape = ce.solve_shape(robot, q) if rec is not None else None
+    source = ce.mocap.NatNetSource(
+        host, args.local, multicast_address=None if args.multicast == "none" else args.multicast,
+        command_port=command_port, data_port=args.data_port, timeout_s=args.stream_timeout,
+    )  # fmt: skip
+    latency: list[float] = []
+    arrivals: list[float] = []
+    columns: tuple[tuple[str, ...], list[int]] | None = None
+    stopped = "end of stream"
+    t_start = time.perf_counter()
+    try:
+        with source:
+            for i, frame in enumerate(source):
+                received = time.perf_counter()
+                arrivals.append(received)
+                if columns is None or columns[0] != frame.labels:
+                    columns = (frame.labels, _live_columns(frame.labels, wanted, K))
+                pts = frame.positions[columns[1]]
+                if transform is not None:
+                    pts = transform.apply(pts)
+                step = tracker.step(frame.time_s, pts, q)
+                latency.append(time.perf_counter() - received)
+                if rec is not None:
+                    viz.log_frame(rec, i, frame.time_s, robot, q, shape, pts, tracked=step.mean)
+                if args.frames is not None and i + 1 >= args.frames:
+                    stopped = f"{args.frames} frames"
+                    break
+                if args.duration is not None and received - t_start >= args.duration:
+                    stopped = f"{args.duration:g} s"
+                    break
+    except KeyboardInterrupt:
+        stopped = "Ctrl-C"
+    except ce.mocap.StreamTimeoutError as err:
+        if not latency:
+            raise
+        stopped = f"stream stopped ({err})"
+    finally:
+        if rec is not None:
+            viz.close_recording(rec)
+    if not latency:
+        raise ce.MeasurementError("the stream delivered no frame")
+    tracked = tracker.history()
+    written = tracked.save(args.out)
+    lat = np.asarray(latency)
+    span = arrivals[-1] - arrivals[0]
+    rate = (len(arrivals) - 1) / span if span > 0 else float("nan")
+    print(_table([
+        ("stream", f"NatNet {host}:{command_port} ({len(lat)} frames, stopped: {stopped})"),
+        ("estimator", f"{args.mode} ({robot.name})"),
+        ("frames", f"{len(tracked)}, missing {int(tracked.missing.sum())}, "
+                   f"gated {int(tracked.gated.sum())}"),
+        ("latency (ms)", f"median {1e3 * np.median(lat):.2f}, p95 {1e3 * np.percentile(lat, 95):.2f}"
+                         " (packet received -> tracked estimate)"),
+        ("frames/s", f"{rate:.0f} received and tracked (first to last frame)"),
+        ("written", str(written) + (f", {args.rerun}" if args.rerun else "")),
+    ]))  # fmt: skip
+    return 0
+
+
+def _live_columns(labels: tuple[str, ...], wanted: list[str] | None, K: int | None) -> list[int]:
+    """Indices of the backbone markers in a live frame: ``--labels`` in order, else the labeled
+    ones when they are K, else all."""
+    if wanted is not None:
+        index = {lab: k for k, lab in enumerate(labels)}
+        missing = [w for w in wanted if w not in index]
+        if missing:
+            raise ConfigurationError(f"--labels {missing} not in the stream; it has {list(labels)}")
+        return [index[w] for w in wanted]
+    labeled = [k for k, lab in enumerate(labels) if not lab.lower().startswith("unlabeled")]
+    if K is not None and len(labels) != K and len(labeled) == K:
+        return labeled
+    return list(range(len(labels)))
+
+
+def _estimator(args: argparse.Namespace) -> Any:
+    import ctcr_est as ce
+
+    if args.checkpoint:
+        return ce.Estimator.load(args.checkpoint, mode=args.mode)
+    return ce.Estimator.pretrained(args.pretrained, mode=args.mode)
+
+
 def _force_rows(tracked: Any) -> list[tuple[str, str]]:
     """Console summary of the tracked force: mean and peak resultant, where and when."""
     F = tracked.resultant
@@ -198,11 +321,12 @@ def run_track(args: argparse.Namespace) -> int:
 
     from . import viz
 
+    if (args.recording is None) == (args.natnet is None):
+        raise ConfigurationError("give a recording file or --natnet HOST[:PORT] (one of them)")
+    if args.natnet is not None:
+        return _run_live(args)
     traj = ce.read_markers(args.recording)
-    if args.checkpoint:
-        est = ce.Estimator.load(args.checkpoint, mode=args.mode)
-    else:
-        est = ce.Estimator.pretrained(args.pretrained, mode=args.mode)
+    est = _estimator(args)
     robot = est.robot
     traj, used = _backbone(traj, args, est.model.n_markers if est.model is not None else None)
     if args.q_log:
