@@ -24,6 +24,7 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
 import argparse  # noqa: E402
+import dataclasses  # noqa: E402
 import platform  # noqa: E402
 import resource  # noqa: E402
 import sys  # noqa: E402
@@ -139,6 +140,7 @@ def evaluate(
     options: TrackerOptions,
     *,
     warmup_s: float = 1.0,
+    process_noise: float | str | None = None,
 ) -> dict[str, Any]:
     """Track ``traj`` with ``estimator`` (filter + RTS) and compare with ``truth``.
 
@@ -150,10 +152,11 @@ def evaluate(
     tracker = ForceTracker(estimator, options)
     q = truth.q
     t0 = time.perf_counter()
-    out = tracker.run(traj, q, smooth=True)
+    out = tracker.run(traj, q, smooth=True, process_noise=process_noise)
     wall = time.perf_counter() - t0
+    chosen = float(out.metadata["process_noise"])
     # streaming pass (no history): traced memory after 10 % of the frames and at the end
-    stream = ForceTracker(estimator, options)
+    stream = ForceTracker(estimator, dataclasses.replace(options, process_noise=chosen))
     n = len(traj)
     tenth = max(n // 10, 1)
     tracemalloc.start()
@@ -174,6 +177,7 @@ def evaluate(
     meta = out.metadata
     return {
         "frames": n,
+        "process_noise": chosen,
         "missing": int(out.missing.sum()),
         "gated": int(out.gated.sum()),
         "forced": int(meta["n_forced"]),
@@ -213,7 +217,10 @@ def main() -> None:
         "--oracle-tau", type=float, default=0.0, help="noise correlation time (s), 0 = white"
     )
     parser.add_argument("--model", default="random_walk")
-    parser.add_argument("--process-noise", type=float, nargs="+", default=[0.01])
+    parser.add_argument(
+        "--process-noise", nargs="+", default=["0.01"],
+        help="values ((N/m)^2/s) or 'auto' (chosen from the recording by innovation likelihood)",
+    )  # fmt: skip
     parser.add_argument("--process-length", type=float, default=0.0)
     args = parser.parse_args()
 
@@ -253,12 +260,15 @@ def main() -> None:
     )
     print("|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for qn in args.process_noise:
+        auto = qn == "auto"
         opts = TrackerOptions(
-            model=args.model, process_noise=qn, process_length=args.process_length
-        )
-        r = evaluate(est, traj, truth, opts)
+            model=args.model, process_noise=0.01 if auto else float(qn),
+            process_length=args.process_length,
+        )  # fmt: skip
+        r = evaluate(est, traj, truth, opts, process_noise="auto" if auto else None)
+        label = f"auto -> {r['process_noise']:.3g}" if auto else f"{float(qn):g}"
         print(
-            f"| {args.model} | {qn:g} | {r['structure']} | {r['raw']:.4f} | {r['tracked']:.4f} | "
+            f"| {args.model} | {label} | {r['structure']} | {r['raw']:.4f} | {r['tracked']:.4f} | "
             f"{r['smoothed']:.4f} | {r['tracked'] / r['raw']:.2f} | {r['smoothed'] / r['raw']:.2f} "
             f"| {r['gated']} | {r['missing']} | {r['est_plus_filter_fps']:.0f} | "
             f"{r['filter_fps']:.0f} | {r['wall_fps']:.0f} | {r['stream_mem_start_kib']:.0f} -> "

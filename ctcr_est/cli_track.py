@@ -81,7 +81,12 @@ def add_track(sub: Any) -> None:
     p.add_argument(
         "--smooth", action="store_true", help="offline RTS smoothing of the whole recording"
     )
-    p.add_argument("--process-noise", type=float, default=None, help="(N/m)^2/s, random walk")
+    p.add_argument(
+        "--process-noise",
+        default=None,
+        help="(N/m)^2/s (random walk; default 0.01), or 'auto': chosen from the recording by "
+        "the innovations' likelihood (offline only)",
+    )
     p.add_argument("--rerun", metavar="OUT.rrd", help="write a rerun recording")
     p.add_argument(
         "--plot", metavar="OUT.png", help="write a figure of the resultant and centroid over time"
@@ -215,7 +220,7 @@ def _run_live(args: argparse.Namespace) -> int:
     wanted = [v.strip() for v in args.labels.split(",") if v.strip()] if args.labels else None
     tracker = ce.ForceTracker.from_estimator(
         est, keep_history=True,
-        **({"process_noise": args.process_noise} if args.process_noise is not None else {}),
+        **_live_noise(args.process_noise),
     )  # fmt: skip
     rec = viz.open_recording(args.rerun, spawn=args.spawn) if (args.rerun or args.spawn) else None
     shape = ce.solve_shape(robot, q) if rec is not None else None
@@ -275,6 +280,15 @@ def _run_live(args: argparse.Namespace) -> int:
         ("written", str(written) + (f", {args.rerun}" if args.rerun else "")),
     ]))  # fmt: skip
     return 0
+
+
+def _live_noise(text: str | None) -> dict[str, float]:
+    """``--process-noise`` for a live stream: a number (``auto`` needs the whole recording)."""
+    if text is None:
+        return {}
+    if text == "auto":
+        raise ConfigurationError("--process-noise auto needs a recording; give a number live")
+    return {"process_noise": _floats(text, "--process-noise")[0]}
 
 
 def _live_columns(labels: tuple[str, ...], wanted: list[str] | None, K: int | None) -> list[int]:
@@ -344,11 +358,13 @@ def run_track(args: argparse.Namespace) -> int:
     if args.register:
         traj, registered = _register(traj, args.register, est, q0)
     opts: dict[str, Any] = {}
-    if args.process_noise is not None:
-        opts["process_noise"] = args.process_noise
+    auto = args.process_noise == "auto"
+    if args.process_noise is not None and not auto:
+        opts["process_noise"] = _floats(args.process_noise, "--process-noise")[0]
     tracker = ce.ForceTracker.from_estimator(est, **opts)
     t0 = time.perf_counter()
-    tracked = tracker.run(traj, q, smooth=args.smooth, progress=args.progress)
+    tracked = tracker.run(traj, q, smooth=args.smooth, progress=args.progress,
+                          process_noise="auto" if auto else None)  # fmt: skip
     wall = time.perf_counter() - t0
     written = tracked.save(args.out)
     rrd = None
@@ -381,6 +397,11 @@ def run_track(args: argparse.Namespace) -> int:
         rows.append(("registration", registered))
     rows += [
         ("estimator", f"{args.mode} ({robot.name})"),
+        (
+            "process noise",
+            f"{tracked.metadata['process_noise']:.3g} (N/m)^2/s"
+            + (" (auto: most likely of the candidates)" if auto else ""),
+        ),
         ("frames", f"{T}, missing {int(tracked.missing.sum())}, gated {int(tracked.gated.sum())}"),
     ]
     if reasons:

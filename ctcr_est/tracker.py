@@ -66,7 +66,7 @@ from typing import Any, NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 
-from ._checks import check_marker_reach
+from ._checks import check_marker_reach, positive_float
 from ._io import atomic_savez
 from .configuration import Configuration
 from .errors import ConfigurationError, CtcrError, DataFileError, MeasurementError
@@ -127,6 +127,10 @@ class ProfileEstimator(Protocol):
 
 
 # ---------------------------------------------------------------------------------- options
+PROCESS_NOISE_GRID = tuple(float(v) for v in np.geomspace(1e-3, 1e3, 13))
+"""Factors on ``TrackerOptions.process_noise`` tried by ``run(..., process_noise="auto")``."""
+
+
 @dataclass(frozen=True)
 class TrackerOptions:
     """Options of :class:`ForceTracker` (frozen; unknown keys are an error).
@@ -543,6 +547,11 @@ class _Decoupled:
         S = self.pxx + self.D
         return (y, S), float(np.dot(y * y, 1.0 / S))
 
+    def log_det(self, state: tuple[np.ndarray, np.ndarray]) -> float:
+        """log det of the innovation covariance (modal coordinates; a constant offset from
+        the profile coordinates, the same for every process noise)."""
+        return float(np.sum(np.log(state[1])))
+
     def update(self, state: tuple[np.ndarray, np.ndarray]) -> None:
         y, S = state
         kx = self.pxx / S
@@ -675,6 +684,11 @@ class _Dense:
         d2 = float(kf.mahalanobis**2)
         kf.x, kf.P = x_prior, P_prior
         return kf, d2
+
+    def log_det(self, state: Any) -> float:
+        """log det of the innovation covariance of the last :meth:`innovation`."""
+        sign, value = np.linalg.slogdet(state.S)
+        return float(value) if sign > 0 else math.inf
 
     def update(self, state: Any) -> None:
         kf = self.kf
@@ -833,6 +847,7 @@ class ForceTracker:
         self._last_time: float | None = None
         self._gated_run = 0
         self.counts = {"frames": 0, "missing": 0, "gated": 0, "forced": 0, "rejected": 0}
+        self._log_likelihood = 0.0
         self.timing = {"estimator_s": 0.0, "filter_s": 0.0}
         self._history: list[tuple[float, np.ndarray, np.ndarray, FrameFlags]] = []
 
@@ -887,10 +902,11 @@ class ForceTracker:
         latency = time.perf_counter() - t0
         return z, R, FrameFlags(latency_s=latency, estimate=est)
 
-    def _advance(self, time_s: float, markers: Any, q: Any) -> FrameFlags:
-        """One frame: predict to ``time_s``, estimate, gate, update."""
+    def _advance(self, time_s: float, markers: Any, q: Any, cached: Any = None) -> FrameFlags:
+        """One frame: predict to ``time_s``, estimate (or take ``cached = (z, R, flags)``),
+        gate, update; adds the frame's innovation log-likelihood to ``self._log_likelihood``."""
         self.counts["frames"] += 1
-        z, R, flags = self._estimate(markers, q)
+        z, R, flags = self._estimate(markers, q) if cached is None else cached
         self.timing["estimator_s"] += flags.latency_s
         t0 = time.perf_counter()
         f = self._filter
@@ -911,6 +927,9 @@ class ForceTracker:
             self.timing["filter_s"] += time.perf_counter() - t0
             return dataclasses.replace(flags, missing=True, reason=reason)
         forced = False
+        # the innovation log-likelihood (gated frames included: a process noise too small to
+        # follow the load makes them many): what process_noise="auto" maximises
+        self._log_likelihood -= 0.5 * (d2 + f.log_det(state))
         if d2 > self._threshold:
             if self._gated_run < self.options.max_gated_run:
                 self._gated_run += 1
@@ -1012,6 +1031,7 @@ class ForceTracker:
         q: Configuration | Any,
         smooth: bool = False,
         progress: bool = False,
+        process_noise: float | str | None = None,
     ) -> TrackedProfile:
         """Track a whole recording (the tracker is reset first).
 
@@ -1026,6 +1046,12 @@ class ForceTracker:
             kept in ``filtered_mean``/``filtered_std``.
         progress : bool
             Show a progress bar on stderr (tqdm).
+        process_noise : float or "auto", optional
+            The process noise for this run (default the options'). ``"auto"`` chooses it from
+            the recording: every frame is estimated once, the filter is run for each of
+            :data:`PROCESS_NOISE_GRID` times the options' value, and the one whose innovations
+            are most likely (the sum over frames of ``-1/2 (d^2 + log det S)``) is kept; the metadata lists the candidates' log-likelihoods. The
+            tracker keeps the chosen value.
 
         Returns
         -------
@@ -1050,6 +1076,14 @@ class ForceTracker:
                     f" MiB > max_smoother_bytes = {self.options.max_smoother_bytes / 2**20:.0f} MiB"
                     "; use a constant measurement covariance (decoupled filter) or fewer frames"
                 )
+        cached: list[Any] | None = None
+        tuning: dict[str, float] = {}
+        if process_noise is not None:
+            if process_noise == "auto":
+                cached = [self._estimate(traj.positions[i], q_at(i)) for i in range(n)]
+                tuning = self._tune_process_noise(traj.times, cached)
+            else:
+                self._filter.q = positive_float("process_noise", process_noise)
         self.reset()
         mean = np.empty((n, N_SAMPLES, 2))
         std = np.empty((n, N_SAMPLES, 2))
@@ -1064,7 +1098,8 @@ class ForceTracker:
         times = traj.times
         positions = traj.positions
         for i in range(n):
-            flags = self._advance(float(times[i]), positions[i], q_at(i))
+            c = None if cached is None else cached[i]
+            flags = self._advance(float(times[i]), positions[i], q_at(i), c)
             mean[i] = self._filter.mean().reshape(N_SAMPLES, 2)
             std[i] = self._filter.std().reshape(N_SAMPLES, 2)
             gated[i], missing[i] = flags.gated, flags.missing
@@ -1088,6 +1123,10 @@ class ForceTracker:
             )
         meta = self._metadata()
         meta["missing_reasons"] = dict(reasons.most_common(10))
+        meta["process_noise"] = self._filter.q
+        meta["log_likelihood"] = self._log_likelihood
+        if tuning:
+            meta["process_noise_candidates"] = tuning
         qs = np.stack([q_at(i).as_vector() for i in range(n)]) if n else None
         world = self._world_frames(q_at, n)
         if not smooth or n == 0:
@@ -1113,6 +1152,26 @@ class ForceTracker:
             **_in_world(s_mean.reshape(n, N_SAMPLES, 2), world),
             q=qs,
         )
+
+    def _tune_process_noise(self, times: np.ndarray, cached: list[Any]) -> dict[str, float]:
+        """Filter the cached estimates with each candidate process noise; keep the most likely
+        one in the filter. Returns ``{candidate: log-likelihood}``."""
+        base = self.options.process_noise
+        scores: dict[str, float] = {}
+        best = (-math.inf, base)
+        for factor in PROCESS_NOISE_GRID:
+            qv = base * factor
+            self._filter.q = qv
+            self.reset()
+            for i, c in enumerate(cached):
+                self._advance(float(times[i]), None, None, c)
+            ll = self._log_likelihood
+            scores[f"{qv:.6g}"] = ll
+            if ll > best[0]:
+                best = (ll, qv)
+        self._filter.q = best[1]
+        logger.info("process noise %.3g (N/m)^2/s chosen from %d candidates", best[1], len(scores))
+        return scores
 
     def _world_frames(self, q_at: Callable[[int], Configuration], n: int) -> Any:
         """``(s (T, 50), R (T, 50, 3, 3))`` from the estimator's ``profile_frames`` (one call

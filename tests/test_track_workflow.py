@@ -226,3 +226,23 @@ def test_a_robot_or_scenario_not_found_is_a_usage_error(tmp_path, capsys):
         ce.load_robot("no_such_robot")
     with pytest.raises(ce.ConfigNotFoundError):
         ce.load_scenario("nope")
+
+
+def test_process_noise_auto_picks_the_most_likely_candidate(recording, tmp_path, capsys):
+    from ctcr_est.tracker import PROCESS_NOISE_GRID
+
+    est = ce.Estimator.pretrained("paper_2tube", mode="ddca")
+    tracker = ce.ForceTracker.from_estimator(est)
+    auto = tracker.run(recording, Q, process_noise="auto")
+    cands = auto.metadata["process_noise_candidates"]
+    assert len(cands) == len(PROCESS_NOISE_GRID)
+    best = max(cands, key=cands.get)
+    assert auto.metadata["process_noise"] == pytest.approx(float(best))
+    # the same value given explicitly reproduces the run and its likelihood
+    fixed = ce.ForceTracker.from_estimator(est).run(recording, Q, process_noise=float(best))
+    np.testing.assert_allclose(fixed.mean, auto.mean, atol=1e-12)
+    assert fixed.metadata["log_likelihood"] == pytest.approx(cands[best], rel=1e-9)
+    rec = _write(tmp_path / "take.npz", recording.times, recording.positions)
+    code = main(["track", rec, "--alpha", "0.3,0.9", "--beta", "-0.01,0", "--process-noise",
+                 "auto", "--out", str(tmp_path / "t.npz")])  # fmt: skip
+    assert code == 0 and "(auto: most likely" in capsys.readouterr().out
