@@ -133,11 +133,14 @@ def check_marker_reach(markers: np.ndarray, S: float, name: str = "markers") -> 
     ------
     MeasurementError
     """
-    dist = np.linalg.norm(markers, axis=-1)
-    dist = dist[np.isfinite(dist)]
-    if not dist.size:
+    pts = np.asarray(markers, dtype=float)
+    pts = pts[np.isfinite(pts).all(axis=-1)]
+    if not pts.size:
         return
-    far = float(dist.max())
+    with np.errstate(over="ignore"):  # 1e300 markers: the norm overflows, the check still holds
+        far = float(np.linalg.norm(pts, axis=-1).max())
+    if not np.isfinite(far):
+        far = float(np.abs(pts).max())
     limit = 1.2 * S + 0.01
     if far <= limit:
         return

@@ -934,6 +934,8 @@ class Estimator:
             if j == len(table):
                 table.append(st)
             index[i] = j
+        for j, st in enumerate(table):  # before any work: markers in mm, no registration
+            check_marker_reach(mk[index == j], st.S, name=f"markers (q = {list(st.vector)})")
         filled = mk
         n_missing = np.isnan(mk[:, :, 0]).sum(axis=1)
         if n_missing.any():

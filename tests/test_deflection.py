@@ -303,9 +303,10 @@ def test_absurd_markers_raise_instead_of_returning_nan(deflection_model):
     model, path, ds = deflection_model
     est = ce.Estimator.load(path, mode="ddca")
     huge = np.full((K, 3), 1e300)
-    with pytest.raises(MeasurementError, match="absurdly far"):
+    # the estimator refuses them before any work (the robot cannot reach them)
+    with pytest.raises(MeasurementError, match=r"1e\+300 m from the robot base"):
         est.estimate(huge, ds.q[0])
-    with pytest.raises(MeasurementError, match="absurdly far"):
+    with pytest.raises(MeasurementError, match=r"1e\+300 m from the robot base"):
         est.estimate_batch(huge[None], ds.q[0])
     with pytest.raises(MeasurementError, match="absurdly far"):
         model.predict(huge, ds.q[0])

@@ -97,6 +97,8 @@ def test_markers_in_millimetres_are_refused_before_any_solve(recording, tmp_path
             ce.Estimator.pretrained("paper_2tube", mode=mode).estimate(y, Q)
     with pytest.raises(ce.MeasurementError, match="millimetres"):
         ce.Estimator(ROBOT, "ipopt", n_loads=1).estimate(y, Q)
+    with pytest.raises(ce.MeasurementError, match="millimetres"):  # the vectorised path too
+        ce.Estimator.pretrained("paper_2tube").estimate_batch(np.stack([y, y]), Q)
 
 
 def test_alpha_without_beta_names_the_alpha_count(recording, tmp_path, capsys):
