@@ -74,6 +74,19 @@ def add_track(sub: Any) -> None:
         "FILE.toml is a fixed transform (rotation/quaternion, translation, units)",
     )
     p.add_argument(
+        "--workers", type=int, default=1,
+        help="estimate the frames on this many processes (or Dask workers with --scheduler)",
+    )  # fmt: skip
+    p.add_argument(
+        "--scheduler", default=None,
+        help="Dask scheduler address, or 'local' for a local cluster of --workers processes",
+    )  # fmt: skip
+    p.add_argument(
+        "--frames-dir", default=None,
+        help="where parallel per-frame estimates are kept, so a rerun resumes (default: next "
+        "to --out, OUT.frames/)",
+    )  # fmt: skip
+    p.add_argument(
         "--labels",
         help="the backbone markers' column labels, base to tip (default: the labeled columns "
         "when there are as many as the model's markers)",
@@ -363,8 +376,22 @@ def run_track(args: argparse.Namespace) -> int:
         opts["process_noise"] = _floats(args.process_noise, "--process-noise")[0]
     tracker = ce.ForceTracker.from_estimator(est, **opts)
     t0 = time.perf_counter()
+    estimates = None
+    if args.workers > 1 or args.scheduler:
+        from .frames import EstimatorSpec, estimate_frames
+
+        spec = EstimatorSpec(args.checkpoint, args.pretrained, args.mode)
+        q_rows = (
+            np.asarray(q)
+            if not isinstance(q, ce.Configuration)
+            else np.tile(q.as_vector(), (len(traj), 1))
+        )
+        folder = args.frames_dir or str(Path(args.out).with_suffix(".frames"))
+        estimates = estimate_frames(spec, traj.positions, q_rows, workers=args.workers,
+                                    scheduler=args.scheduler, folder=folder,
+                                    progress=args.progress)  # fmt: skip
     tracked = tracker.run(traj, q, smooth=args.smooth, progress=args.progress,
-                          process_noise="auto" if auto else None)  # fmt: skip
+                          process_noise="auto" if auto else None, estimates=estimates)  # fmt: skip
     wall = time.perf_counter() - t0
     written = tracked.save(args.out)
     rrd = None

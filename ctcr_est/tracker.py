@@ -59,7 +59,7 @@ import os
 import sys
 import time
 from collections import Counter
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NamedTuple, Protocol, runtime_checkable
@@ -873,21 +873,11 @@ class ForceTracker:
         if np.isnan(pts).all():
             return None, None, FrameFlags(missing=True, reason="no markers in this frame")
         t0 = time.perf_counter()
-        est: ForceEstimate | None = None
         try:
             if self.s_markers is None:
                 est = self.estimator.estimate(pts, q)
             else:
                 est = self.estimator.estimate(pts, q, s_markers=self.s_markers)
-            z = np.asarray(est.f_body, dtype=float)
-            if z.shape != (N_SAMPLES, 2):
-                raise MeasurementError(f"estimate f_body has shape {z.shape}, expected (50, 2)")
-            if not np.isfinite(z).all():
-                raise MeasurementError("estimate f_body is not finite")
-            z = z.reshape(PROFILE_DIM)
-            R = None
-            if self._R_fn is not None:
-                R = _check_covariance("measurement_covariance(estimate)", self._R_fn(est))
         except CtcrError as err:
             latency = time.perf_counter() - t0
             return None, None, FrameFlags(missing=True, reason=str(err), latency_s=latency)
@@ -899,7 +889,24 @@ class ForceTracker:
                 logger.warning("estimator raised %s (frame skipped): %s", kind, err, exc_info=True)
             reason = f"{kind}: {err}"
             return None, None, FrameFlags(missing=True, reason=reason, latency_s=latency)
-        latency = time.perf_counter() - t0
+        return self._accept(est, time.perf_counter() - t0)
+
+    def _accept(self, est: Any, latency: float) -> tuple[np.ndarray | None, Any, FrameFlags]:
+        """An estimate as the filter's measurement ``(z, R, flags)``, or a missing frame."""
+        if isinstance(est, str):  # a frame estimated elsewhere that admitted no estimate
+            return None, None, FrameFlags(missing=True, reason=est, latency_s=latency)
+        try:
+            z = np.asarray(est.f_body, dtype=float)
+            if z.shape != (N_SAMPLES, 2):
+                raise MeasurementError(f"estimate f_body has shape {z.shape}, expected (50, 2)")
+            if not np.isfinite(z).all():
+                raise MeasurementError("estimate f_body is not finite")
+            z = z.reshape(PROFILE_DIM)
+            R = None
+            if self._R_fn is not None:
+                R = _check_covariance("measurement_covariance(estimate)", self._R_fn(est))
+        except CtcrError as err:
+            return None, None, FrameFlags(missing=True, reason=str(err), latency_s=latency)
         return z, R, FrameFlags(latency_s=latency, estimate=est)
 
     def _advance(self, time_s: float, markers: Any, q: Any, cached: Any = None) -> FrameFlags:
@@ -1032,6 +1039,7 @@ class ForceTracker:
         smooth: bool = False,
         progress: bool = False,
         process_noise: float | str | None = None,
+        estimates: Sequence[ForceEstimate | str] | None = None,
     ) -> TrackedProfile:
         """Track a whole recording (the tracker is reset first).
 
@@ -1052,6 +1060,10 @@ class ForceTracker:
             :data:`PROCESS_NOISE_GRID` times the options' value, and the one whose innovations
             are most likely (the sum over frames of ``-1/2 (d^2 + log det S)``) is kept; the metadata lists the candidates' log-likelihoods. The
             tracker keeps the chosen value.
+        estimates : sequence of ForceEstimate or str, length T, optional
+            The frames' estimates made elsewhere (``ctcr_est.frames.estimate_frames``: in
+            parallel, resumable); a string is a frame without one (its reason). The estimator
+            is then not called.
 
         Returns
         -------
@@ -1077,10 +1089,15 @@ class ForceTracker:
                     "; use a constant measurement covariance (decoupled filter) or fewer frames"
                 )
         cached: list[Any] | None = None
+        if estimates is not None:
+            if len(estimates) != n:
+                raise ConfigurationError(f"estimates has {len(estimates)} entries for {n} frames")
+            cached = [self._accept(e, getattr(e, "elapsed_s", 0.0)) for e in estimates]
         tuning: dict[str, float] = {}
         if process_noise is not None:
             if process_noise == "auto":
-                cached = [self._estimate(traj.positions[i], q_at(i)) for i in range(n)]
+                if cached is None:
+                    cached = [self._estimate(traj.positions[i], q_at(i)) for i in range(n)]
                 tuning = self._tune_process_noise(traj.times, cached)
             else:
                 self._filter.q = positive_float("process_noise", process_noise)

@@ -248,3 +248,52 @@ def test_process_noise_auto_picks_the_most_likely_candidate(recording, tmp_path,
     code = main(["track", rec, "--alpha", "0.3,0.9", "--beta", "-0.01,0", "--process-noise",
                  "auto", "--out", str(tmp_path / "t.npz")])  # fmt: skip
     assert code == 0 and "(auto: most likely" in capsys.readouterr().out
+
+
+def test_frames_estimated_on_workers_are_identical_and_resume(recording, tmp_path):
+    from ctcr_est.frames import EstimatorSpec, estimate_frames
+
+    spec = EstimatorSpec(mode="ddca")
+    pos = recording.positions.copy()
+    pos[3] = np.nan  # a frame without markers: an error string, not an estimate
+    qs = np.tile(Q.as_vector(), (len(pos), 1))
+    folder = tmp_path / "frames"
+    par = estimate_frames(spec, pos, qs, workers=2, chunk=4, folder=folder)
+    ser = estimate_frames(spec, pos, qs, workers=1, chunk=7)
+    assert isinstance(par[3], str) and "no markers" in par[3]
+    for a, b in zip(par, ser):
+        if isinstance(a, str):
+            assert a == b
+        else:
+            np.testing.assert_array_equal(a.f_body, b.f_body)
+            np.testing.assert_array_equal(a.f_body_std, b.f_body_std)
+    chunks = sorted(folder.glob("chunk_*.npz"))
+    assert len(chunks) == -(-len(pos) // 4)
+    # resume: a missing and a truncated chunk are recomputed, the others read back
+    chunks[0].unlink()
+    chunks[1].write_bytes(b"cut short")
+    again = estimate_frames(spec, pos, qs, workers=1, chunk=4, folder=folder)
+    np.testing.assert_array_equal(again[-1].f_body, par[-1].f_body)
+    with pytest.raises(ce.ConfigurationError, match="other inputs"):
+        estimate_frames(spec, pos + 1e-4, qs, chunk=4, folder=folder)
+    # the tracker on the gathered estimates is the tracker that estimates itself
+    est = ce.Estimator.pretrained("paper_2tube", mode="ddca")
+    traj = ce.MarkerTrajectory(recording.times, pos, recording.labels)
+    direct = ce.ForceTracker.from_estimator(est).run(traj, Q)
+    gathered = ce.ForceTracker.from_estimator(est).run(traj, Q, estimates=par)
+    np.testing.assert_allclose(gathered.mean, direct.mean, atol=1e-12)
+    assert gathered.missing.sum() == direct.missing.sum() == 1
+
+
+def test_track_with_workers_on_the_command_line(recording, tmp_path, capsys):
+    rec = _write(tmp_path / "take.npz", recording.times, recording.positions)
+    out = tmp_path / "t.npz"
+    code = main(["track", rec, "--alpha", "0.3,0.9", "--beta", "-0.01,0", "--workers", "2",
+                 "--out", str(out)])  # fmt: skip
+    assert code == 0, capsys.readouterr().err
+    assert (tmp_path / "t.frames").is_dir() and list((tmp_path / "t.frames").glob("chunk_*"))
+    serial = tmp_path / "s.npz"
+    assert main(["track", rec, "--alpha", "0.3,0.9", "--beta", "-0.01,0", "--out",
+                 str(serial)]) == 0  # fmt: skip
+    np.testing.assert_allclose(ce.TrackedProfile.load(out).mean,
+                               ce.TrackedProfile.load(serial).mean, atol=1e-12)  # fmt: skip
