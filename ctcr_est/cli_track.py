@@ -377,7 +377,10 @@ def run_track(args: argparse.Namespace) -> int:
     tracker = ce.ForceTracker.from_estimator(est, **opts)
     t0 = time.perf_counter()
     estimates = None
+    if not isinstance(args.workers, int) or args.workers < 1:
+        raise ConfigurationError(f"--workers must be >= 1, got {args.workers!r}")
     if args.workers > 1 or args.scheduler:
+        tracker.check_recording(traj, q)  # before any work: marker count, units, q
         from .frames import EstimatorSpec, estimate_frames
 
         spec = EstimatorSpec(args.checkpoint, args.pretrained, args.mode)

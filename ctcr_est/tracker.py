@@ -1078,8 +1078,7 @@ class ForceTracker:
         if not isinstance(traj, MarkerTrajectory):
             raise ConfigurationError(f"traj must be a MarkerTrajectory, got {type(traj).__name__}")
         n = len(traj)
-        q_at = _per_frame_configurations(q, n)
-        self._check_recording(traj, q_at)
+        q_at = self.check_recording(traj, q)
         if smooth:
             need = n * self._filter.snapshot_bytes()
             if need > self.options.max_smoother_bytes:
@@ -1210,16 +1209,26 @@ class ForceTracker:
             return None
         return s, R
 
-    def _check_recording(
-        self, traj: MarkerTrajectory, q_at: Callable[[int], Configuration]
-    ) -> None:
-        """What can be checked before any estimate: the configuration against the robot, the
+    def check_recording(
+        self, traj: MarkerTrajectory, q: Configuration | Any
+    ) -> Callable[[int], Configuration]:
+        """What can be checked before any estimate (``run`` does it first; call it before
+        estimating the frames elsewhere): ``q`` (one or one per frame) against the robot, the
         marker count against the learned model, and the markers' distance from the base (mm or
-        an unregistered frame). Raises naming what is wrong."""
+        an unregistered frame). Returns ``frame index -> Configuration``.
+
+        Raises
+        ------
+        ConfigurationError, MeasurementError
+            Naming what is wrong.
+        """
+        if not isinstance(traj, MarkerTrajectory):
+            raise ConfigurationError(f"traj must be a MarkerTrajectory, got {type(traj).__name__}")
+        q_at = _per_frame_configurations(q, len(traj))
         est = self.estimator
         robot = getattr(est, "robot", None)
         if robot is None or len(traj) == 0:
-            return
+            return q_at
         q0 = q_at(0)
         robot.check_configuration(q0)
         K = traj.positions.shape[1]
@@ -1235,6 +1244,7 @@ class ForceTracker:
         for i in seen[:10]:
             check_marker_reach(traj.positions[i], robot.length(q_at(int(i))),
                                name=f"recording frame {int(i)} (t = {traj.times[i]:.4g} s)")  # fmt: skip
+        return q_at
 
     def _metadata(self) -> dict[str, Any]:
         est = self.estimator

@@ -74,9 +74,11 @@ def test_live_natnet_stream_is_tracked_saved_and_timed(tmp_path, capsys):
     assert "40 frames, stopped: 40 frames" in text and "packet received -> tracked" in text
     tracked = ce.TrackedProfile.load(out)
     assert len(tracked) == 40 and not tracked.missing.all()
-    # the same frames tracked offline give the same profile
+    # the same frames tracked offline give the same profile (the frames received: UDP may
+    # drop one on a busy machine; the server's timestamps say which were sent)
+    idx = np.rint(tracked.times * 60.0).astype(int)
     offline = ce.ForceTracker.from_estimator(ce.Estimator.pretrained("paper_2tube")).run(
-        ce.MarkerTrajectory(tracked.times, traj.positions[:40], traj.labels), Q
+        ce.MarkerTrajectory(tracked.times, traj.positions[idx], traj.labels), Q
     )
     np.testing.assert_allclose(tracked.mean, offline.mean, atol=1e-4)
 
