@@ -85,7 +85,7 @@ def estimate_frames(
         if not isinstance(value, int) or isinstance(value, bool) or value < 1:
             raise ConfigurationError(f"{name} must be an integer >= 1, got {value!r}")
     T = pos.shape[0]
-    key = _key(spec, pos, qs)
+    key = _key(spec, pos, qs, chunk)
     out_dir = Path(folder) if folder is not None else None
     done: dict[int, dict[str, Any]] = {}
     if out_dir is not None:
@@ -109,9 +109,10 @@ def estimate_frames(
     return results
 
 
-def _key(spec: EstimatorSpec, pos: np.ndarray, qs: np.ndarray) -> str:
+def _key(spec: EstimatorSpec, pos: np.ndarray, qs: np.ndarray, chunk: int) -> str:
+    """The inputs a folder's chunks belong to (estimator, chunking, markers, q)."""
     h = hashlib.sha256()
-    h.update(json.dumps(asdict(spec), sort_keys=True).encode())
+    h.update(json.dumps({**asdict(spec), "chunk": chunk}, sort_keys=True).encode())
     h.update(np.ascontiguousarray(pos).tobytes())
     h.update(np.ascontiguousarray(qs).tobytes())
     return f"{_FORMAT} {h.hexdigest()[:32]}"
@@ -125,7 +126,7 @@ def _finished(folder: Path, key: str) -> dict[int, dict[str, Any]]:
                 if str(data["key"]) != key:
                     raise ConfigurationError(
                         f"{folder} holds frame estimates of other inputs ({path.name}); use an "
-                        "empty folder or the same recording, configuration and estimator"
+                        "empty folder or the same recording, configuration, estimator and chunk"
                     )
                 done[int(path.stem.split("_")[1])] = {k: data[k] for k in data.files if k != "key"}
         except (OSError, ValueError, KeyError, EOFError) as err:

@@ -276,6 +276,8 @@ def test_frames_estimated_on_workers_are_identical_and_resume(recording, tmp_pat
     np.testing.assert_array_equal(again[-1].f_body, par[-1].f_body)
     with pytest.raises(ce.ConfigurationError, match="other inputs"):
         estimate_frames(spec, pos + 1e-4, qs, chunk=4, folder=folder)
+    with pytest.raises(ce.ConfigurationError, match="other inputs"):  # other chunk boundaries
+        estimate_frames(spec, pos, qs, chunk=5, folder=folder)
     # the tracker on the gathered estimates is the tracker that estimates itself
     est = ce.Estimator.pretrained("paper_2tube", mode="ddca")
     traj = ce.MarkerTrajectory(recording.times, pos, recording.labels)
