@@ -87,9 +87,15 @@ def add_track(sub: Any) -> None:
         "to --out, OUT.frames/)",
     )  # fmt: skip
     p.add_argument(
+        "--gate", type=float, default=0.01,
+        help="assignment gate (m) when the take's columns are not the backbone markers (default "
+        "10 mm)",
+    )  # fmt: skip
+    p.add_argument(
         "--labels",
         help="the backbone markers' column labels, base to tip (default: the labeled columns "
-        "when there are as many as the model's markers)",
+        "when there are as many as the model's markers, else every column assigned to the "
+        "backbone by the model's predicted markers)",
     )
     p.add_argument(
         "--smooth", action="store_true", help="offline RTS smoothing of the whole recording"
@@ -140,6 +146,25 @@ def _backbone(traj: Any, args: argparse.Namespace, K: int | None) -> tuple[Any, 
     if len(labeled) == K:
         return traj.select(labeled), f"the {K} labeled columns ({n - K} unlabeled ignored)"
     return traj, f"all {n} columns"  # the tracker names the mismatch
+
+
+def _assign(traj: Any, K: int, est: Any, q0: Any, gate: float) -> tuple[Any, str]:
+    """Every column of a take assigned to the K backbone slots frame by frame, seeded by the
+    unloaded robot's markers at q and gated (points farther than ``gate`` from every slot's
+    prediction are ghosts)."""
+    import ctcr_est as ce
+
+    S = est.robot.length(q0)
+    s_slots = S * np.arange(1, K + 1) / K
+    model = ce.solve_shape(est.robot, q0).position(s_slots)
+    n = traj.positions.shape[1]
+    out = ce.mocap.assign_trajectory(traj, K, gate, initial=model, s_slots=s_slots)
+    info = out.source.get("assignment", {})
+    return out, (
+        f"{K} slots assigned from {n} columns (seeded by the model, gate {1e3 * gate:g} mm): "
+        f"{info.get('assigned', '?')} assigned, {info.get('ghosts', '?')} ghosts rejected, "
+        f"{info.get('dropped', '?')} empty"
+    )
 
 
 def _register(traj: Any, how: str, est: Any, q0: Any) -> tuple[Any, str]:
@@ -368,8 +393,18 @@ def run_track(args: argparse.Namespace) -> int:
         q_text = f"alpha {list(q0.alpha)}, beta {list(q0.beta)} (constant)"
     robot.check_configuration(q0)
     registered = None
+    K = est.model.n_markers if est.model is not None else None
+    unordered = K is not None and traj.positions.shape[1] != K and not args.labels
     if args.register:
+        if unordered and args.register == "model":
+            raise ConfigurationError(
+                f"the take has {traj.positions.shape[1]} columns, not the model's {K} backbone "
+                "markers: --register model needs them first (give --labels), or register with a "
+                "fixed --register FILE.toml and let the markers be assigned"
+            )
         traj, registered = _register(traj, args.register, est, q0)
+    if unordered:
+        traj, used = _assign(traj, K, est, q0, args.gate)
     opts: dict[str, Any] = {}
     auto = args.process_noise == "auto"
     if args.process_noise is not None and not auto:

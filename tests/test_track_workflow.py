@@ -74,15 +74,31 @@ def test_the_labeled_columns_of_a_take_with_ghosts_are_the_backbone(recording, t
     assert ce.TrackedProfile.load(out).mean.shape == (T, 50, 2)
 
 
-def test_a_marker_count_the_model_cannot_use_is_an_error_not_zeros(recording, tmp_path, capsys):
+def test_a_marker_count_the_model_cannot_use_is_an_error_not_zeros(recording):
     pos = np.concatenate([recording.positions, recording.positions[:, :2] + 0.02], axis=1)
-    labels = [f"M{k + 1:02d}" for k in range(14)]  # all labeled: which 12 is unknown
+    traj = ce.MarkerTrajectory(recording.times, pos, [f"M{k + 1:02d}" for k in range(14)])
+    tracker = ce.ForceTracker.from_estimator(ce.Estimator.pretrained("paper_2tube"))
+    with pytest.raises(ce.MeasurementError, match=r"14 markers per frame.*K = 12"):
+        tracker.run(traj, Q)
+
+
+def test_unordered_columns_with_ghosts_are_assigned_to_the_backbone(recording, tmp_path,
+                                                                    capsys):  # fmt: skip
+    rng = np.random.default_rng(8)
+    T = len(recording)
+    ghosts = recording.positions[:, [2, 9]] + rng.normal(0.0, 0.03, (T, 2, 3))  # 3 cm off
+    pos = np.concatenate([recording.positions, ghosts], axis=1)[:, rng.permutation(14)]
+    labels = [f"Unlabeled {1000 + k}" for k in range(14)]
     rec = _write(tmp_path / "take.npz", recording.times, pos, labels)
     out = tmp_path / "t.npz"
     code = main(["track", rec, "--alpha", "0.3,0.9", "--beta", "-0.01,0", "--out", str(out)])
-    err = capsys.readouterr().err
-    assert code == 1 and "14 markers per frame" in err and "K = 12" in err
-    assert len(err.strip().splitlines()) == 1 and not out.exists()
+    text = capsys.readouterr().out
+    assert code == 0 and "12 slots assigned from 14 columns" in text
+    ref = ce.ForceTracker.from_estimator(ce.Estimator.pretrained("paper_2tube")).run(recording, Q)
+    np.testing.assert_allclose(ce.TrackedProfile.load(out).mean, ref.mean, atol=1e-6)
+    # --register model needs the backbone first
+    code = main(["track", rec, "--alpha", "0.3,0.9", "--register", "model", "--out", str(out)])
+    assert code == 2 and "needs them first" in capsys.readouterr().err
 
 
 def test_markers_in_millimetres_are_refused_before_any_solve(recording, tmp_path, capsys):
