@@ -95,3 +95,32 @@ def test_live_natnet_without_a_server_fails_in_one_line(tmp_path, capsys):
 def test_recording_and_natnet_are_exclusive(tmp_path, capsys):
     assert main(["track", "--alpha", "0.3,0.9"]) == 2
     assert "recording file or --natnet" in capsys.readouterr().err
+
+
+def test_ctrl_c_saves_what_was_tracked(tmp_path, capsys, monkeypatch):
+    traj, _ = simulate_recording(ROBOT, Q, 0.5, 30.0, solve_every=0.25, seed=5)
+
+    class Interrupted:
+        """A stream that delivers 7 frames, then the user presses Ctrl-C."""
+
+        def __init__(self, *args, **kwargs):
+            pass
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            return False
+
+        def __iter__(self):
+            for i in range(7):
+                yield ce.mocap.MarkerFrame(float(traj.times[i]), traj.positions[i], traj.labels)
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(ce.mocap, "NatNetSource", Interrupted)
+    out = tmp_path / "live.npz"
+    code = main(["--quiet", "track", "--natnet", "127.0.0.1", "--alpha", "0.3,0.9",
+                 "--beta", "-0.01,0", "--out", str(out)])  # fmt: skip
+    text = capsys.readouterr().out
+    assert code == 0 and "stopped: Ctrl-C" in text
+    assert len(ce.TrackedProfile.load(out)) == 7
