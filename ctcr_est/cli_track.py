@@ -192,9 +192,7 @@ def _tracked_shape(robot: Any, tracked: Any, i: int, previous: Any) -> Any:
     import ctcr_est as ce
     from ctcr_est.estimator import fit_mixture
 
-    q = ce.Configuration.from_vector(tracked.q[i]) if tracked.q is not None else None
-    if q is None:  # pragma: no cover - run_track always records q
-        return previous
+    q = ce.Configuration.from_vector(tracked.q[i])  # ForceTracker.run records q
     S = robot.length(q)
     s = np.linspace(0.0, S, tracked.mean.shape[1])
     try:

@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from ._io import atomic_savez, atomic_write_text
+from ._parallel import dask_client, progress_bar
 from .errors import ConfigurationError, CtcrError, DataFileError
 from .robot import Robot, load_robot
 from .scenario import Scenario, load_scenario
@@ -388,7 +389,8 @@ def generate_dataset(
     todo = [r for r in ranges if r not in done]
     results: dict[tuple[int, int], dict[str, Any]] = {}
     t0 = time.perf_counter()
-    bar = _progress(progress, total=sc.n_samples, initial=sum(b - a for a, b in done))
+    bar = progress_bar(progress, sc.n_samples, initial=sum(b - a for a, b in done),
+                       unit="sample", desc="generate")  # fmt: skip
     try:
         for res in _run(todo, robot, sc, method, workers, scheduler):
             rng = (res["start"], res["stop"])
@@ -505,36 +507,12 @@ def _dask_shard(init_args: tuple[Any, ...], start: int, stop: int) -> dict[str, 
 def _run_dask(
     todo: list[tuple[int, int]], init_args: tuple[Any, ...], workers: int, scheduler: str
 ) -> Iterator[dict[str, Any]]:
-    try:
-        from dask.distributed import Client, LocalCluster, as_completed
-    except ImportError as err:
-        raise ConfigurationError(
-            "the Dask backend needs the 'cluster' extra: pip install 'ctcr-est[cluster]'"
-        ) from err
-    cluster = None
-    if scheduler == "local":
-        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True)
-        client = Client(cluster)
-    else:
-        client = Client(scheduler)
-    try:
+    with dask_client(workers, scheduler) as client:
+        from dask.distributed import as_completed
+
         futures = [client.submit(_dask_shard, init_args, a, b, pure=False) for a, b in todo]
         for fut in as_completed(futures):
             yield fut.result()
-    finally:
-        client.close()
-        if cluster is not None:
-            cluster.close()
-
-
-def _progress(enabled: bool, total: int, initial: int) -> Any:
-    if not enabled:
-        return None
-    try:
-        from tqdm.auto import tqdm
-    except ImportError:  # pragma: no cover
-        return None
-    return tqdm(total=total, initial=initial, unit="sample", desc="generate", leave=False)
 
 
 def load_dataset(path: str | os.PathLike[str]) -> Dataset:

@@ -1088,10 +1088,7 @@ class Estimator:
                                     options=self.inverse_options)  # fmt: skip
         used = np.repeat(~np.isnan(y[:, 0]), 3)
         r, J = r[used], J[used]
-        try:
-            L = np.linalg.cholesky(cov)
-        except np.linalg.LinAlgError:  # pragma: no cover - the floor keeps it positive definite
-            L = np.linalg.cholesky(cov + 1e-12 * np.trace(cov) * np.eye(len(cov)))
+        L = np.linalg.cholesky(cov)  # positive definite: the inverse of info + floor (> 0)
         B = J @ L
         lam, V = np.linalg.eigh(B.T @ B)
         lam = np.clip(lam, 0.0, None)

@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from ._io import atomic_savez
+from ._parallel import dask_client, progress_bar
 from .errors import ConfigurationError, DataFileError
 from .estimate import ForceEstimate
 
@@ -89,10 +90,14 @@ def estimate_frames(
     out_dir = Path(folder) if folder is not None else None
     done: dict[int, dict[str, Any]] = {}
     if out_dir is not None:
-        out_dir.mkdir(parents=True, exist_ok=True)
+        try:
+            out_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            raise DataFileError(f"cannot use {str(out_dir)!r} for frame estimates: {err}") from err
         done = _finished(out_dir, key)
     todo = [(a, min(a + chunk, T)) for a in range(0, T, chunk) if a not in done]
-    bar = _bar(progress, T, sum(len(v["status"]) for v in done.values()))
+    bar = progress_bar(progress, T, initial=sum(len(v["status"]) for v in done.values()),
+                       unit="frame", desc="estimating")  # fmt: skip
     for a, arrays in _run(spec, pos, qs, todo, workers, scheduler):
         if out_dir is not None:
             atomic_savez(out_dir / f"chunk_{a:08d}.npz", key=np.array(key), **arrays)
@@ -104,8 +109,6 @@ def estimate_frames(
     results: list[ForceEstimate | str] = []
     for a in sorted(done):
         results.extend(_unpack(done[a]))
-    if len(results) != T:  # pragma: no cover - every chunk is either done or computed
-        raise DataFileError(f"gathered {len(results)} frame estimates for {T} frames")
     return results
 
 
@@ -157,34 +160,21 @@ def _run(spec: EstimatorSpec, pos: np.ndarray, qs: np.ndarray, todo: list[tuple[
 def _run_dask(spec_d: dict[str, Any], pos: np.ndarray, qs: np.ndarray,
               todo: list[tuple[int, int]], workers: int,
               scheduler: str) -> Iterator[tuple[int, dict[str, Any]]]:  # fmt: skip
-    try:
-        from dask.distributed import Client, LocalCluster
+    with dask_client(workers, scheduler) as client:
         from dask.distributed import as_completed as dask_completed
-    except ImportError as err:
-        raise ConfigurationError(
-            "the Dask backend needs the 'cluster' extra: pip install 'ctcr-est[cluster]'"
-        ) from err
-    cluster = None
-    if scheduler == "local":
-        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True)
-        client = Client(cluster)
-    else:
-        client = Client(scheduler)
-    try:
-        futures = {client.submit(_chunk, spec_d, pos[a:b], qs[a:b], pure=False): a for a, b in todo}
+
+        futures = {
+            client.submit(_chunk, spec_d, pos[a:b], qs[a:b], True, pure=False): a for a, b in todo
+        }
         for fut in dask_completed(list(futures)):
             yield futures[fut], fut.result()
-    finally:
-        client.close()
-        if cluster is not None:
-            cluster.close()
 
 
 def _chunk(spec_d: dict[str, Any], pos: np.ndarray, qs: np.ndarray,
            worker: bool = False) -> dict[str, Any]:  # fmt: skip
     """Estimate the frames of one chunk (the estimator built once per process). In a worker
-    process (``worker``), torch and BLAS get one thread each: the workers are the parallelism,
-    and threads on top of them would only compete for the same cores."""
+    process (``worker``), torch gets one thread: the workers are the parallelism, and threads on
+    top of them would only compete for the same cores (BLAS follows OMP_NUM_THREADS)."""
     import time
 
     from .errors import CtcrError
@@ -194,12 +184,6 @@ def _chunk(spec_d: dict[str, Any], pos: np.ndarray, qs: np.ndarray,
         import torch
 
         torch.set_num_threads(1)
-        try:
-            from threadpoolctl import threadpool_limits
-
-            threadpool_limits(1)
-        except ImportError:  # pragma: no cover - threadpoolctl comes with scipy's stack
-            pass
         _WORKER["threads_limited"] = True
     if _WORKER.get("key") != key:
         _WORKER["estimator"] = EstimatorSpec(**spec_d).build()
@@ -270,13 +254,3 @@ def _unpack(arrays: dict[str, Any]) -> list[ForceEstimate | str]:
             )  # fmt: skip
         )
     return out
-
-
-def _bar(enabled: bool, total: int, initial: int) -> Any:
-    if not enabled:
-        return None
-    try:
-        from tqdm.auto import tqdm
-    except ImportError:  # pragma: no cover - tqdm is a dependency
-        return None
-    return tqdm(total=total, initial=initial, unit="frame", desc="estimating", leave=False)

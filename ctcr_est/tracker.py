@@ -56,7 +56,6 @@ import json
 import logging
 import math
 import os
-import sys
 import time
 from collections import Counter
 from collections.abc import Callable, Iterator, Mapping, Sequence
@@ -68,6 +67,7 @@ import numpy as np
 
 from ._checks import check_marker_reach, positive_float
 from ._io import atomic_savez
+from ._parallel import progress_bar
 from .configuration import Configuration
 from .errors import ConfigurationError, CtcrError, DataFileError, MeasurementError
 from .estimate import ForceEstimate
@@ -1110,7 +1110,7 @@ class ForceTracker:
         d2 = np.full(n, np.nan)
         snaps: list[tuple[np.ndarray, ...]] = []
         reasons: Counter[str] = Counter()
-        bar = _progress(progress, n)
+        bar = progress_bar(progress, n, unit="frame", desc="track")
         times = traj.times
         positions = traj.positions
         for i in range(n):
@@ -1305,13 +1305,3 @@ def _per_frame_configurations(q: Any, n: int) -> Callable[[int], Configuration]:
         return last[1]
 
     return at
-
-
-def _progress(enabled: bool, total: int) -> Any:
-    if not enabled:
-        return None
-    try:
-        from tqdm.auto import tqdm
-    except ImportError:  # pragma: no cover
-        return None
-    return tqdm(total=total, unit="frame", desc="track", leave=False, file=sys.stderr)

@@ -183,20 +183,27 @@ def test_fusion_combines_the_map_and_the_learned_profile_by_precision(shipped):
                                np.linalg.norm(fused.f_body, axis=1), rtol=1e-3, atol=1e-6)  # fmt: skip
 
 
+def _hybrid_with_a_weakened_prior(shipped, monkeypatch, tau=None):
+    """A hybrid whose evidence check always weakens the prior 50x (``tau``: the marker noise
+    scale, default the check's own)."""
+    hybrid = ce.Estimator(ROBOT, "hybrid", model=shipped.model, n_loads=1)
+    real = hybrid._prior_weight
+
+    def weakened(fit, cov, *args):
+        _, _, scale, tau_real, _ = real(fit, cov, *args)
+        return "weakened", 50.0 * cov, 50.0 * scale, tau_real if tau is None else tau, 99.0
+
+    monkeypatch.setattr(hybrid, "_prior_weight", weakened)
+    return hybrid
+
+
 def test_a_weakened_fit_at_the_amplitude_bound_falls_back_to_the_default_prior(
     shipped, monkeypatch
 ):
     loads = ce.GaussianLoads((0.5,), (0.0,), (0.55 * S,), (1000.0,))
     y = _markers(loads, seed=6)
-    hybrid = ce.Estimator(ROBOT, "hybrid", model=shipped.model, n_loads=1)
-    real = hybrid._prior_weight
-
-    def weakened(fit, cov, *args):
-        path, cov_k, scale, tau, stat = real(fit, cov, *args)
-        return "weakened", 50.0 * cov, 50.0 * scale, tau, 99.0
-
+    hybrid = _hybrid_with_a_weakened_prior(shipped, monkeypatch)
     calls = []
-    monkeypatch.setattr(hybrid, "_prior_weight", weakened)
     monkeypatch.setattr(hybrid, "_at_amplitude_bound", lambda est: calls.append(est) or True)
     r = hybrid.estimate(y, Q)
     assert len(calls) == 1 and r.extra["starts_hybrid"] == 2
@@ -223,14 +230,7 @@ def test_explicit_default_arc_lengths_use_the_kinematics_table(shipped, monkeypa
 def test_a_weakened_fit_that_misses_the_markers_keeps_the_default_prior(shipped, monkeypatch):
     loads = ce.GaussianLoads((0.5,), (0.0,), (0.55 * S,), (1000.0,))
     y = _markers(loads, seed=7)
-    hybrid = ce.Estimator(ROBOT, "hybrid", model=shipped.model, n_loads=1)
-    real = hybrid._prior_weight
-
-    def weakened(fit, cov, *args):
-        path, cov_k, scale, tau, stat = real(fit, cov, *args)
-        return "weakened", 50.0 * cov, 50.0 * scale, 1.0, 99.0  # tau 1: the stated noise
-
-    monkeypatch.setattr(hybrid, "_prior_weight", weakened)
+    hybrid = _hybrid_with_a_weakened_prior(shipped, monkeypatch, tau=1.0)  # the stated noise
     fitting = hybrid.estimate(y, Q)  # the weakened fit explains the markers: it stays
     assert fitting.prior == "weakened" and fitting.extra["starts_hybrid"] == 1
     assert fitting.uncertainty == "laplace"  # a contradicted learned profile is not mixed in
