@@ -39,12 +39,7 @@ def finite_vector(
     error: type[CtcrError] = ConfigurationError,
 ) -> np.ndarray:
     """Return ``value`` as a 1-D finite float array (optionally of a given length)."""
-    if isinstance(value, (str, bytes)):
-        raise error(f"{name} must be a sequence of numbers, got {value!r}")
-    try:
-        arr = np.asarray(value, dtype=float)
-    except (TypeError, ValueError) as err:
-        raise error(f"{name} must be a sequence of numbers, got {value!r}") from err
+    arr = real_array(name, value, "a sequence of numbers", error)
     if arr.ndim == 0:
         arr = arr.reshape(1)
     if arr.ndim != 1:
@@ -58,8 +53,29 @@ def finite_vector(
     return arr
 
 
+def real_array(
+    name: str, value: Any, expected: str, error: type[CtcrError] = MeasurementError
+) -> np.ndarray:
+    """``value`` as a float array; complex numbers (whose imaginary part numpy would drop with
+    a warning), strings and ragged nesting raise ``error`` naming ``name`` and ``expected``."""
+    if isinstance(value, (str, bytes)):
+        raise error(f"{name} must be {expected}, got {_short(value)}")
+    try:
+        raw = np.asarray(value)
+        if np.iscomplexobj(raw):
+            raise error(f"{name} must be real numbers, got complex values (dtype {raw.dtype})")
+        if raw.dtype.kind not in "biuf":
+            raw = np.asarray(value, dtype=float)  # an object array of numbers, or refuses
+        return raw.astype(float, copy=False)
+    except (TypeError, ValueError) as err:
+        if isinstance(err, CtcrError):
+            raise
+        raise error(f"{name} must be {expected}: {err}") from err
+
+
 def _short(value: Any) -> str:
-    text = repr(list(value)) if isinstance(value, Sequence) else repr(value)
+    seq = isinstance(value, Sequence) and not isinstance(value, (str, bytes))
+    text = repr(list(value)) if seq else repr(value)
     return text if len(text) < 120 else text[:117] + "..."
 
 
@@ -84,10 +100,7 @@ def check_markers(markers: Any, s_markers: Any, S: float) -> tuple[np.ndarray, n
     MeasurementError
         Wrong shapes, partly-NaN rows, infinities, arc lengths outside ``(0, S]``.
     """
-    try:
-        y = np.asarray(markers, dtype=float)
-    except (TypeError, ValueError) as err:
-        raise MeasurementError(f"markers must be a (K, 3) array of numbers: {err}") from err
+    y = real_array("markers", markers, "a (K, 3) array of numbers", MeasurementError)
     if y.ndim != 2 or y.shape[1] != 3:
         raise MeasurementError(f"markers must have shape (K, 3), got {y.shape}")
     K = y.shape[0]
@@ -114,13 +127,16 @@ def check_markers(markers: Any, s_markers: Any, S: float) -> tuple[np.ndarray, n
     return y, s
 
 
-def check_marker_reach(markers: np.ndarray, S: float, name: str = "markers") -> None:
+def check_marker_reach(
+    markers: np.ndarray, S: float, name: str = "markers", s_markers: np.ndarray | None = None
+) -> None:
     """Refuse markers the robot cannot reach, naming the likely unit.
 
     A marker on a robot of length ``S`` lies at most ``S`` from the base; farther than ``1.2 S
     + 10 mm`` (room for a registration error) is a unit or frame problem, found before any
     solve. If the positions fit the robot once read as millimetres or centimetres, the error
-    says so.
+    says so. With ``s_markers``, marker ``k`` (at arc length ``s_k``) may lie at most ``s_k +
+    0.2 S + 10 mm`` from the base: farther means the markers are out of order (tip first?).
 
     Parameters
     ----------
@@ -128,6 +144,10 @@ def check_marker_reach(markers: np.ndarray, S: float, name: str = "markers") -> 
         Positions (m); NaN rows are ignored.
     S : float
         Robot length (m) at the configuration.
+    name : str
+        What the markers are called in the message.
+    s_markers : ndarray, shape (K,), optional
+        Arc lengths (m) of the markers.
 
     Raises
     ------
@@ -142,15 +162,29 @@ def check_marker_reach(markers: np.ndarray, S: float, name: str = "markers") -> 
     if not np.isfinite(far):
         far = float(np.abs(pts).max())
     limit = 1.2 * S + 0.01
-    if far <= limit:
-        return
     for unit, factor in (("millimetres", 1e-3), ("centimetres", 1e-2)):
-        if far * factor <= limit:
+        if far > limit and far * factor <= limit:
             raise MeasurementError(
                 f"{name}: a marker lies {far:.4g} m from the robot base but the robot is only "
                 f"{S:.4g} m long; the positions look like {unit}: convert them to metres"
             )
-    raise MeasurementError(
-        f"{name}: a marker lies {far:.4g} m from the robot base but the robot is only {S:.4g} m "
-        "long: check the units and that the markers are registered to the robot base frame"
-    )
+    if far > limit:
+        raise MeasurementError(
+            f"{name}: a marker lies {far:.4g} m from the robot base but the robot is only "
+            f"{S:.4g} m long: check the units and that the markers are registered to the robot "
+            "base frame"
+        )
+    if s_markers is None:
+        return
+    pts = np.asarray(markers, dtype=float)
+    with np.errstate(invalid="ignore"):
+        reach = np.linalg.norm(pts, axis=-1)  # (..., K), NaN for missing rows
+        over = reach > np.asarray(s_markers, dtype=float) + 0.2 * S + 0.01
+    if over.any():
+        idx = np.argwhere(over)[0]
+        k = int(idx[-1])
+        raise MeasurementError(
+            f"{name}[{k}] lies {float(reach[tuple(idx)]):.4g} m from the robot base but sits at "
+            f"arc length {float(np.asarray(s_markers)[k]):.4g} m: the markers must be in backbone "
+            "order from the base (reversed?) and registered to the robot base frame"
+        )

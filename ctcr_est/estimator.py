@@ -62,9 +62,15 @@ from typing import Any
 
 import numpy as np
 
-from ._checks import check_marker_reach, check_markers
+from ._checks import check_marker_reach, check_markers, real_array
 from .configuration import Configuration
-from .errors import CheckpointMismatchError, ConfigurationError, CtcrError, MeasurementError
+from .errors import (
+    CheckpointMismatchError,
+    ConfigurationError,
+    CtcrError,
+    MeasurementError,
+    SolverError,
+)
 from .estimate import ForceEstimate
 from .loads import GaussianLoads
 from .robot import Robot
@@ -142,6 +148,10 @@ class EstimatorOptions:
         How a DDCA estimate gets its world-frame profile and marker residual: the frames of the
         unloaded robot at ``q`` (fast, cached per ``q``; residual NaN) or a forward solve of the
         fitted mixture (a few ms; gives the marker residual).
+    max_time_s : float
+        Wall-time budget (s) of one optimisation estimate (``"ipopt"``: every start and N;
+        ``"hybrid"``: every Ipopt solve of the refinement). Spent, :meth:`Estimator.estimate`
+        raises :class:`SolverError` (status ``"time_budget"``) saying what was tried.
     """
 
     n_loads: int | None = None
@@ -160,6 +170,7 @@ class EstimatorOptions:
     prior_drop_scale: float = 1e4
     c: float = 1000.0
     ddca_frames: str = "unloaded"
+    max_time_s: float = 20.0
 
     def __post_init__(self) -> None:
         if self.n_loads is not None and (not isinstance(self.n_loads, int) or self.n_loads < 1):
@@ -175,9 +186,10 @@ class EstimatorOptions:
                 f"cascade must be an index, 'deepest' or 'best_fit', got {self.cascade!r}"
             )
         for name in ("marker_noise", "c", "prior_amplitude_std", "prior_mu_std",
-                     "prior_drop_scale"):  # fmt: skip
+                     "prior_drop_scale", "max_time_s"):  # fmt: skip
             v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+            if not (isinstance(v, (int, float)) and not isinstance(v, bool)
+                    and math.isfinite(v) and v > 0):  # fmt: skip
                 raise ConfigurationError(f"{name} must be > 0, got {v!r}")
         scales = self.prior_scale if isinstance(self.prior_scale, tuple) else (self.prior_scale,)
         if not scales or not all(
@@ -426,6 +438,7 @@ class Estimator:
             c=opts.c,
             ipopt_tol=1e-6,
             max_iter=50 if mode == "hybrid" else 200,
+            max_time_s=opts.max_time_s,
         )
         # the DDCA mixture's forward solve uses the inverse problem's mesh, so its states are
         # the hybrid refinement's warm start as they are (no second forward solve)
@@ -598,15 +611,20 @@ class Estimator:
     def _check(self, markers: Any, q: Any, s_markers: Any) -> tuple[np.ndarray, np.ndarray, _AtQ]:
         st = self._state(q)
         y = None
-        if s_markers is None and isinstance(markers, np.ndarray) and markers.ndim == 2:
-            y = markers if markers.dtype == np.float64 else markers.astype(float)
-            if y.shape[1] != 3 or not np.isfinite(y).all():
-                y = None  # the full check below names what is wrong (or keeps NaN rows)
-        if y is None:
-            y, s = check_markers(markers, s_markers, st.S)
-        else:
+        if (
+            s_markers is None
+            and isinstance(markers, np.ndarray)
+            and markers.ndim == 2
+            and markers.dtype == np.float64
+            and markers.shape[1] == 3
+            and np.isfinite(markers).all()
+        ):
+            y = markers  # fast path; the full check below names what is wrong (or keeps NaNs)
             s = st.default_arc_lengths(y.shape[0])
-        check_marker_reach(y, st.S)  # before any solve: markers in mm, a missing registration
+        else:
+            y, s = check_markers(markers, s_markers, st.S)
+        # before any solve: markers in mm, a missing registration, markers tip first
+        check_marker_reach(y, st.S, s_markers=s)
         K = y.shape[0]
         if self.model is not None and self.mode != "ipopt" and K != self.model.n_markers:
             raise MeasurementError(
@@ -747,22 +765,11 @@ class Estimator:
         frames with missing markers are filled one by one, and the rest is vectorised. Other
         modes call :meth:`estimate` per frame.
         """
-        mk = np.asarray(markers, dtype=float)
+        mk = real_array("markers", markers, "an (n, K, 3) array of numbers")
         if mk.ndim != 3 or mk.shape[2] != 3:
             raise MeasurementError(f"markers must have shape (n, K, 3), got {mk.shape}")
         n = mk.shape[0]
-        if isinstance(q, Configuration):
-            qs: list[Any] = [q] * n
-        else:
-            qa = np.asarray(q, dtype=float)
-            if qa.ndim == 1:
-                qs = [qa] * n
-            elif qa.shape == (n, 2 * self.robot.n_tubes):
-                qs = list(qa)
-            else:
-                raise ConfigurationError(
-                    f"q must have shape ({n}, {2 * self.robot.n_tubes}), got {qa.shape}"
-                )
+        qs = self._batch_configurations(q, n)
         vectorised = (
             self.mode == "ddca"
             and s_markers is None
@@ -774,6 +781,24 @@ class Estimator:
         return self._ddca_batch(mk, qs)
 
     # ------------------------------------------------------------------ internals
+    def _batch_configurations(self, q: Any, n: int) -> list[Any]:
+        """``q`` of :meth:`estimate_batch` as n configurations: one Configuration or ``(2m,)``
+        for every frame, or n of them (a sequence of Configurations or ``(n, 2m)``)."""
+        width = 2 * self.robot.n_tubes
+        if isinstance(q, Configuration):
+            return [q] * n
+        if isinstance(q, (list, tuple)) and any(isinstance(qi, Configuration) for qi in q):
+            if len(q) != n:
+                raise ConfigurationError(f"q holds {len(q)} configurations for {n} frames")
+            return [Configuration.coerce(qi) for qi in q]
+        qa = real_array("q", q, f"a Configuration, ({width},) or ({n}, {width}) numbers",
+                        ConfigurationError)  # fmt: skip
+        if qa.ndim == 1:
+            return [qa] * n
+        if qa.shape == (n, width):
+            return list(qa)
+        raise ConfigurationError(f"q must have shape ({width},) or ({n}, {width}), got {qa.shape}")
+
     def _cascade_index(self) -> int:
         c = self.options.cascade
         n_out = self.model.n_outputs if self.model is not None else 1
@@ -935,7 +960,8 @@ class Estimator:
                 table.append(st)
             index[i] = j
         for j, st in enumerate(table):  # before any work: markers in mm, no registration
-            check_marker_reach(mk[index == j], st.S, name=f"markers (q = {list(st.vector)})")
+            check_marker_reach(mk[index == j], st.S, name=f"markers (q = {list(st.vector)})",
+                               s_markers=st.default_arc_lengths(K))  # fmt: skip
         filled = mk
         n_missing = np.isnan(mk[:, :, 0]).sum(axis=1)
         if n_missing.any():
@@ -1142,6 +1168,7 @@ class Estimator:
                 elapsed_s=time.perf_counter() - start,
             )  # fmt: skip
         o, opts = self.options, self.inverse_options
+        deadline = start + o.max_time_s
         mean, cov1 = self._prior(fit.loads, ddca.s, opts.directions, self._prior_profile_cov(ddca))
         try:
             path, cov, scale, tau, stat = self._prior_weight(fit, cov1, y, q, s)
@@ -1155,8 +1182,19 @@ class Estimator:
                     m2, c2 = self._prior(guess, ddca.s, opts.directions,
                                          self._prior_profile_cov(ddca))  # fmt: skip
                     p = (m2, scale * c2)
+                if time.perf_counter() > deadline:
+                    raise SolverError(
+                        f"the hybrid gave up after its {o.max_time_s:g} s budget "
+                        f"(EstimatorOptions.max_time_s): {tried} Ipopt solve(s) done, prior "
+                        f"{path}, the last one {est.status if est is not None else 'none'}",
+                        status="time_budget", iterations=tried,
+                    )  # fmt: skip
                 return estimate_loads(self.robot, q, y, n, s_markers=s, guess=guess, warm_w=w,
-                                      prior=p, options=opts, multistart=False)  # fmt: skip
+                                      prior=p, options=opts, multistart=False,
+                                      _deadline=deadline)  # fmt: skip
+
+            est: ForceEstimate | None = None
+            tried = 0
 
             # the DDCA mixture as the start; a start that does not fit the markers gets a
             # second one: the cold (linear-response) start, and with N free one more Gaussian
@@ -1189,6 +1227,8 @@ class Estimator:
                 est = solve(fit.loads, fit.w, fit.loads.n)
                 tried += 1
         except CtcrError as err:
+            if isinstance(err, SolverError) and err.status == "time_budget":
+                raise
             return dataclasses.replace(
                 ddca, mode="hybrid", converged=False, prior="fallback",
                 status=f"fallback: Ipopt failed ({err})", elapsed_s=time.perf_counter() - start,

@@ -16,7 +16,13 @@ import numpy as np
 from ._checks import finite_vector
 from .errors import LoadError
 
-__all__ = ["GaussianLoads"]
+__all__ = ["GaussianLoads", "AMPLITUDE_LIMIT", "C_LIMIT"]
+
+AMPLITUDE_LIMIT = 1e9
+"""Largest accepted amplitude magnitude (N/m): far beyond any load a tube robot survives, and
+small enough that no sum of components overflows."""
+C_LIMIT = 1e12
+"""Largest accepted concentration (1/m^2): a Gaussian of sigma 0.7 um, far below any mesh."""
 
 
 @dataclass(frozen=True)
@@ -26,11 +32,12 @@ class GaussianLoads:
     Parameters
     ----------
     ax, ay : sequence of float, shape (N,)
-        Amplitudes along the body axes d1 and d2 (N/m).
+        Amplitudes along the body axes d1 and d2 (N/m), magnitude at most ``AMPLITUDE_LIMIT``.
     mu : sequence of float, shape (N,)
         Peak locations (m); must lie in ``(0, S)`` for the robot it is applied to.
     c : sequence of float, shape (N,)
-        Concentrations (1/m^2), > 0; ``sigma = 1 / sqrt(2 c)`` (c = 1000 gives about 22 mm).
+        Concentrations (1/m^2) in ``(0, C_LIMIT]``; ``sigma = 1 / sqrt(2 c)`` (c = 1000 gives
+        about 22 mm).
     """
 
     ax: tuple[float, ...] = ()
@@ -49,8 +56,18 @@ class GaussianLoads:
                     f"loads.{name} has {arr.size} entries but loads.ax has {n}: all four must match"
                 )
         for k, ck in enumerate(arrays["c"]):
-            if ck <= 0:
-                raise LoadError(f"loads.c[{k}] must be > 0 1/m^2, got {float(ck)!r}")
+            if not 0 < ck <= C_LIMIT:
+                raise LoadError(
+                    f"loads.c[{k}] must lie in (0, {C_LIMIT:g}] 1/m^2, got {float(ck)!r}"
+                )
+        for name in ("ax", "ay"):
+            big = np.abs(arrays[name]) > AMPLITUDE_LIMIT
+            if big.any():
+                k = int(np.flatnonzero(big)[0])
+                raise LoadError(
+                    f"loads.{name}[{k}] = {float(arrays[name][k])!r} N/m exceeds the accepted "
+                    f"magnitude {AMPLITUDE_LIMIT:g} N/m (check the units: N/m)"
+                )
         for name, arr in arrays.items():
             object.__setattr__(self, name, tuple(float(v) for v in arr))
 

@@ -26,6 +26,26 @@ from .errors import ConfigurationError, DataFileError
 __all__ = ["Tube", "Robot", "Segment", "load_robot", "robot_search_paths", "available_robots"]
 
 _TUBE_KEYS = {"L_s", "L_c", "kappa", "d_out", "d_in", "E", "nu", "G"}
+
+# Physical ranges of tube parameters (SI). Outside them the mechanics degenerate (a zero
+# stiffness, a segment of 1e-300 m) or the solvers' scaling breaks down long before any tube
+# one could build: refused when the tube is made, not deep inside a solve.
+PART_LENGTH_MIN = 1e-6  # m: a straight or curved part is 0 or at least 1 um
+TUBE_LENGTH_RANGE = (1e-3, 100.0)  # m
+DIAMETER_RANGE = (1e-5, 1.0)  # m, outer diameter
+WALL_MIN = 1e-6  # m, (d_out - d_in) / 2
+MODULUS_RANGE = (1e3, 1e16)  # Pa, E and G: silicone to 10^4 x diamond (rigid-limit studies)
+KAPPA_MAX = 1e4  # 1/m (a 0.1 mm radius)
+
+
+def _in_range(name: str, value: float, lo: float, hi: float, unit: str) -> float:
+    if not lo <= value <= hi:
+        raise ConfigurationError(
+            f"{name} = {value!r} {unit} lies outside the physical range [{lo:g}, {hi:g}] {unit}"
+        )
+    return value
+
+
 _ROBOT_KEYS = {"name", "tube", "source", "description"}
 
 
@@ -72,10 +92,18 @@ class Tube:
             raise ConfigurationError(
                 f"tube length L_s + L_c must be > 0 m, got L_s={self.L_s!r}, L_c={self.L_c!r}"
             )
+        for name, part in (("tube.L_s", L_s), ("tube.L_c", L_c)):
+            if 0.0 < part < PART_LENGTH_MIN:
+                raise ConfigurationError(
+                    f"{name} = {part!r} m: a tube part is 0 or at least {PART_LENGTH_MIN:g} m"
+                )
+        _in_range("tube length L_s + L_c", L_s + L_c, *TUBE_LENGTH_RANGE, "m")
         set_(self, "L_s", L_s)
         set_(self, "L_c", L_c)
-        set_(self, "kappa", finite_float("tube.kappa", self.kappa))
-        d_out = positive_float("tube.d_out", self.d_out)
+        kappa = finite_float("tube.kappa", self.kappa)
+        set_(self, "kappa", _in_range("tube.kappa", kappa, -KAPPA_MAX, KAPPA_MAX, "1/m"))
+        d_out = _in_range("tube.d_out", positive_float("tube.d_out", self.d_out),
+                          *DIAMETER_RANGE, "m")  # fmt: skip
         d_in = finite_float("tube.d_in", self.d_in)
         if d_in < 0:
             raise ConfigurationError(f"tube.d_in must be >= 0 m, got {self.d_in!r}")
@@ -83,9 +111,14 @@ class Tube:
             raise ConfigurationError(
                 f"tube.d_in must be < d_out, got d_in={self.d_in!r} >= d_out={self.d_out!r}"
             )
+        if d_out - d_in < 2 * WALL_MIN:
+            raise ConfigurationError(
+                f"tube wall (d_out - d_in) / 2 = {(d_out - d_in) / 2!r} m is thinner than "
+                f"{WALL_MIN:g} m (d_out={self.d_out!r}, d_in={self.d_in!r})"
+            )
         set_(self, "d_out", d_out)
         set_(self, "d_in", d_in)
-        set_(self, "E", positive_float("tube.E", self.E))
+        set_(self, "E", _in_range("tube.E", positive_float("tube.E", self.E), *MODULUS_RANGE, "Pa"))
         if (self.nu is None) == (self.G is None):
             raise ConfigurationError(
                 f"give exactly one of tube.nu and tube.G, got nu={self.nu!r}, G={self.G!r}"
@@ -96,7 +129,8 @@ class Tube:
                 raise ConfigurationError(f"tube.nu must be in (-1, 0.5), got {self.nu!r}")
             set_(self, "nu", nu)
         else:
-            set_(self, "G", positive_float("tube.G", self.G))
+            set_(self, "G", _in_range("tube.G", positive_float("tube.G", self.G), *MODULUS_RANGE,
+                                      "Pa"))  # fmt: skip
 
     @property
     def L(self) -> float:

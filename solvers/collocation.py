@@ -157,6 +157,11 @@ class CollocationOptions:
         Smallest continuation step (fraction of the path) before giving up.
     shooting_fallback : bool
         When continuation fails too, take the shooting solution as the initial guess.
+    max_time_s : float
+        Wall-time budget of one solve (s): direct Newton, continuation and the shooting
+        fallback together (the fallback gets what is left). Spent, the solve raises
+        :class:`SolverError` with status ``"time_budget"`` naming what was tried. Building a new
+        model (first use of a topology) is not counted.
     """
 
     intervals: int = 2
@@ -170,6 +175,7 @@ class CollocationOptions:
     max_rotation_step: float = 0.6
     min_step: float = 1.0 / 256
     shooting_fallback: bool = True
+    max_time_s: float = 20.0
 
     def __post_init__(self) -> None:
         for name, lo, hi in (("intervals", 1, 10_000), ("degree", 1, 9), ("max_iter", 1, 10_000)):
@@ -203,7 +209,7 @@ class CollocationOptions:
             raise ConfigurationError(
                 f"CollocationOptions.max_interval must be > 0 m, got {self.max_interval!r}"
             )
-        for name in ("tol", "max_rotation_step", "min_step"):
+        for name in ("tol", "max_rotation_step", "min_step", "max_time_s"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and not isinstance(value, bool)) or not (
                 math.isfinite(value) and value > 0
@@ -553,6 +559,12 @@ def _param_layout(m: int, n_seg: int, n_loads: int, tip_load: bool) -> ParamLayo
     return ParamLayout(alpha, beta, seg_len, ax, ay, mu, c, tf, tm, k)
 
 
+def _tail(v: Any) -> Any:
+    """``v[1:]`` of a CasADi column as a column: CasADi slices a 1x1 to 1x0 (and an empty
+    ``DM`` is 1x0), which broadcasts a scalar or breaks ``vertcat`` for a single tube."""
+    return v[1:] if v.numel() > 1 else ca.SX(0, 1)
+
+
 def build_equations(
     robot: Robot,
     topology: Topology,
@@ -647,7 +659,7 @@ def build_equations(
         ca.horzcat(0, 0, 1),
     )
     m0 = R0 @ ca.vertcat(mb, ca.dot(ca.DM(kt), uz0))
-    Y0 = ca.vertcat(ca.cos(psi / 2), 0, 0, ca.sin(psi / 2), n0, m0, mat[1:] - psi, uz0)
+    Y0 = ca.vertcat(ca.cos(psi / 2), 0, 0, ca.sin(psi / 2), n0, m0, _tail(mat) - psi, uz0)
 
     def rhs(y: Any, s_abs: Any, present: np.ndarray, curved: np.ndarray) -> tuple[Any, Any, Any]:
         q = y[ys["quat"]]
@@ -677,7 +689,7 @@ def build_equations(
         else:
             dn = ca.SX.zeros(3)
         dm = -ca.cross(e3, n)
-        dtheta = (uz[1:] - uz[0]) * ca.DM(present[1:])
+        dtheta = (_tail(uz) - uz[0]) * _tail(ca.DM(present))
         tors = kb / kt * kap * present
         duz = -ca.DM(tors) * uiy
         return ca.vertcat(dq, dn, dm, dtheta, duz), u, e3
@@ -754,7 +766,7 @@ def build_equations(
     if offset != nw:
         raise SolverError(f"internal layout error: {offset} != {nw}", status="internal")
     g_parts.append(
-        ca.vertcat(y_start[ys["n"]] - tipF, y_start[ys["m"]] - tipM, y_start[ys["uz"]][1:])
+        ca.vertcat(y_start[ys["n"]] - tipF, y_start[ys["m"]] - tipM, _tail(y_start[ys["uz"]]))
     )
     g = ca.vertcat(*g_parts)
     states = ca.vertcat(ca.horzcat(*pos), ca.horzcat(*ystates))
@@ -1088,7 +1100,10 @@ class CollocationModel:
         opts = self.options
         total_its = 0
         last_res = float("nan")
+        tried: list[str] = []
+        deadline = start + opts.max_time_s
         if opts.continuation != "always" or warm is not None:
+            tried.append("direct Newton")
             w0 = self._warm_vector(warm, params)
             w, res, its, ok = self._newton(w0, params)
             total_its += its
@@ -1098,13 +1113,16 @@ class CollocationModel:
                 return self._make_solution(w, params, res, total_its, 1, status, start)
             log.debug("collocation: direct Newton failed (residual %.2e), continuing", res)
         if opts.continuation != "never":
-            w, res, its, ok, steps = self._continuation(params)
+            tried.append("continuation")
+            w, res, its, ok, steps = self._continuation(params, deadline)
             total_its += its
             last_res = res
             if ok:
                 return self._make_solution(w, params, res, total_its, steps, "continuation", start)
-        if opts.shooting_fallback and opts.continuation != "never":
-            w0 = self._shooting_guess(params, _problem)
+        left = deadline - time.perf_counter()
+        if opts.shooting_fallback and opts.continuation != "never" and left > 0:
+            tried.append("the shooting solution as a guess")
+            w0 = self._shooting_guess(params, _problem, left)
             if w0 is not None:
                 w, res, its, ok = self._newton(w0, params)
                 total_its += its
@@ -1113,12 +1131,19 @@ class CollocationModel:
                     return self._make_solution(
                         w, params, res, total_its, 1, "shooting_guess", start
                     )
+        over = time.perf_counter() > deadline
         raise SolverError(
             f"collocation did not converge for robot {self.robot.name!r}, "
-            f"alpha={tuple(params[self.param_layout.alpha])}, "
-            f"beta={tuple(params[self.param_layout.beta])} (residual {last_res:.3e} > tol "
-            f"{opts.tol:.1e}); the load may exceed a snap-through limit",
-            status="not_converged",
+            f"alpha={tuple(params[self.param_layout.alpha].tolist())}, "
+            f"beta={tuple(params[self.param_layout.beta].tolist())} (residual {last_res:.3e} > tol "
+            f"{opts.tol:.1e}; tried {', '.join(tried)}"
+            + (
+                f"; its {opts.max_time_s:g} s budget, CollocationOptions.max_time_s, is spent"
+                if over
+                else ""
+            )  # fmt: skip
+            + "); the load may exceed a snap-through limit",
+            status="time_budget" if over else "not_converged",
             iterations=total_its,
             residual=last_res,
         )
@@ -1157,7 +1182,9 @@ class CollocationModel:
             out[pl.tip_moment] *= t
         return out
 
-    def _continuation(self, params: np.ndarray) -> tuple[np.ndarray, float, int, bool, int]:
+    def _continuation(
+        self, params: np.ndarray, deadline: float = math.inf
+    ) -> tuple[np.ndarray, float, int, bool, int]:
         opts = self.options
         pl = self.param_layout
         alpha = params[pl.alpha]
@@ -1174,6 +1201,8 @@ class CollocationModel:
         dt = cap
         steps = 0
         while t < 1.0:
+            if time.perf_counter() > deadline:
+                return w, res, total, False, steps
             t_new = min(1.0, t + dt)
             if w_prev is not None and t > t_prev:
                 guess = w + (w - w_prev) * (t_new - t) / (t - t_prev)
@@ -1195,9 +1224,9 @@ class CollocationModel:
         return w, res, total, True, steps
 
     def _shooting_guess(
-        self, params: np.ndarray, problem: tuple[Any, ...] | None
+        self, params: np.ndarray, problem: tuple[Any, ...] | None, max_time_s: float
     ) -> np.ndarray | None:
-        from solvers.shooting import solve_shooting
+        from solvers.shooting import ShootingOptions, solve_shooting
 
         pl = self.param_layout
         if problem is None:
@@ -1213,7 +1242,9 @@ class CollocationModel:
         else:
             q, loads, tf, tm = problem
         try:
-            shape = solve_shooting(self.robot, q, loads, tf, tm)
+            shape = solve_shooting(
+                self.robot, q, loads, tf, tm, ShootingOptions(max_time_s=max_time_s)
+            )
         except SolverError as err:
             log.debug("collocation: shooting fallback failed too: %s", err)
             return None

@@ -113,6 +113,10 @@ class InverseOptions:
         (benchmarks/inverse_speed.py).
     max_iter : int
         Ipopt's ``max_iter``.
+    max_time_s : float
+        Wall-time budget (s) of one :func:`estimate_loads` call (every start and, with N free,
+        every N) and Ipopt's ``max_wall_time`` of each solve. Spent, the call raises
+        :class:`SolverError` (status ``"time_budget"``) saying what was tried.
     covariance : bool
         Compute the Laplace covariance and the profile band.
     hessian : {"exact", "gauss-newton"}
@@ -140,6 +144,7 @@ class InverseOptions:
     directions: str = "d1d2"
     ipopt_tol: float = 1e-6
     max_iter: int = 200
+    max_time_s: float = 20.0
     covariance: bool = True
     hessian: str = "exact"
     fit_factor: float = 3.0
@@ -155,7 +160,8 @@ class InverseOptions:
             ):
                 raise ConfigurationError(f"InverseOptions.{name} must be > 0, got {value!r}")
 
-        for name in ("marker_noise", "amplitude_max", "c", "ipopt_tol", "fit_factor"):
+        for name in ("marker_noise", "amplitude_max", "c", "ipopt_tol", "fit_factor",
+                     "max_time_s"):  # fmt: skip
             positive(name)
         if not (math.isfinite(self.tikhonov) and self.tikhonov >= 0):
             raise ConfigurationError(f"InverseOptions.tikhonov must be >= 0, got {self.tikhonov!r}")
@@ -193,6 +199,7 @@ class InverseOptions:
             self.directions,
             self.ipopt_tol,
             self.max_iter,
+            self.max_time_s,
             self.hessian,
         )
 
@@ -370,6 +377,7 @@ class InverseProblem:
             "sb": "yes",
             "tol": options.ipopt_tol,
             "max_iter": options.max_iter,
+            "max_wall_time": options.max_time_s,
             "mu_strategy": "adaptive",
             "mumps_pivtol": 0.0,
             "linear_solver": "mumps",
@@ -778,6 +786,7 @@ def estimate_loads(
     options: InverseOptions | None = None,
     max_loads: int = 3,
     multistart: bool = True,
+    _deadline: float | None = None,
 ) -> ForceEstimate:
     """Estimate a Gaussian-mixture load from marker positions with Ipopt.
 
@@ -816,26 +825,32 @@ def estimate_loads(
         Wrong shapes, fewer usable markers than the problem needs, markers far from any shape.
     ConfigurationError
         Invalid configuration or options.
+    SolverError
+        Every start failed, or the ``options.max_time_s`` budget was spent first.
     """
     opts = options or InverseOptions()
     start = time.perf_counter()
+    deadline = start + opts.max_time_s if _deadline is None else _deadline
     robot.check_configuration(q)
     S = robot.length(q)
     y, s = check_markers(markers, s_markers, S)
     mask = (~np.isnan(y).any(axis=1)).astype(float)
     n_used = int(mask.sum())
     if n_loads is None:
+        if isinstance(max_loads, bool) or not isinstance(max_loads, int) or max_loads < 1:
+            raise ConfigurationError(f"max_loads must be an integer >= 1, got {max_loads!r}")
         candidates = []
         for n in range(1, max_loads + 1):
             try:
-                est = estimate_loads(robot, q, markers, n, s_markers=s_markers, options=opts)
+                est = estimate_loads(robot, q, markers, n, s_markers=s_markers, options=opts,
+                                     _deadline=deadline)  # fmt: skip
             except MeasurementError:
+                if n == 1:
+                    raise  # its own reason (too few markers, a marker no shape reaches)
                 break
             k = est.extra["n_free"]
             bic = est.extra["chi2"] + k * math.log(3 * n_used)
             candidates.append((bic, n, est))
-        if not candidates:
-            raise MeasurementError(f"only {n_used} usable markers: too few for any number of loads")
         bic, n, best = min(candidates, key=lambda t: t[0])
         best.extra["bic"] = {c[1]: c[0] for c in candidates}
         return _replace_elapsed(best, time.perf_counter() - start)
@@ -890,6 +905,15 @@ def estimate_loads(
     tried = 0
     for attempt in range(2):
         for g, w in starts:
+            if time.perf_counter() > deadline:
+                fit = "none fitted" if best is None else f"best RMS residual {best.rms:.3g} m"
+                raise SolverError(
+                    f"Ipopt gave up after its {opts.max_time_s:g} s budget (InverseOptions."
+                    f"max_time_s) for N = {n_loads}: {tried} start(s) solved, {fit}",
+                    status="time_budget",
+                    iterations=tried,
+                    residual=float("nan") if best is None else best.rms,
+                )
             tried += 1
             # the caller's guess is a warm start; the cold start's guesses are not
             res = _solve_from(prob, robot, q, g, w, p, S, opts, y, mask, newton_from,

@@ -69,6 +69,13 @@ class ShootingOptions:
         Smallest continuation step (fraction of the path) before giving up.
     n_points : int
         Output samples along the backbone (segment boundaries are added).
+    max_time_s : float
+        Wall-time budget of one solve (s); exceeding it raises :class:`SolverError` with status
+        ``"time_budget"`` saying how far continuation got. A solve of the shipped robots takes
+        0.1-0.5 s; a load far beyond any equilibrium the robot can hold would otherwise keep the
+        integrator busy for minutes.
+    max_iterations : int
+        Budget of Newton iterations over the whole continuation (status ``"iteration_budget"``).
     """
 
     rtol: float = 1e-11
@@ -79,9 +86,13 @@ class ShootingOptions:
     max_rotation_step: float = 0.6
     min_step: float = 1.0 / 4096
     n_points: int = 201
+    max_time_s: float = 20.0
+    max_iterations: int = 2000
 
     def __post_init__(self) -> None:
-        for name in ("rtol", "atol", "tol", "fd_step", "max_rotation_step", "min_step"):
+        for name in (
+            "rtol", "atol", "tol", "fd_step", "max_rotation_step", "min_step", "max_time_s"
+        ):  # fmt: skip
             value = getattr(self, name)
             if not (
                 isinstance(value, (int, float))
@@ -90,7 +101,7 @@ class ShootingOptions:
                 and value > 0
             ):
                 raise ConfigurationError(f"ShootingOptions.{name} must be > 0, got {value!r}")
-        for name, least in (("max_newton", 1), ("n_points", 2)):
+        for name, least in (("max_newton", 1), ("n_points", 2), ("max_iterations", 1)):
             value = getattr(self, name)
             if not (isinstance(value, (int, np.integer)) and not isinstance(value, bool)):
                 raise ConfigurationError(
@@ -102,8 +113,15 @@ class ShootingOptions:
                 )
 
 
+class _OverBudget(Exception):
+    """Raised from the integrator's right-hand side when the solve's wall time is spent (not a
+    SolverError: Newton's line search treats those as a failed trial step)."""
+
+
 class _Problem:
     """Dimensionless data of one (robot, q, loads, tip load) problem."""
+
+    deadline: float = math.inf  # time.perf_counter() value at which the solve gives up
 
     def __init__(
         self,
@@ -200,6 +218,8 @@ class _Problem:
         return u, uiy, R
 
     def rhs(self, s: float, yflat: np.ndarray, seg: int, t: float) -> np.ndarray:
+        if time.perf_counter() > self.deadline:
+            raise _OverBudget
         y = yflat.reshape(self.n_state, -1)
         _, _, present, _, _, _, tors = self.seg_data[seg]
         mt = self.mt
@@ -390,6 +410,33 @@ def solve_shooting(
     start = time.perf_counter()
     prob = _Problem(robot, q, loads, tf, tm)
     loads.check_support(prob.S)
+    prob.deadline = start + opts.max_time_s
+    progress = {"t": 0.0, "iterations": 0, "steps": 0, "residual": float("nan")}
+    try:
+        return _continue(prob, robot, q, opts, warm_start, start, progress)
+    except _OverBudget:
+        raise SolverError(
+            f"shooting gave up after its {opts.max_time_s:g} s budget (ShootingOptions."
+            f"max_time_s) for robot {robot.name!r}, q.alpha={q.alpha}, q.beta={q.beta}: "
+            f"continuation reached t={progress['t']:.4f} of 1 in {progress['steps']} steps and "
+            f"{progress['iterations']} Newton iterations (residual {progress['residual']:.3e}); "
+            "the load may be far beyond what the robot can hold",
+            status="time_budget",
+            iterations=int(progress["iterations"]),
+            residual=float(progress["residual"]),
+        ) from None
+
+
+def _continue(
+    prob: _Problem,
+    robot: Robot,
+    q: Configuration,
+    opts: ShootingOptions,
+    warm_start: np.ndarray | None,
+    start: float,
+    progress: dict[str, float],
+) -> Shape:
+    """The continuation of :func:`solve_shooting`; ``progress`` says how far it got."""
 
     max_rel = float(np.max(np.abs(prob.rel))) if prob.mt > 1 else 0.0
     x_prev: np.ndarray | None = None
@@ -426,6 +473,16 @@ def solve_shooting(
         x_new, norm, its, ok = _newton(prob, guess, t_new, opts)
         total_iter += its
         last_norm = norm
+        progress.update(t=t, iterations=total_iter, steps=steps, residual=norm)
+        if total_iter > opts.max_iterations:
+            raise SolverError(
+                f"shooting spent its {opts.max_iterations} Newton iterations (ShootingOptions."
+                f"max_iterations) for robot {robot.name!r}, q.alpha={q.alpha}, q.beta={q.beta}: "
+                f"continuation reached t={t:.4f} of 1 in {steps} steps (residual {norm:.3e})",
+                status="iteration_budget",
+                iterations=total_iter,
+                residual=norm,
+            )
         if ok:
             x_prev, t_prev = x, t
             x, t = x_new, t_new
