@@ -1,15 +1,23 @@
 """Synthetic datasets: (markers, configuration) -> force profile samples from the forward model.
 
 On disk a dataset is a folder with ``manifest.json`` (the resolved scenario, the full robot,
-versions, counts, every failed sample with its parameters and reason) and ``shards/*.npz``.
-Sample ``i`` depends only on ``(scenario.seed, i)``, so the data are the same whatever the number
-of workers or the shard size. Shards are written atomically as they finish; a killed run
-restarted with the same command reuses the finished shards.
+versions, counts, every failed sample with its parameters and reason, and per shard its file,
+sample range, counts and the sha256 of its bytes) and ``shards/*.npz``. Sample ``i`` depends only
+on ``(scenario.seed, i)``, so the data are the same whatever the number of workers or the shard
+size. Shards are written atomically as they finish; a killed run restarted with the same command
+reuses the finished shards (after checking them).
+
+:func:`load_dataset` checks the manifest's structure, every shard's sha256, the arrays' shapes
+against the manifest (n rows, K markers, m tubes, N loads, 50 profile points) and that ``q``,
+``loads``, ``f_body`` and ``f_world`` are finite (markers may hold NaN rows: hidden or missing
+markers). A dataset written before the digests were recorded loads after the same checks with a
+logged warning; :func:`seal_dataset` records them.
 """
 
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import logging
 import os
@@ -23,13 +31,20 @@ from typing import Any
 
 import numpy as np
 
-from ._io import atomic_savez, atomic_write_text
+from ._io import atomic_write_bytes, atomic_write_text
 from ._parallel import dask_client, progress_bar
 from .errors import ConfigurationError, CtcrError, DataFileError
 from .robot import Robot, load_robot
 from .scenario import Scenario, load_scenario
 
-__all__ = ["Dataset", "generate_dataset", "load_dataset", "N_PROFILE", "FORMAT_VERSION"]
+__all__ = [
+    "Dataset",
+    "generate_dataset",
+    "load_dataset",
+    "seal_dataset",
+    "N_PROFILE",
+    "FORMAT_VERSION",
+]
 
 log = logging.getLogger(__name__)
 
@@ -37,6 +52,41 @@ N_PROFILE = 50
 """Samples of the force profile along the backbone (as in the seed paper)."""
 FORMAT_VERSION = 1
 _FIELDS = ("index", "q", "loads", "s_markers", "markers_clean", "markers", "f_body", "f_world")
+_FINITE = ("q", "loads", "f_body", "f_world")
+"""Arrays that must be finite; markers and their arc lengths may hold NaN (hidden markers)."""
+
+
+@dataclass(frozen=True)
+class _Layout:
+    """What every shard of one dataset holds: ``m`` tubes, ``K`` markers, ``N`` load components."""
+
+    n_tubes: int
+    n_markers: int
+    n_peaks: int
+
+    @classmethod
+    def of(cls, robot: Robot, scenario: Scenario) -> _Layout:
+        return cls(robot.n_tubes, scenario.markers.n_markers, scenario.n_peaks)
+
+    def shapes(self, n: int) -> dict[str, tuple[int, ...]]:
+        """The shape of every array of ``n`` samples."""
+        m, K, N = self.n_tubes, self.n_markers, self.n_peaks
+        return {
+            "index": (n,),
+            "q": (n, 2 * m),
+            "loads": (n, N, 4),
+            "s_markers": (n, K),
+            "markers_clean": (n, K, 3),
+            "markers": (n, K, 3),
+            "f_body": (n, N_PROFILE, 2),
+            "f_world": (n, N_PROFILE, 3),
+        }
+
+    def describe(self, n: int) -> str:
+        return (
+            f"n = {n} samples, K = {self.n_markers} markers, m = {self.n_tubes} tubes, "
+            f"N = {self.n_peaks} loads, {N_PROFILE} profile points"
+        )
 
 
 @dataclass(frozen=True)
@@ -204,16 +254,7 @@ def _solve_shard(start: int, stop: int) -> dict[str, Any]:
         }
         for name in _FIELDS:
             rows[name].append(values[name])
-    shapes = {
-        "index": (0,),
-        "q": (0, 2 * m),
-        "loads": (0, N, 4),
-        "s_markers": (0, K),
-        "markers_clean": (0, K, 3),
-        "markers": (0, K, 3),
-        "f_body": (0, N_PROFILE, 2),
-        "f_world": (0, N_PROFILE, 3),
-    }
+    shapes = _Layout(m, K, N).shapes(0)
     out: dict[str, Any] = {
         name: (np.stack(rows[name]) if rows[name] else np.zeros(shapes[name])) for name in _FIELDS
     }
@@ -263,30 +304,282 @@ def _shard_name(start: int, stop: int) -> str:
     return f"shard-{start:07d}-{stop:07d}.npz"
 
 
+@dataclass(frozen=True)
+class _ShardEntry:
+    """One ``manifest["shards"]`` item, checked: samples ``start..stop-1`` in ``file``."""
+
+    file: str
+    start: int
+    stop: int
+    n_ok: int
+    n_failed: int
+    sha256: str | None
+
+    def to_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = {
+            "file": self.file,
+            "start": self.start,
+            "stop": self.stop,
+            "n_ok": self.n_ok,
+            "n_failed": self.n_failed,
+        }
+        if self.sha256 is not None:
+            out["sha256"] = self.sha256
+        return out
+
+
+def _short(value: Any, limit: int = 60) -> str:
+    """``repr(value)`` cut to ``limit`` characters, with its type."""
+    text = repr(value)
+    text = text if len(text) <= limit else text[: limit - 3] + "..."
+    return f"{text} ({type(value).__name__})"
+
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
 def _write_shard(folder: Path, result: dict[str, Any]) -> dict[str, Any]:
+    """Write one shard atomically; its manifest entry, with the sha256 of the bytes written."""
     name = _shard_name(result["start"], result["stop"])
     arrays = {k: result[k] for k in _FIELDS}
     arrays["failures_json"] = np.array(json.dumps(result["failures"]))
-    atomic_savez(folder / "shards" / name, **arrays)
-    return {
-        "file": f"shards/{name}",
-        "start": result["start"],
-        "stop": result["stop"],
-        "n_ok": int(result["index"].shape[0]),
-        "n_failed": len(result["failures"]),
-    }
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    data = buf.getvalue()
+    atomic_write_bytes(folder / "shards" / name, data)
+    return _ShardEntry(
+        file=f"shards/{name}",
+        start=result["start"],
+        stop=result["stop"],
+        n_ok=int(result["index"].shape[0]),
+        n_failed=len(result["failures"]),
+        sha256=hashlib.sha256(data).hexdigest(),
+    ).to_dict()
 
 
-def _read_shard(path: Path) -> dict[str, Any]:
+def _read_shard(
+    path: Path,
+    layout: _Layout,
+    start: int,
+    stop: int,
+    *,
+    n_ok: int | None = None,
+    n_failed: int | None = None,
+    sha256: str | None = None,
+) -> tuple[dict[str, Any], str]:
+    """Read and check the shard of samples ``start..stop-1``.
+
+    Returns the arrays of :data:`_FIELDS` plus ``failures`` (list of dict), and the sha256 of
+    the file. ``n_ok``, ``n_failed`` and ``sha256``, when given, are what the manifest records.
+    """
+    where = f"dataset shard {str(path)!r}"
     try:
-        with np.load(path, allow_pickle=False) as data:
-            out = {k: data[k] for k in _FIELDS}
-            out["failures"] = json.loads(str(data["failures_json"]))
+        data = path.read_bytes()
     except FileNotFoundError as err:
-        raise DataFileError(f"dataset shard {str(path)!r} is missing") from err
+        raise DataFileError(f"{where} is missing") from err
+    except OSError as err:
+        raise DataFileError(f"{where} cannot be read: {err}") from err
+    digest = hashlib.sha256(data).hexdigest()
+    if sha256 is not None and digest != sha256:
+        raise DataFileError(
+            f"{where} is truncated or corrupt: its sha256 is {digest[:16]}..., the manifest "
+            f"records {sha256[:16]}... (the file was modified after it was written)"
+        )
+    try:
+        npz = np.load(io.BytesIO(data), allow_pickle=False)
+        if not isinstance(npz, np.lib.npyio.NpzFile):
+            raise DataFileError(f"{where} is a single array, not an .npz archive of a shard")
+        with npz:
+            missing = [k for k in (*_FIELDS, "failures_json") if k not in npz.files]
+            if missing:
+                raise DataFileError(f"{where} lacks the array(s) {missing}")
+            out: dict[str, Any] = {k: npz[k] for k in _FIELDS}
+            failures = json.loads(str(npz["failures_json"]))
+    except DataFileError:
+        raise
     except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as err:
-        raise DataFileError(f"dataset shard {str(path)!r} is truncated or corrupt: {err}") from err
-    return out
+        raise DataFileError(f"{where} is truncated or corrupt: {err}") from err
+    _check_shard(where, out, failures, layout, start, stop, n_ok, n_failed)
+    out["failures"] = failures
+    return out, digest
+
+
+def _check_shard(
+    where: str,
+    arrays: dict[str, np.ndarray],
+    failures: Any,
+    layout: _Layout,
+    start: int,
+    stop: int,
+    n_ok: int | None,
+    n_failed: int | None,
+) -> None:
+    """Shapes, dtypes, finiteness and sample numbers of one shard's arrays."""
+    if arrays["index"].ndim != 1:
+        raise DataFileError(f"{where}: index has shape {arrays['index'].shape}, expected (n,)")
+    n = int(arrays["index"].shape[0])
+    if n_ok is not None and n != n_ok:
+        raise DataFileError(
+            f"{where}: index has shape {arrays['index'].shape}, the manifest says n_ok = {n_ok}"
+        )
+    for name, want in layout.shapes(n).items():
+        a = arrays[name]
+        if a.shape != want:
+            raise DataFileError(
+                f"{where}: {name} has shape {a.shape}, expected {want} ({layout.describe(n)})"
+            )
+        kinds = "iu" if name == "index" else "f"
+        if a.dtype.kind not in kinds:
+            raise DataFileError(
+                f"{where}: {name} has dtype {a.dtype}, expected "
+                f"{'integers' if name == 'index' else 'floats'}"
+            )
+    index = arrays["index"]
+    for name in _FINITE:
+        bad = ~np.isfinite(arrays[name].reshape(n, -1)).all(axis=1)
+        if bad.any():
+            row = int(np.argmax(bad))
+            raise DataFileError(
+                f"{where}: {name} holds non-finite values in {int(bad.sum())} sample(s), "
+                f"first sample {int(index[row])}: {_short(arrays[name][row].tolist())}"
+            )
+    nan_rows = {}
+    for name in ("markers", "markers_clean"):
+        a = arrays[name]
+        if np.isinf(a).any():
+            raise DataFileError(f"{where}: {name} holds infinite values")
+        nan = np.isnan(a)
+        rows = nan.all(axis=2)
+        if (nan.any(axis=2) != rows).any():
+            raise DataFileError(
+                f"{where}: {name} has marker rows with some but not all coordinates NaN "
+                "(a missing marker is a whole NaN row)"
+            )
+        nan_rows[name] = rows
+    s_nan = np.isnan(arrays["s_markers"])
+    if np.isinf(arrays["s_markers"]).any() or not np.array_equal(s_nan, nan_rows["markers_clean"]):
+        raise DataFileError(
+            f"{where}: s_markers and markers_clean disagree on which markers are exposed "
+            "(NaN arc length exactly where the clean marker is NaN)"
+        )
+    if (nan_rows["markers_clean"] & ~nan_rows["markers"]).any():
+        raise DataFileError(f"{where}: markers has positions for markers that are not exposed")
+    if not isinstance(failures, list) or not all(
+        isinstance(f, dict) and _is_int(f.get("index")) for f in failures
+    ):
+        raise DataFileError(
+            f"{where}: failures_json is {_short(failures)}, expected a list of objects with an "
+            "integer 'index'"
+        )
+    if n_failed is not None and len(failures) != n_failed:
+        raise DataFileError(
+            f"{where}: failures_json lists {len(failures)} failure(s), the manifest says "
+            f"n_failed = {n_failed}"
+        )
+    numbers = np.sort(np.concatenate([index, [f["index"] for f in failures]]).astype(np.int64))
+    if not np.array_equal(numbers, np.arange(start, stop)) or not (np.diff(index) > 0).all():
+        raise DataFileError(
+            f"{where}: sample numbers (index {_short(index.tolist())} and the failures) are "
+            f"not {start}..{stop - 1}, each once, in order"
+        )
+
+
+def _field(meta: dict[str, Any], key: str, kind: type | tuple[type, ...], where: str) -> Any:
+    """``meta[key]``, which must be a ``kind``."""
+    if key not in meta:
+        raise DataFileError(f"{where} lacks the field {key!r}")
+    value = meta[key]
+    if not isinstance(value, kind) or isinstance(value, bool):
+        names = kind.__name__ if isinstance(kind, type) else " or ".join(k.__name__ for k in kind)
+        raise DataFileError(f"{where}: field {key!r} is {_short(value)}, expected {names}")
+    return value
+
+
+def _check_manifest(meta: Any, path: Path) -> tuple[_Layout, list[_ShardEntry]]:
+    """The shard layout and the checked shard entries of the complete manifest at ``path``."""
+    where = f"dataset manifest {str(path)!r}"
+    if not isinstance(meta, dict):
+        raise DataFileError(f"{where} is {_short(meta)}, not a JSON object (a dataset manifest)")
+    if meta.get("format") != "ctcr-est-dataset":
+        raise DataFileError(f"{where} is not a ctcr-est dataset manifest")
+    if meta.get("format_version") != FORMAT_VERSION:
+        raise DataFileError(
+            f"{where} has format_version {_short(meta.get('format_version'))}; "
+            f"this ctcr-est reads {FORMAT_VERSION}"
+        )
+    if meta.get("status") != "complete":
+        raise DataFileError(
+            f"dataset {str(path.parent)!r} is incomplete: rerun the same generate command to "
+            "finish it"
+        )
+    try:
+        robot = Robot.from_dict(_field(meta, "robot", dict, where), origin=f"{where} robot")
+        scenario = Scenario.from_dict(
+            _field(meta, "scenario", dict, where), origin=f"{where} scenario"
+        )
+    except DataFileError:
+        raise
+    except (CtcrError, TypeError, ValueError, KeyError, AttributeError) as err:
+        raise DataFileError(f"{where}: {err}") from err
+    robot_hash = _field(meta, "robot_hash", str, where)
+    if robot_hash != robot.hash:
+        raise DataFileError(
+            f"{where}: field 'robot_hash' is {robot_hash!r}, the stored robot hashes to "
+            f"{robot.hash} (corrupt manifest)"
+        )
+    if meta.get("n_profile", N_PROFILE) != N_PROFILE:
+        raise DataFileError(
+            f"{where}: field 'n_profile' is {_short(meta['n_profile'])}, this ctcr-est uses "
+            f"{N_PROFILE} profile points"
+        )
+    failures = meta.get("failures", [])
+    if not isinstance(failures, list) or not all(isinstance(f, dict) for f in failures):
+        raise DataFileError(f"{where}: field 'failures' is {_short(failures)}, expected a list")
+    entries = []
+    for i, raw in enumerate(_field(meta, "shards", list, where)):
+        at = f"{where}: shards[{i}]"
+        if not isinstance(raw, dict):
+            raise DataFileError(f"{at} is {_short(raw)}, expected an object")
+        file = raw.get("file")
+        if not isinstance(file, str) or Path(file).is_absolute() or ".." in Path(file).parts:
+            raise DataFileError(f"{at}.file is {_short(file)}, expected a path inside the folder")
+        counts = {}
+        for key in ("start", "stop", "n_ok", "n_failed"):
+            value = raw.get(key)
+            if not _is_int(value) or value < 0:
+                raise DataFileError(f"{at}.{key} is {_short(value)}, expected an integer >= 0")
+            counts[key] = value
+        if counts["n_ok"] + counts["n_failed"] != counts["stop"] - counts["start"]:
+            raise DataFileError(
+                f"{at}: n_ok + n_failed = {counts['n_ok'] + counts['n_failed']}, but the shard "
+                f"covers samples {counts['start']}..{counts['stop'] - 1}"
+            )
+        digest = raw.get("sha256")
+        if digest is not None and not (
+            isinstance(digest, str)
+            and len(digest) == 64
+            and all(c in "0123456789abcdef" for c in digest)
+        ):
+            raise DataFileError(f"{at}.sha256 is {_short(digest)}, expected 64 hex digits")
+        entries.append(_ShardEntry(file=file, sha256=digest, **counts))
+    n_requested = _field(meta, "n_requested", int, where)
+    stops = [0] + [e.stop for e in entries]
+    if any(e.start != a or e.stop <= e.start for e, a in zip(entries, stops, strict=False)) or (
+        stops[-1] != n_requested
+    ):
+        raise DataFileError(
+            f"{where}: the shards cover samples "
+            f"{_short([(e.start, e.stop) for e in entries])}, not 0..{n_requested - 1} "
+            f"(n_requested = {n_requested}) in consecutive ranges"
+        )
+    n_samples = meta.get("n_samples", sum(e.n_ok for e in entries))
+    if n_samples != sum(e.n_ok for e in entries):
+        raise DataFileError(
+            f"{where}: field 'n_samples' is {_short(n_samples)}, the shards hold "
+            f"{sum(e.n_ok for e in entries)}"
+        )
+    return _Layout.of(robot, scenario), entries
 
 
 def generate_dataset(
@@ -317,8 +610,10 @@ def generate_dataset(
         ``n_peaks`` gives every sample that many Gaussians (it clears ``n_peaks_min``).
     out : path, optional
         Folder to write ``manifest.json`` and ``shards/``; without it nothing is written.
-        If it holds a finished or partial run of the same command, finished shards are reused;
-        a folder holding another dataset raises :class:`DataFileError`.
+        If it holds a finished or partial run of the same command, finished shards are reused
+        (a shard that fails the sha256 the old manifest records, or the shape and finiteness
+        checks of :func:`load_dataset`, is recomputed); a folder holding another dataset raises
+        :class:`DataFileError`.
     workers : int
         Processes (1 = this process). With ``scheduler`` unset and the extra ``cluster``
         installed, ``workers > 1`` may also be served by Dask (see ``scheduler``).
@@ -366,8 +661,9 @@ def generate_dataset(
     ranges = _shard_ranges(sc.n_samples, shard_size)
     folder = Path(out) if out is not None else None
     done: dict[tuple[int, int], dict[str, Any]] = {}
+    layout = _Layout.of(robot, sc)
     if folder is not None:
-        done = _resume(folder, key)
+        done = _resume(folder, key, layout)
     manifest: dict[str, Any] = {
         "format": "ctcr-est-dataset",
         "format_version": FORMAT_VERSION,
@@ -381,6 +677,7 @@ def generate_dataset(
         "n_requested": sc.n_samples,
         "n_profile": N_PROFILE,
         "versions": _versions(),
+        "shards": [done[r] for r in ranges if r in done],  # with their digests, for a resume
     }
     if folder is not None:
         folder.mkdir(parents=True, exist_ok=True)
@@ -407,7 +704,10 @@ def generate_dataset(
         if rng not in results:
             if folder is None:  # pragma: no cover - only with a folder can shards pre-exist
                 raise DataFileError(f"shard {rng} missing")
-            results[rng] = _read_shard(folder / done[rng]["file"])
+            entry = done[rng]
+            results[rng], _ = _read_shard(
+                folder / entry["file"], layout, *rng, sha256=entry["sha256"]
+            )
             results[rng]["start"], results[rng]["stop"] = rng
     parts = [results[r] for r in ranges]
     failures = [f for p in parts for f in p["failures"]]
@@ -430,8 +730,12 @@ def generate_dataset(
     return Dataset(meta=manifest, failures=failures, **arrays)
 
 
-def _resume(folder: Path, key: str) -> dict[tuple[int, int], dict[str, Any]]:
-    """Finished shards of an earlier run of the same command in ``folder``."""
+def _resume(folder: Path, key: str, layout: _Layout) -> dict[tuple[int, int], dict[str, Any]]:
+    """Finished shards of an earlier run of the same command in ``folder``, checked.
+
+    A shard that cannot be read, does not fit ``layout`` or differs from the digest the old
+    manifest records is ignored (it will be recomputed).
+    """
     path = folder / "manifest.json"
     if not path.exists():
         if folder.exists() and any(folder.iterdir()):
@@ -441,28 +745,35 @@ def _resume(folder: Path, key: str) -> dict[tuple[int, int], dict[str, Any]]:
         return {}
     try:
         old = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as err:
+    except (OSError, ValueError) as err:
         raise DataFileError(f"{str(path)!r} is not valid JSON: {err}") from err
-    if old.get("key") != key:
+    if not isinstance(old, dict) or old.get("key") != key:
         raise DataFileError(
             f"{str(folder)!r} holds another dataset (scenario, robot, method or shard size "
             "differ); choose another output folder or delete it"
         )
+    recorded = {}
+    if isinstance(old.get("shards"), list):
+        for e in old["shards"]:
+            if isinstance(e, dict) and isinstance(e.get("file"), str):
+                recorded[e["file"]] = e.get("sha256") if isinstance(e.get("sha256"), str) else None
     done = {}
     for shard in sorted((folder / "shards").glob("shard-*.npz")):
+        name = f"shards/{shard.name}"
         try:
             _, a, b = shard.stem.split("-")
-            data = _read_shard(shard)
+            data, digest = _read_shard(shard, layout, int(a), int(b), sha256=recorded.get(name))
         except (ValueError, DataFileError) as err:
-            log.warning("ignoring unreadable shard %s (%s); it will be recomputed", shard, err)
+            log.warning("ignoring unusable shard %s (%s); it will be recomputed", shard, err)
             continue
-        done[(int(a), int(b))] = {
-            "file": f"shards/{shard.name}",
-            "start": int(a),
-            "stop": int(b),
-            "n_ok": int(data["index"].shape[0]),
-            "n_failed": len(data["failures"]),
-        }
+        done[(int(a), int(b))] = _ShardEntry(
+            file=name,
+            start=int(a),
+            stop=int(b),
+            n_ok=int(data["index"].shape[0]),
+            n_failed=len(data["failures"]),
+            sha256=digest,
+        ).to_dict()
     if done:
         log.info("resuming: %d finished shard(s) in %s", len(done), folder)
     return done
@@ -516,38 +827,89 @@ def _run_dask(
 
 
 def load_dataset(path: str | os.PathLike[str]) -> Dataset:
-    """Read a dataset folder written by :func:`generate_dataset`.
+    """Read a dataset folder written by :func:`generate_dataset`, checking it.
+
+    Parameters
+    ----------
+    path : str or path-like
+        The folder holding ``manifest.json`` and ``shards/``.
+
+    Returns
+    -------
+    Dataset
+        Every shard's samples in order; ``meta`` is the manifest plus ``folder``.
 
     Raises
     ------
     DataFileError
-        Missing or invalid manifest, an incomplete run, or a missing/truncated shard.
+        Missing or malformed manifest (a field of the wrong type, counts that do not add up),
+        an incomplete run, a missing or truncated shard, a shard whose sha256 differs from the
+        manifest's (modified after it was written), arrays whose shapes do not fit the manifest
+        (n rows, K markers, m tubes, N loads, 50 profile points), non-finite ``q``, ``loads``,
+        ``f_body`` or ``f_world``, or sample numbers out of the shard's range.
     """
     folder = Path(path)
+    meta, parts, unsealed = _read_dataset(folder)
+    if unsealed:
+        log.warning(
+            "dataset %r: %d of %d shard(s) have no recorded sha256 (written by a ctcr-est that "
+            "did not record them): checked for shapes and finite values only; "
+            "ctcr_est.dataset.seal_dataset(path) records them",
+            str(folder),
+            len(unsealed),
+            len(parts),
+        )
+    arrays = {k: np.concatenate([p[k] for p in parts]) for k in _FIELDS}
+    meta["folder"] = str(folder)  # where the unloaded-reference cache lives (not written back)
+    return Dataset(meta=meta, failures=list(meta.get("failures", [])), **arrays)
+
+
+def seal_dataset(path: str | os.PathLike[str]) -> Path:
+    """Record the sha256 of every shard of a dataset written before digests existed.
+
+    Every shard is first checked as :func:`load_dataset` does (shapes, finite values, sample
+    numbers; a digest already recorded must match); the manifest is then rewritten, atomically,
+    with the digests added and nothing else changed.
+
+    Parameters
+    ----------
+    path : str or path-like
+        The dataset folder.
+
+    Returns
+    -------
+    Path
+        The manifest written.
+
+    Raises
+    ------
+    DataFileError
+        As :func:`load_dataset`.
+    """
+    folder = Path(path)
+    meta, _, unsealed = _read_dataset(folder)
+    for i, digest in unsealed.items():
+        meta["shards"][i]["sha256"] = digest
+    return atomic_write_text(folder / "manifest.json", json.dumps(meta, indent=2))
+
+
+def _read_dataset(folder: Path) -> tuple[dict[str, Any], list[dict[str, Any]], dict[int, str]]:
+    """The manifest, every shard's arrays (checked) and the digests of unsealed shards."""
     manifest_path = folder / "manifest.json"
     if not manifest_path.is_file():
         raise DataFileError(f"{str(folder)!r} holds no manifest.json: not a ctcr-est dataset")
     try:
         meta = json.loads(manifest_path.read_text())
-    except (OSError, json.JSONDecodeError) as err:
+    except (OSError, ValueError) as err:
         raise DataFileError(f"{str(manifest_path)!r} is not valid JSON: {err}") from err
-    if meta.get("format") != "ctcr-est-dataset":
-        raise DataFileError(f"{str(manifest_path)!r} is not a ctcr-est dataset manifest")
-    if meta.get("format_version") != FORMAT_VERSION:
-        raise DataFileError(
-            f"{str(manifest_path)!r} has format_version {meta.get('format_version')!r}; "
-            f"this ctcr-est reads {FORMAT_VERSION}"
-        )
-    if meta.get("status") != "complete":
-        raise DataFileError(
-            f"dataset {str(folder)!r} is incomplete: rerun the same generate command to finish it"
-        )
-    parts = [_read_shard(folder / s["file"]) for s in meta["shards"]]
-    for s, p in zip(meta["shards"], parts, strict=True):
-        if p["index"].shape[0] != s["n_ok"]:
-            raise DataFileError(
-                f"shard {s['file']!r} holds {p['index'].shape[0]} samples, manifest says {s['n_ok']}"
-            )
-    arrays = {k: np.concatenate([p[k] for p in parts]) for k in _FIELDS}
-    meta["folder"] = str(folder)  # where the unloaded-reference cache lives (not written back)
-    return Dataset(meta=meta, failures=list(meta.get("failures", [])), **arrays)
+    layout, entries = _check_manifest(meta, manifest_path)
+    parts, unsealed = [], {}
+    for i, e in enumerate(entries):
+        arrays, digest = _read_shard(
+            folder / e.file, layout, e.start, e.stop,
+            n_ok=e.n_ok, n_failed=e.n_failed, sha256=e.sha256,
+        )  # fmt: skip
+        parts.append(arrays)
+        if e.sha256 is None:
+            unsealed[i] = digest
+    return meta, parts, unsealed

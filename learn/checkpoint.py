@@ -22,13 +22,23 @@ header metadata
     ``uncertainty.*``, its calibration), ``domain`` (the training domain, ``learn.domain``) and
     ``kinematics_table`` (tensors ``kinematics.values`` float32 and ``kinematics.trusted``
     uint8, ``ctcr_est.kinematics_table``).
+integrity
+    ``integrity`` in the header: ``algorithm`` (``"sha256"``), ``tensors`` -- the digest of every
+    tensor in name order (name, dtype and shape as JSON, a NUL byte, the little-endian bytes)
+    -- and ``metadata`` -- the digest of the canonical JSON of the header without
+    ``integrity`` (sorted keys, no spaces). Written by :func:`save_checkpoint`, checked by
+    :func:`load_checkpoint`, which also refuses non-finite tensors and shapes that do not fit
+    the header. A file saved before the digests existed loads after the same validation, with a
+    logged warning; :func:`seal_checkpoint` records its digests.
 
 :func:`read_checkpoint_metadata` reads only the JSON.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
+import logging
 import math
 import os
 import platform
@@ -54,12 +64,17 @@ __all__ = [
     "load_checkpoint",
     "read_checkpoint_metadata",
     "save_checkpoint",
+    "seal_checkpoint",
 ]
+
+log = logging.getLogger(__name__)
 
 FORMAT = "ctcr-est/learned-model"
 FORMAT_VERSION = 1
 _META_KEY = "ctcr_est"
 _MAX_HEADER = 100_000_000
+_INTEGRITY = "integrity"
+_ALGORITHM = "sha256"
 
 
 def _versions() -> dict[str, str]:
@@ -120,6 +135,51 @@ def _json_safe(obj: Any) -> Any:
     return obj
 
 
+def _tensor_digest(tensors: Mapping[str, torch.Tensor]) -> str:
+    """sha256 over the tensors in name order: name, dtype and shape as JSON, NUL, the bytes."""
+    h = hashlib.sha256()
+    for name in sorted(tensors):
+        t = tensors[name].detach().cpu().contiguous()
+        head = json.dumps([name, str(t.dtype).removeprefix("torch."), list(t.shape)])
+        h.update(head.encode("utf-8") + b"\0")
+        h.update(memoryview(t.reshape(-1).view(torch.uint8).numpy()))
+    return h.hexdigest()
+
+
+def _meta_digest(meta: Mapping[str, Any]) -> str:
+    """sha256 over the canonical JSON (sorted keys, no spaces) of ``meta`` without its digests."""
+    rest = {k: v for k, v in meta.items() if k != _INTEGRITY}
+    text = json.dumps(rest, sort_keys=True, separators=(",", ":"), ensure_ascii=True)
+    return hashlib.sha256(text.encode("ascii")).hexdigest()
+
+
+def _sealed_header(text: str, tensors: Mapping[str, torch.Tensor]) -> str:
+    """The header JSON ``text`` with its ``integrity`` record (re)computed for ``tensors``."""
+    meta = json.loads(text)
+    meta.pop(_INTEGRITY, None)
+    meta[_INTEGRITY] = {
+        "algorithm": _ALGORITHM,
+        "tensors": _tensor_digest(tensors),
+        "metadata": _meta_digest(meta),
+    }
+    return json.dumps(meta, allow_nan=False)
+
+
+def _non_finite(tensors: Mapping[str, torch.Tensor]) -> tuple[str, int, int] | None:
+    """The first tensor (name order) holding NaN or inf: ``(name, count, size)``, else None."""
+    for name in sorted(tensors):
+        t = tensors[name].detach().cpu()
+        if not (t.is_floating_point() or t.is_complex()):
+            continue
+        try:
+            finite = np.isfinite(t.numpy())  # numpy: no thread start-up on small tensors
+        except TypeError:  # a dtype numpy lacks (bfloat16)
+            finite = torch.isfinite(t).numpy()
+        if not finite.all():
+            return name, int(finite.size - np.count_nonzero(finite)), int(finite.size)
+    return None
+
+
 def save_checkpoint(model: ForceModel, path: str | os.PathLike[str]) -> Path:
     """Write ``model`` to ``path`` (``.safetensors`` appended if missing), atomically.
 
@@ -131,7 +191,13 @@ def save_checkpoint(model: ForceModel, path: str | os.PathLike[str]) -> Path:
     Returns
     -------
     Path
-        The file written.
+        The file written; its header records the content digests (``integrity``).
+
+    Raises
+    ------
+    ConfigurationError
+        ``model`` is not a ForceModel, a tensor (weights, statistics, head, kinematics table)
+        holds NaN or inf, or the metadata is not JSON-serialisable.
     """
     if not isinstance(model, ForceModel):
         raise ConfigurationError(f"save_checkpoint needs a ForceModel, got {type(model).__name__}")
@@ -191,12 +257,52 @@ def save_checkpoint(model: ForceModel, path: str | os.PathLike[str]) -> Path:
         )
         tensors["kinematics.trusted"] = torch.from_numpy(table.trusted.astype(np.uint8))
         meta["kinematics_table"] = table.to_meta()
+    bad = _non_finite(tensors)
+    if bad is not None:
+        raise ConfigurationError(
+            f"cannot save checkpoint {str(target)!r}: tensor {bad[0]!r} holds {bad[1]} non-finite "
+            f"value(s) of {bad[2]} (the file could not be loaded)"
+        )
     try:
         text = json.dumps(_json_safe(meta), allow_nan=False)
     except (TypeError, ValueError) as err:
         raise ConfigurationError(f"checkpoint metadata is not JSON-serialisable: {err}") from err
-    data = safetensors.torch.save(tensors, metadata={_META_KEY: text})
+    data = safetensors.torch.save(tensors, metadata={_META_KEY: _sealed_header(text, tensors)})
     return atomic_write_bytes(target, data)
+
+
+def seal_checkpoint(path: str | os.PathLike[str]) -> Path:
+    """Record the content digests in a checkpoint saved before they existed, in place.
+
+    The file is first validated as :func:`load_checkpoint` does (finite tensors, shapes that
+    fit the header); the tensors and every other header field are written back unchanged, with
+    the ``integrity`` record added (atomically).
+
+    Parameters
+    ----------
+    path : str or path-like
+        A checkpoint written by :func:`save_checkpoint`.
+
+    Returns
+    -------
+    Path
+        ``path``.
+
+    Raises
+    ------
+    DataFileError
+        The file fails validation, or already holds digests that do not match it.
+    CheckpointMismatchError
+        Another format or format version.
+    """
+    _load(path, None, None, warn_unsealed=False)
+    data, _ = _read(path)
+    (n,) = struct.unpack("<Q", data[:8])
+    header = dict(json.loads(data[8 : 8 + n])["__metadata__"])
+    tensors = safetensors.torch.load(data)
+    header[_META_KEY] = _sealed_header(header[_META_KEY], tensors)
+    out = safetensors.torch.save(tensors, metadata=header)
+    return atomic_write_bytes(Path(path), out)
 
 
 def _read(path: str | os.PathLike[str]) -> tuple[bytes, dict[str, Any]]:
@@ -293,10 +399,22 @@ def load_checkpoint(
     Raises
     ------
     DataFileError
-        Missing, truncated or corrupt file, or weights that do not fit the stored architecture.
+        Missing, truncated or corrupt file; a tensor holding NaN or inf; weights or statistics
+        whose shapes or dtypes do not fit the stored architecture; content digests that do not
+        match (the file was modified after it was saved).
     CheckpointMismatchError
         Another format or version, another robot, another marker layout.
     """
+    return _load(path, robot, marker_layout, warn_unsealed=True)
+
+
+def _load(
+    path: str | os.PathLike[str],
+    robot: Robot | None,
+    marker_layout: Mapping[str, Any] | int | None,
+    *,
+    warn_unsealed: bool,
+) -> ForceModel:
     data, meta = _read(path)
     where = f"checkpoint {str(path)!r}"
     if meta.get("format") != FORMAT:
@@ -333,14 +451,36 @@ def load_checkpoint(
             _check_layout(layout, marker_layout)
         except CheckpointMismatchError as err:
             raise CheckpointMismatchError(f"{where}: {err}") from err
+    integrity = meta.get(_INTEGRITY)
+    if integrity is not None and not (
+        isinstance(integrity, dict)
+        and integrity.get("algorithm") == _ALGORITHM
+        and all(isinstance(integrity.get(k), str) for k in ("tensors", "metadata"))
+    ):
+        raise DataFileError(
+            f"{where}: header field {_INTEGRITY!r} is {_short(integrity)}, expected "
+            f"{{'algorithm': {_ALGORITHM!r}, 'tensors': <hex digest>, 'metadata': <hex digest>}}"
+        )
     try:
         tensors = safetensors.torch.load(data)
     except Exception as err:  # noqa: BLE001 - SafetensorError is not exported portably
         raise DataFileError(f"{where} is truncated or corrupt: {err}") from err
+    bad = _non_finite(tensors)
+    if bad is not None:
+        raise DataFileError(
+            f"{where}: tensor {bad[0]!r} holds {bad[1]} non-finite value(s) of {bad[2]} "
+            "(NaN or inf)"
+        )
+    if not isinstance(arch, dict):
+        raise DataFileError(
+            f"{where}: header field 'architecture' is {_short(arch)}, not an object"
+        )
     try:
         net = _build(arch, network)
         state = {k[4:]: v for k, v in tensors.items() if k.startswith("net.")}
+        _check_dtypes(where, "net.", state, net.state_dict())
         net.load_state_dict(state, strict=True)
+        used = {f"net.{k}" for k in state}
         norm = Normalization(
             x_mean=tensors["norm.x_mean"].numpy().copy(),
             x_std=tensors["norm.x_std"].numpy().copy(),
@@ -349,6 +489,7 @@ def load_checkpoint(
         )
         residual_mean = tensors["residual.mean"].numpy().copy()
         residual_cov = tensors["residual.cov"].numpy().copy()
+        used |= {"norm.x_mean", "norm.x_std", "norm.y_mean", "residual.mean", "residual.cov"}
         model = ForceModel(
             kind=arch["kind"],
             net=net,
@@ -379,7 +520,9 @@ def load_checkpoint(
                 int(uinfo["n_inputs"]), int(uinfo["n_outputs"]), int(uinfo["hidden"])
             ).to(network.torch_dtype)
             head_state = {k[12:]: v for k, v in tensors.items() if k.startswith("uncertainty.")}
+            _check_dtypes(where, "uncertainty.", head_state, head.state_dict())
             head.load_state_dict(head_state, strict=True)
+            used |= {f"uncertainty.{k}" for k in head_state}
             head.eval()
             model.uncertainty = head
             model.uncertainty_info = {
@@ -390,30 +533,114 @@ def load_checkpoint(
         if tmeta is not None:
             from ctcr_est.kinematics_table import KinematicsTable
 
+            trusted = tensors["kinematics.trusted"]
+            if trusted.dtype != torch.uint8 or bool((trusted > 1).any()):
+                raise DataFileError(
+                    f"{where}: tensor 'kinematics.trusted' must be uint8 0/1, got {trusted.dtype} "
+                    f"with maximum {int(trusted.max()) if trusted.numel() else 0}"
+                )
             model.kinematics_table = KinematicsTable.from_meta(
                 stored_robot,
                 tmeta,
                 tensors["kinematics.values"].numpy().copy(),
-                tensors["kinematics.trusted"].numpy().astype(bool),
+                trusted.numpy().astype(bool),
             )
+            used |= {"kinematics.values", "kinematics.trusted"}
     except (KeyError, RuntimeError, TypeError, ValueError) as err:
         if isinstance(err, CtcrError) and not isinstance(err, ConfigurationError):
             raise
         raise DataFileError(f"{where}: weights do not fit the stored architecture: {err}") from err
-    if model.norm.x_mean.shape != (net.n_inputs,) or model.residual_cov.shape != (
-        model.n_outputs,
-        model.n_profile,
-        model.n_profile,
-    ):
-        raise DataFileError(f"{where}: statistics have the wrong shapes")
-    for name, arr in (
-        ("norm.x_mean", norm.x_mean),
-        ("norm.x_std", norm.x_std),
-        ("norm.y_mean", norm.y_mean),
-    ):
-        if not np.isfinite(arr).all():
-            raise DataFileError(f"{where}: {name} holds non-finite values")
+    _check_consistency(where, model, arch, tensors, used)
+    if integrity is None:
+        if warn_unsealed:
+            log.warning(
+                "%s was saved without content digests (by a ctcr-est that did not record them): "
+                "it is checked for finite values and shapes only; "
+                "learn.checkpoint.seal_checkpoint(path) records them",
+                where,
+            )
+    else:
+        for part, got in (
+            ("tensors", _tensor_digest(tensors)),
+            ("metadata", _meta_digest(meta)),
+        ):
+            if got != integrity[part]:
+                raise DataFileError(
+                    f"{where}: the {part} hash to sha256 {got[:16]}..., the header records "
+                    f"{integrity[part][:16]}...: the file was modified or corrupted after it "
+                    "was saved"
+                )
     return model
+
+
+def _short(value: Any, limit: int = 80) -> str:
+    """``repr(value)``, cut to ``limit`` characters."""
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _check_dtypes(
+    where: str, prefix: str, state: Mapping[str, torch.Tensor], wanted: Mapping[str, torch.Tensor]
+) -> None:
+    """Stored tensors must have the module's dtype (``load_state_dict`` would cast silently)."""
+    for key, value in state.items():
+        if key in wanted and value.dtype != wanted[key].dtype:
+            raise DataFileError(
+                f"{where}: tensor {prefix + key!r} is {value.dtype}, the architecture's dtype "
+                f"is {wanted[key].dtype}"
+            )
+
+
+def _check_consistency(
+    where: str,
+    model: ForceModel,
+    arch: Mapping[str, Any],
+    tensors: Mapping[str, torch.Tensor],
+    used: set[str],
+) -> None:
+    """Statistics shapes, counts and scales against the header's architecture."""
+    d, P, n_out = model.net.n_inputs, model.n_profile, model.n_outputs
+    if int(arch["n_outputs"]) != P:
+        raise DataFileError(
+            f"{where}: architecture n_outputs = {arch['n_outputs']!r}, but n_s * components = "
+            f"{model.n_s} * {model.n_components} = {P}"
+        )
+    if model.kind == "ddca" and arch.get("n_cascades") != model.n_cascades:
+        raise DataFileError(
+            f"{where}: architecture n_cascades = {arch.get('n_cascades')!r}, the weights hold "
+            f"{model.n_cascades} cascade(s)"
+        )
+    K = model.marker_layout.get("K", model.n_markers)
+    if K != model.n_markers:
+        raise DataFileError(
+            f"{where}: marker_layout K = {K!r}, architecture n_markers = {model.n_markers}"
+        )
+    wanted = {
+        "norm.x_mean": (d,),
+        "norm.x_std": (d,),
+        "norm.y_mean": (P,),
+        "residual.mean": (n_out, P),
+        "residual.cov": (n_out, P, P),
+    }
+    for name, shape in wanted.items():
+        got = tuple(tensors[name].shape)
+        if got != shape:
+            raise DataFileError(
+                f"{where}: tensor {name!r} has shape {got}, the architecture needs {shape}"
+            )
+    if not (model.norm.x_std > 0).all():
+        raise DataFileError(
+            f"{where}: tensor 'norm.x_std' holds {int((model.norm.x_std <= 0).sum())} value(s) "
+            f"<= 0 (minimum {float(model.norm.x_std.min())!r})"
+        )
+    y_scale = model.norm.y_scale
+    if not (math.isfinite(y_scale) and y_scale > 0):
+        raise DataFileError(f"{where}: normalization y_scale = {y_scale!r}, must be finite and > 0")
+    extra = sorted(set(tensors) - used)
+    if extra:
+        raise DataFileError(
+            f"{where}: {len(extra)} tensor(s) the header does not describe, e.g. {extra[0]!r}"
+        )
 
 
 def _build(arch: Mapping[str, Any], network: NetworkOptions) -> DDCA | MLP:
