@@ -770,6 +770,8 @@ class Estimator:
             raise MeasurementError(f"markers must have shape (n, K, 3), got {mk.shape}")
         n = mk.shape[0]
         qs = self._batch_configurations(q, n)
+        if n == 0:
+            return []
         vectorised = (
             self.mode == "ddca"
             and s_markers is None

@@ -332,7 +332,8 @@ class InverseProblem:
             )
 
         A_quad = lay.quadrature
-        h_int = seg_len[lay.interval_segment] / ca.DM(lay.seg_intervals[lay.interval_segment]) / Ls
+        h_int = [seg_len[int(i)] / int(lay.seg_intervals[int(i)]) / Ls
+                 for i in lay.interval_segment]  # fmt: skip
         pos_of: dict[int, Any] = {0: ca.DM.zeros(3)}
         g_pos = []
         for k in range(lay.n_int):

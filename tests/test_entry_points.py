@@ -222,3 +222,22 @@ def test_load_amplitudes_that_would_overflow_are_refused() -> None:
         ce.GaussianLoads(ax=[1.0], ay=[0.0], mu=[0.1], c=[1e300])
     big = ce.GaussianLoads(ax=[ce.loads.AMPLITUDE_LIMIT] * 3, ay=[0] * 3, mu=[0.1] * 3, c=[1e3] * 3)
     assert np.isfinite(big.profile(np.linspace(0.0, 0.2, 50))).all()
+
+
+def test_single_tube_robot_inverse_problem(rod: ce.Robot) -> None:
+    """Ipopt's NLP for a robot of one segment (the rod): the load is recovered."""
+    q = rod.default_configuration()
+    truth = ce.GaussianLoads(ax=[20.0], ay=[-30.0], mu=[0.4], c=[30.0])
+    shape = ce.solve_shape(rod, q, truth)
+    markers = shape.position(np.linspace(0.0, 1.0, 13)[1:])
+    est = estimate_loads(rod, q, markers, 1, options=InverseOptions(c=30.0, amplitude_max=100.0))
+    assert est.converged
+    assert est.loads is not None
+    assert abs(est.loads.mu[0] - 0.4) < 0.01
+    assert abs(est.loads.ay[0] + 30.0) < 1.5
+
+
+def test_estimate_batch_of_no_frames_is_empty(
+    estimators: dict[str, ce.Estimator], markers: np.ndarray
+) -> None:
+    assert estimators["ddca"].estimate_batch(np.zeros((0, 12, 3)), Q) == []
