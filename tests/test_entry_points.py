@@ -241,3 +241,38 @@ def test_estimate_batch_of_no_frames_is_empty(
     estimators: dict[str, ce.Estimator], markers: np.ndarray
 ) -> None:
     assert estimators["ddca"].estimate_batch(np.zeros((0, 12, 3)), Q) == []
+
+
+# ---------------------------------------------------------------- item 6: tracker input
+@pytest.mark.parametrize("K", [3, 11, 13])
+def test_tracker_with_another_marker_count_raises_not_zeros(markers: np.ndarray, K: int) -> None:
+    frames = np.resize(markers, (K, 3))[None].repeat(4, axis=0)
+    traj = ce.MarkerTrajectory(np.arange(4) / 100.0, frames, [f"M{k}" for k in range(K)])
+    tracker = ce.ForceTracker.from_estimator(ce.Estimator.pretrained("paper_2tube"))
+    with pytest.raises(ce.MeasurementError, match=rf"{K} markers per frame.*K = 12"):
+        tracker.run(traj, Q)
+
+
+@pytest.mark.parametrize("q", [np.zeros(3), np.zeros(6), "abc"])
+def test_tracker_with_a_q_of_the_wrong_length_raises(markers: np.ndarray, q: Any) -> None:
+    traj = ce.MarkerTrajectory(np.arange(4) / 100.0, markers[None].repeat(4, axis=0),
+                               [f"M{k}" for k in range(12)])  # fmt: skip
+    tracker = ce.ForceTracker.from_estimator(ce.Estimator.pretrained("paper_2tube"))
+    with pytest.raises(ce.ConfigurationError, match="q"):
+        tracker.run(traj, q)
+
+
+def test_cli_estimate_of_millimetre_markers_is_one_line_fast(
+    markers: np.ndarray, tmp_path: Any, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from ctcr_est.cli import main
+
+    path = tmp_path / "mm.npz"
+    np.savez(path, markers=markers * 1000.0)
+    start = time.perf_counter()
+    code = main(["estimate", "--pretrained", "paper_2tube", "--markers", str(path),
+                 "--alpha", "0.3,0.9", "--mode", "ddca"])  # fmt: skip
+    err = capsys.readouterr().err
+    assert time.perf_counter() - start < 10.0  # loading the checkpoint included
+    assert code == 1
+    assert "millimetres" in err and len(err.strip().splitlines()) == 1
