@@ -823,12 +823,14 @@ def cli_argvs(draw: st.DrawFn) -> list[str]:
                          "/proc/x.csv", "/nonexistent/dir/x.csv", "3", "1,2,3,4,5"]),
         st.text(max_size=6),
     )  # fmt: skip
-    cmd = draw(st.sampled_from(["simulate", "estimate", "simulate", "bogus"]))
+    cmd = draw(st.sampled_from(["simulate", "estimate", "simulate", "track", "bogus"]))
     options = {
         "simulate": ["--robot", "--alpha", "--beta", "--load", "--tip-force", "--tip-moment",
                      "--method", "--n-points"],
         "estimate": ["--robot", "--alpha", "--beta", "--markers", "--mode", "--n-loads",
                      "--frame", "--s-markers"],
+        "track": ["--alpha", "--beta", "--mode", "--gate", "--labels", "--process-noise",
+                  "--register", "--q-log"],
         "bogus": ["--x"],
     }[cmd]  # fmt: skip
     argv = [cmd]
@@ -841,13 +843,19 @@ def cli_argvs(draw: st.DrawFn) -> list[str]:
 def test_fuzz_cli(profile: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     markers = tmp_path / "m.npz"
     np.savez(markers, markers=true_markers())
+    recording = tmp_path / "rec.npz"
+    np.savez(recording, times=np.arange(5) / 120.0, positions=np.repeat(true_markers()[None], 5, 0))
 
     def check(argv: list[str]) -> None:
         argv = [a if a != "FILE" else str(markers) for a in argv]
         if argv[0] == "simulate":
             argv += ["--out", str(tmp_path / "shape.csv")]
-        if argv[0] == "estimate" and "--markers" not in argv:
-            argv += ["--markers", str(markers), "--mode", "ddca"]
+        if argv[0] == "estimate":
+            argv += ["--pretrained", "paper_2tube"]
+            if "--markers" not in argv:
+                argv += ["--markers", str(markers), "--mode", "ddca"]
+        if argv[0] == "track":
+            argv = [argv[0], str(recording), *argv[1:], "--out", str(tmp_path / "t.npz")]
 
         def run() -> int:
             try:
@@ -858,6 +866,7 @@ def test_fuzz_cli(profile: str, tmp_path: Path, capsys: pytest.CaptureFixture[st
         code = outcome(run, budget_s=CALL_LIMIT_S)
         err = capsys.readouterr().err
         assert code in (0, 1, 2), f"exit code {code} for {argv}"
+        REFUSED["cli"] += code != 0  # counted as refused: a one-line error, exit 1 or 2
         assert "Traceback" not in err, f"{argv}: {err}"
         if code == 1:
             assert len(err.strip().splitlines()) <= 3, f"{argv}: {err}"
