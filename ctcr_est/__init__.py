@@ -6,27 +6,96 @@ forward model ``solve_shape`` and the errors.
 
 from __future__ import annotations
 
-from .configuration import Configuration
-from .dataset import Dataset, generate_dataset, load_dataset
-from .errors import (
-    CheckpointMismatchError,
-    ConfigNotFoundError,
-    ConfigurationError,
-    CtcrError,
-    DataFileError,
-    LoadError,
-    MeasurementError,
-    SolverError,
-)
-from .estimate import ForceEstimate
-from .estimator import Estimator, EstimatorOptions, fit_mixture
-from .forward import solve_shape
-from .loads import GaussianLoads
-from .mocap import MarkerSource, MarkerTrajectory, RigidTransform, read_markers
-from .robot import Robot, Segment, Tube, available_robots, load_robot
-from .scenario import MarkerLayout, Scenario, available_scenarios, load_scenario
-from .shape import Shape, SolveInfo
-from .tracker import ForceTracker, ProfileEstimator, TrackedProfile, TrackerOptions
+import importlib
+from typing import TYPE_CHECKING, Any
+
+# name -> the module that defines it; imported on first use (PEP 562), so that importing a
+# leaf module (``ctcr_est.errors``, ``ctcr_est.robot``) costs only that module
+_EXPORTS = {
+    "Configuration": "configuration",
+    "Dataset": "dataset",
+    "generate_dataset": "dataset",
+    "load_dataset": "dataset",
+    "CheckpointMismatchError": "errors",
+    "ConfigNotFoundError": "errors",
+    "ConfigurationError": "errors",
+    "CtcrError": "errors",
+    "DataFileError": "errors",
+    "LoadError": "errors",
+    "MeasurementError": "errors",
+    "SolverError": "errors",
+    "ForceEstimate": "estimate",
+    "Estimator": "estimator",
+    "EstimatorOptions": "estimator",
+    "fit_mixture": "estimator",
+    "solve_shape": "forward",
+    "GaussianLoads": "loads",
+    "MarkerSource": "mocap",
+    "MarkerTrajectory": "mocap",
+    "RigidTransform": "mocap",
+    "read_markers": "mocap",
+    "Robot": "robot",
+    "Segment": "robot",
+    "Tube": "robot",
+    "available_robots": "robot",
+    "load_robot": "robot",
+    "MarkerLayout": "scenario",
+    "Scenario": "scenario",
+    "available_scenarios": "scenario",
+    "load_scenario": "scenario",
+    "Shape": "shape",
+    "SolveInfo": "shape",
+    "ForceTracker": "tracker",
+    "ProfileEstimator": "tracker",
+    "TrackedProfile": "tracker",
+    "TrackerOptions": "tracker",
+}
+_SUBMODULES = {
+    "bench", "cli", "configuration", "dataset", "demo", "errors", "estimate", "estimator",
+    "experiments", "figures", "forward", "frames", "kinematics", "kinematics_table", "loads",
+    "metrics", "mocap", "robot", "scenario", "shape", "tracker", "viz",
+}  # fmt: skip
+
+if TYPE_CHECKING:  # what the names are, for type checkers and IDEs
+    from .configuration import Configuration
+    from .dataset import Dataset, generate_dataset, load_dataset
+    from .errors import (
+        CheckpointMismatchError,
+        ConfigNotFoundError,
+        ConfigurationError,
+        CtcrError,
+        DataFileError,
+        LoadError,
+        MeasurementError,
+        SolverError,
+    )
+    from .estimate import ForceEstimate
+    from .estimator import Estimator, EstimatorOptions, fit_mixture
+    from .forward import solve_shape
+    from .loads import GaussianLoads
+    from .mocap import MarkerSource, MarkerTrajectory, RigidTransform, read_markers
+    from .robot import Robot, Segment, Tube, available_robots, load_robot
+    from .scenario import MarkerLayout, Scenario, available_scenarios, load_scenario
+    from .shape import Shape, SolveInfo
+    from .tracker import ForceTracker, ProfileEstimator, TrackedProfile, TrackerOptions
+
+
+def __getattr__(name: str) -> Any:
+    """Import an exported name (or a submodule) on first use and keep it."""
+    module = _EXPORTS.get(name)
+    if module is not None:
+        value = getattr(importlib.import_module(f".{module}", __name__), name)
+    elif name in _SUBMODULES:
+        value = importlib.import_module(f".{name}", __name__)
+    else:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__) | _SUBMODULES)
+
 
 __version__ = "0.1.0"
 

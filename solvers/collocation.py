@@ -422,7 +422,7 @@ def _quadrature_matrix(C: np.ndarray) -> np.ndarray:
     return np.linalg.inv(C[1:, 1:].T)
 
 
-def _lagrange_weights(tau: np.ndarray, x: np.ndarray) -> np.ndarray:
+def lagrange_weights(tau: np.ndarray, x: np.ndarray) -> np.ndarray:
     """Lagrange basis on nodes ``tau`` evaluated at ``x``: shape (len(x), len(tau))."""
     x = np.asarray(x, dtype=float)[:, None]
     out = np.ones((x.shape[0], tau.size))
@@ -608,7 +608,7 @@ def build_equations(
     d = opts.degree
     legendre = opts.scheme == "legendre"
     tau, C = _collocation_coefficients(d, opts.scheme)
-    D_end = _lagrange_weights(tau, np.array([1.0]))[0]
+    D_end = lagrange_weights(tau, np.array([1.0]))[0]
     sc = _scales(robot)
     Ls, F, M = sc["length"], sc["force"], sc["moment"]
     kb = robot.bending_stiffness / sc["stiffness"]
@@ -1294,7 +1294,7 @@ class CollocationModel:
         bounds = np.concatenate([[0.0], np.cumsum(h)])
         k = np.clip(np.searchsorted(bounds, s_q, side="right") - 1, 0, lay.n_int - 1)
         x = np.clip((s_q - bounds[k]) / h[k], 0.0, 1.0)
-        wts = _lagrange_weights(lay.tau, x)
+        wts = lagrange_weights(lay.tau, x)
         A = np.zeros((s_q.size, lay.n_points))
         rows = np.repeat(np.arange(s_q.size), lay.degree + 1)
         np.add.at(A, (rows, lay.interval_points[k].ravel()), wts.ravel())

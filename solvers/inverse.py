@@ -51,7 +51,7 @@ from ctcr_est.estimate import ForceEstimate
 from ctcr_est.loads import GaussianLoads
 from ctcr_est.robot import Robot
 
-from .collocation import CollocationModel, CollocationOptions, _lagrange_weights, get_model
+from .collocation import CollocationModel, CollocationOptions, lagrange_weights, get_model
 
 __all__ = [
     "InverseOptions",
@@ -624,7 +624,7 @@ def get_problem(
     bounds = np.concatenate([[0.0], np.cumsum(h)])
     k = np.clip(np.searchsorted(bounds, s_markers, side="right") - 1, 0, lay.n_int - 1)
     xloc = np.clip((s_markers - bounds[k]) / h[k], 0.0, 1.0)
-    weights = _lagrange_weights(lay.tau, xloc).T  # (d+1, K)
+    weights = lagrange_weights(lay.tau, xloc).T  # (d+1, K)
     key = (model.key, tuple(int(v) for v in k), options.build_key)
     prob = _PROBLEMS.get(key)
     if prob is None:
