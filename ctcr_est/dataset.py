@@ -367,11 +367,13 @@ def _read_shard(
     n_ok: int | None = None,
     n_failed: int | None = None,
     sha256: str | None = None,
-) -> tuple[dict[str, Any], str]:
+    record: bool = False,
+) -> tuple[dict[str, Any], str | None]:
     """Read and check the shard of samples ``start..stop-1``.
 
     Returns the arrays of :data:`_FIELDS` plus ``failures`` (list of dict), and the sha256 of
-    the file. ``n_ok``, ``n_failed`` and ``sha256``, when given, are what the manifest records.
+    the file (None unless ``sha256`` is given or ``record``). ``n_ok``, ``n_failed`` and
+    ``sha256``, when given, are what the manifest records.
     """
     where = f"dataset shard {str(path)!r}"
     try:
@@ -380,10 +382,10 @@ def _read_shard(
         raise DataFileError(f"{where} is missing") from err
     except OSError as err:
         raise DataFileError(f"{where} cannot be read: {err}") from err
-    digest = hashlib.sha256(data).hexdigest()
+    digest = hashlib.sha256(data).hexdigest() if sha256 is not None or record else None
     if sha256 is not None and digest != sha256:
         raise DataFileError(
-            f"{where} is truncated or corrupt: its sha256 is {digest[:16]}..., the manifest "
+            f"{where} is truncated or corrupt: its sha256 is {str(digest)[:16]}..., the manifest "
             f"records {sha256[:16]}... (the file was modified after it was written)"
         )
     try:
@@ -437,6 +439,8 @@ def _check_shard(
             )
     index = arrays["index"]
     for name in _FINITE:
+        if np.isfinite(arrays[name]).all():
+            continue
         bad = ~np.isfinite(arrays[name].reshape(n, -1)).all(axis=1)
         if bad.any():
             row = int(np.argmax(bad))
@@ -450,8 +454,8 @@ def _check_shard(
         if np.isinf(a).any():
             raise DataFileError(f"{where}: {name} holds infinite values")
         nan = np.isnan(a)
-        rows = nan.all(axis=2)
-        if (nan.any(axis=2) != rows).any():
+        rows = nan[..., 0] & nan[..., 1] & nan[..., 2]
+        if ((nan[..., 0] | nan[..., 1] | nan[..., 2]) != rows).any():
             raise DataFileError(
                 f"{where}: {name} has marker rows with some but not all coordinates NaN "
                 "(a missing marker is a whole NaN row)"
@@ -762,7 +766,9 @@ def _resume(folder: Path, key: str, layout: _Layout) -> dict[tuple[int, int], di
         name = f"shards/{shard.name}"
         try:
             _, a, b = shard.stem.split("-")
-            data, digest = _read_shard(shard, layout, int(a), int(b), sha256=recorded.get(name))
+            data, digest = _read_shard(
+                shard, layout, int(a), int(b), sha256=recorded.get(name), record=True
+            )
         except (ValueError, DataFileError) as err:
             log.warning("ignoring unusable shard %s (%s); it will be recomputed", shard, err)
             continue
@@ -849,7 +855,7 @@ def load_dataset(path: str | os.PathLike[str]) -> Dataset:
         ``f_body`` or ``f_world``, or sample numbers out of the shard's range.
     """
     folder = Path(path)
-    meta, parts, unsealed = _read_dataset(folder)
+    meta, parts, unsealed = _read_dataset(folder, record=False)
     if unsealed:
         log.warning(
             "dataset %r: %d of %d shard(s) have no recorded sha256 (written by a ctcr-est that "
@@ -887,14 +893,17 @@ def seal_dataset(path: str | os.PathLike[str]) -> Path:
         As :func:`load_dataset`.
     """
     folder = Path(path)
-    meta, _, unsealed = _read_dataset(folder)
+    meta, _, unsealed = _read_dataset(folder, record=True)
     for i, digest in unsealed.items():
         meta["shards"][i]["sha256"] = digest
     return atomic_write_text(folder / "manifest.json", json.dumps(meta, indent=2))
 
 
-def _read_dataset(folder: Path) -> tuple[dict[str, Any], list[dict[str, Any]], dict[int, str]]:
-    """The manifest, every shard's arrays (checked) and the digests of unsealed shards."""
+def _read_dataset(
+    folder: Path, record: bool
+) -> tuple[dict[str, Any], list[dict[str, Any]], dict[int, str | None]]:
+    """The manifest, every shard's arrays (checked) and the shards without a recorded sha256
+    (position -> their sha256 when ``record``, else None)."""
     manifest_path = folder / "manifest.json"
     if not manifest_path.is_file():
         raise DataFileError(f"{str(folder)!r} holds no manifest.json: not a ctcr-est dataset")
@@ -907,7 +916,7 @@ def _read_dataset(folder: Path) -> tuple[dict[str, Any], list[dict[str, Any]], d
     for i, e in enumerate(entries):
         arrays, digest = _read_shard(
             folder / e.file, layout, e.start, e.stop,
-            n_ok=e.n_ok, n_failed=e.n_failed, sha256=e.sha256,
+            n_ok=e.n_ok, n_failed=e.n_failed, sha256=e.sha256, record=record,
         )  # fmt: skip
         parts.append(arrays)
         if e.sha256 is None:
