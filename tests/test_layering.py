@@ -71,7 +71,9 @@ def test_solvers_and_learn_import_only_the_domain_of_ctcr_est() -> None:
             if not _first_party(target) or target.split(".")[0] == top == "learn":
                 continue
             if top == "solvers" and target.startswith("solvers"):
-                if target != "solvers" and (mod, target) not in SOLVER_EDGES:
+                # at the granularity of solvers.X (a module or a subpackage of one job)
+                src, dst = ".".join(mod.split(".")[:2]), ".".join(target.split(".")[:2])
+                if dst not in ("solvers", src) and (src, dst) not in SOLVER_EDGES:
                     bad.append(f"{mod}:{line} imports {target} (not a documented solvers edge)")
                 continue
             if target.startswith(("solvers", "learn")):
