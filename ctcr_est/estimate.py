@@ -15,7 +15,11 @@ from ._io import atomic_savez
 from .loads import GaussianLoads
 from .metrics import force_centroid, resultant_force
 
-__all__ = ["ForceEstimate"]
+__all__ = ["ForceEstimate", "N_PROFILE"]
+
+N_PROFILE = 50
+"""Points of every force profile: ``f_body (N_PROFILE, 2)`` on ``linspace(0, S, N_PROFILE)``
+(the seed paper's 50 samples along the backbone). The one definition; every module imports it."""
 
 
 @dataclass(frozen=True)

@@ -71,7 +71,7 @@ from .errors import (
     MeasurementError,
     SolverError,
 )
-from .estimate import ForceEstimate
+from .estimate import N_PROFILE, ForceEstimate
 from .loads import GaussianLoads
 from .robot import Robot
 
@@ -81,7 +81,6 @@ log = logging.getLogger(__name__)
 
 MODES = ("ddca", "hybrid", "ipopt")
 PRETRAINED = {"paper_2tube": "paper_2tube_ddca.safetensors"}
-N_PROFILE = 50
 
 
 @dataclass(frozen=True)
