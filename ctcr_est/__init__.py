@@ -26,8 +26,8 @@ _EXPORTS = {
     "SolverError": "errors",
     "ForceEstimate": "estimate",
     "Estimator": "estimator",
-    "EstimatorOptions": "estimator",
-    "fit_mixture": "estimator",
+    "EstimatorOptions": "estimator_options",
+    "fit_mixture": "mixture",
     "solve_shape": "forward",
     "GaussianLoads": "loads",
     "MarkerSource": "mocap",
@@ -50,11 +50,6 @@ _EXPORTS = {
     "TrackedProfile": "tracker",
     "TrackerOptions": "tracker",
 }
-_SUBMODULES = {
-    "bench", "cli", "configuration", "dataset", "demo", "errors", "estimate", "estimator",
-    "experiments", "figures", "forward", "frames", "kinematics", "kinematics_table", "loads",
-    "metrics", "mocap", "robot", "scenario", "shape", "tracker", "viz",
-}  # fmt: skip
 
 if TYPE_CHECKING:  # what the names are, for type checkers and IDEs
     from .configuration import Configuration
@@ -70,9 +65,11 @@ if TYPE_CHECKING:  # what the names are, for type checkers and IDEs
         SolverError,
     )
     from .estimate import ForceEstimate
-    from .estimator import Estimator, EstimatorOptions, fit_mixture
+    from .estimator import Estimator
+    from .estimator_options import EstimatorOptions
     from .forward import solve_shape
     from .loads import GaussianLoads
+    from .mixture import fit_mixture
     from .mocap import MarkerSource, MarkerTrajectory, RigidTransform, read_markers
     from .robot import Robot, Segment, Tube, available_robots, load_robot
     from .scenario import MarkerLayout, Scenario, available_scenarios, load_scenario
@@ -81,20 +78,26 @@ if TYPE_CHECKING:  # what the names are, for type checkers and IDEs
 
 
 def __getattr__(name: str) -> Any:
-    """Import an exported name (or a submodule) on first use and keep it."""
+    """Import an exported name (or a submodule: ``ctcr_est.mocap``) on first use and keep it."""
     module = _EXPORTS.get(name)
     if module is not None:
         value = getattr(importlib.import_module(f".{module}", __name__), name)
-    elif name in _SUBMODULES:
-        value = importlib.import_module(f".{name}", __name__)
     else:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+        try:
+            value = importlib.import_module(f".{name}", __name__)
+        except ModuleNotFoundError as err:
+            if err.name != f"{__name__}.{name}":
+                raise
+            raise AttributeError(f"module {__name__!r} has no attribute {name!r}") from None
     globals()[name] = value
     return value
 
 
 def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(__all__) | _SUBMODULES)
+    import pkgutil
+
+    submodules = {m.name for m in pkgutil.iter_modules(__path__)}
+    return sorted(set(globals()) | set(__all__) | submodules)
 
 
 __version__ = "0.1.0"

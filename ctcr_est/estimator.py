@@ -10,13 +10,13 @@
   with the DDCA estimate as a Gaussian **prior** (its covariance mapped from the checkpoint's
   validation residual covariance): a MAP estimate. The prior is **robust**: before the solve,
   the markers' evidence, linearised at the DDCA mixture, chooses how much the prior and the
-  markers count (:meth:`Estimator._prior_weight`): a prior the markers contradict is
+  markers count (:meth:`ctcr_est.hybrid.HybridRefiner.prior_weight`): a prior the markers contradict is
   *weakened* (its covariance scaled up) or *dropped* (a prior-free fit from the DDCA start and
   from the cold start, the lower misfit kept), and a misfit no load can explain (a registration
   offset) inflates the marker noise instead of turning into forces. A start that does not fit
   the markers gets a second, cold start (the lower posterior objective wins). With the prior
   kept, the returned profile combines the MAP mixture's and the learned one point by point by
-  their precisions (:meth:`Estimator._fuse`). If Ipopt fails or
+  their precisions (:meth:`ctcr_est.hybrid.HybridRefiner.fuse`). If Ipopt fails or
   ends with a larger marker residual than the DDCA mixture, the DDCA estimate is returned with
   ``converged=False`` and the status says why. See ``docs/hybrid.md``.
 * ``mode="ipopt"`` — the optimisation alone with its cold-start strategy (no checkpoint).
@@ -51,12 +51,9 @@ Every result says, as typed fields of :class:`ForceEstimate`, which path produce
 from __future__ import annotations
 
 import dataclasses
-import functools
 import logging
-import math
 import os
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -69,10 +66,10 @@ from .errors import (
     ConfigurationError,
     CtcrError,
     MeasurementError,
-    SolverError,
 )
 from .estimate import N_PROFILE, ForceEstimate
-from .loads import GaussianLoads
+from .estimator_options import EstimatorOptions
+from .mixture import MixtureFit, fit_mixture
 from .robot import Robot
 
 __all__ = ["Estimator", "EstimatorOptions", "fit_mixture", "MODES", "PRETRAINED"]
@@ -83,272 +80,11 @@ MODES = ("ddca", "hybrid", "ipopt")
 PRETRAINED = {"paper_2tube": "paper_2tube_ddca.safetensors"}
 
 
-@dataclass(frozen=True)
-class EstimatorOptions:
-    """Options of the :class:`Estimator`.
-
-    Attributes
-    ----------
-    n_loads : int, optional
-        Number of Gaussians for the optimisation; None: from the DDCA peaks (hybrid) or by BIC
-        over 1..max_loads (ipopt).
-    max_loads : int
-        Largest N considered.
-    cascade : int or {"deepest", "best_fit"}
-        Which DDCA output is reported (and seeds the hybrid mode).
-    marker_noise : float
-        Marker noise sigma (m) for the optimisation's misfit weighting.
-    peak_threshold : float
-        A DDCA profile peak is significant when its magnitude is at least this fraction of the
-        largest one.
-    max_missing : int
-        Most missing markers a network trained without them tolerates (filled by interpolation).
-        A model with the ``"masked"`` encoding (the shipped one) takes missing markers as input
-        instead: it warns when more are missing than in its training data and refuses more
-        than half of them.
-    prior_scale : float or tuple of float
-        Multiplies the prior covariance of the hybrid mode (1 = as learned; larger = weaker);
-        a tuple gives one factor per number of loads N (entry N - 1; the last one for larger N).
-        It is the default weight the markers' evidence may weaken further (see
-        ``docs/hybrid.md``). Default ``(16, 4, 8)``, chosen on validation sets (scenario 2,
-        0.1 mm noise, seeds 2801..2803): with one load the markers carry more information on
-        the resultant than the network, so a weaker prior wins.
-    prior_amplitude_std, prior_mu_std : float
-        Widest the hybrid prior may be: amplitudes within this many N/m, peak locations within
-        this many m of the DDCA mixture (a floor on the prior precision, so overlapping
-        Gaussians cannot slide along a flat valley). Defaults 3 N/m and 0.05 m, chosen on the
-        same validation sets together with ``prior_scale`` (1 N/m and 0.02 m gave a 12 % higher
-        N = 1 and a 5 % higher N = 3 resultant error there).
-    prior_covariance : {"network", "validation"}
-        The learned profile's error covariance the hybrid prior is mapped from: the uncertainty
-        head's sigma of the frame with the validation residuals' correlation (``"network"``;
-        models without a head use the other), or the checkpoint's validation residual second
-        moment, the same for every frame.
-    hybrid_fusion : bool
-        Combine the hybrid's MAP profile with the learned one point by point by their
-        precisions (:meth:`Estimator._fuse`; only when the prior was kept); False returns the
-        MAP mixture's profile.
-    prior_scale_min : float, optional
-        Smallest prior covariance factor the markers' evidence may choose (a prior stronger
-        than ``prior_scale`` when the markers' innovations are small); None: never below
-        ``prior_scale``.
-    prior_conflict : float
-        Significance level of the test that weakens the prior (see
-        :meth:`Estimator._prior_weight`): a correct prior is weakened in about this fraction of
-        frames (Bonferroni over the prior's directions: each direction's likelihood ratio is
-        compared with the chi^2(1) point at ``prior_conflict / p``). Default 0.01.
-    prior_drop_scale : float
-        Prior covariance factor at which the prior counts as contradicted: the evidence still
-        rising there drops it (a prior-free fit from the DDCA start and from the cold start,
-        the lower marker misfit kept).
-    c : float
-        Concentration (1/m^2) of the fitted Gaussians.
-    ddca_frames : {"unloaded", "fit"}
-        How a DDCA estimate gets its world-frame profile and marker residual: the frames of the
-        unloaded robot at ``q`` (fast, cached per ``q``; residual NaN) or a forward solve of the
-        fitted mixture (a few ms; gives the marker residual).
-    max_time_s : float
-        Wall-time budget (s) of one optimisation estimate (``"ipopt"``: every start and N;
-        ``"hybrid"``: every Ipopt solve of the refinement). Spent, :meth:`Estimator.estimate`
-        raises :class:`SolverError` (status ``"time_budget"``) saying what was tried.
-    """
-
-    n_loads: int | None = None
-    max_loads: int = 3
-    cascade: int | str = "deepest"
-    marker_noise: float = 1e-4
-    peak_threshold: float = 0.2
-    max_missing: int = 2
-    prior_scale: float | tuple[float, ...] = (16.0, 4.0, 8.0)
-    prior_amplitude_std: float = 3.0
-    prior_mu_std: float = 0.05
-    prior_covariance: str = "validation"
-    hybrid_fusion: bool = True
-    prior_scale_min: float | None = None
-    prior_conflict: float = 0.01
-    prior_drop_scale: float = 1e4
-    c: float = 1000.0
-    ddca_frames: str = "unloaded"
-    max_time_s: float = 20.0
-
-    def __post_init__(self) -> None:
-        if self.n_loads is not None and (not isinstance(self.n_loads, int) or self.n_loads < 1):
-            raise ConfigurationError(
-                f"n_loads must be None or an integer >= 1, got {self.n_loads!r}"
-            )
-        if not isinstance(self.max_loads, int) or not 1 <= self.max_loads <= 7:
-            raise ConfigurationError(
-                f"max_loads must be an integer in 1..7, got {self.max_loads!r}"
-            )
-        if not (isinstance(self.cascade, int) or self.cascade in ("deepest", "best_fit")):
-            raise ConfigurationError(
-                f"cascade must be an index, 'deepest' or 'best_fit', got {self.cascade!r}"
-            )
-        for name in ("marker_noise", "c", "prior_amplitude_std", "prior_mu_std",
-                     "prior_drop_scale", "max_time_s"):  # fmt: skip
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and not isinstance(v, bool)
-                    and math.isfinite(v) and v > 0):  # fmt: skip
-                raise ConfigurationError(f"{name} must be > 0, got {v!r}")
-        scales = self.prior_scale if isinstance(self.prior_scale, tuple) else (self.prior_scale,)
-        if not scales or not all(
-            isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0
-            for v in scales
-        ):
-            raise ConfigurationError(
-                f"prior_scale must be > 0 or a non-empty tuple of values > 0, got "
-                f"{self.prior_scale!r}"
-            )
-        if not 0 < self.peak_threshold < 1:
-            raise ConfigurationError(
-                f"peak_threshold must be in (0, 1), got {self.peak_threshold!r}"
-            )
-        if not isinstance(self.max_missing, int) or self.max_missing < 0:
-            raise ConfigurationError(
-                f"max_missing must be an integer >= 0, got {self.max_missing!r}"
-            )
-        if not (isinstance(self.prior_conflict, (int, float)) and 0.0 <= self.prior_conflict < 1.0):
-            raise ConfigurationError(
-                f"prior_conflict must be a significance level in [0, 1), got {self.prior_conflict!r}"
-            )
-        if not isinstance(self.hybrid_fusion, bool):
-            raise ConfigurationError(
-                f"hybrid_fusion must be True or False, got {self.hybrid_fusion!r}"
-            )
-        if self.prior_covariance not in ("network", "validation"):
-            raise ConfigurationError(
-                f"prior_covariance must be 'network' or 'validation', got {self.prior_covariance!r}"
-            )
-        if self.prior_scale_min is not None and not (
-            isinstance(self.prior_scale_min, (int, float))
-            and math.isfinite(self.prior_scale_min)
-            and self.prior_scale_min > 0
-        ):
-            raise ConfigurationError(
-                f"prior_scale_min must be None or > 0, got {self.prior_scale_min!r}"
-            )
-        if self.ddca_frames not in ("unloaded", "fit"):
-            raise ConfigurationError(
-                f"ddca_frames must be 'unloaded' or 'fit', got {self.ddca_frames!r}"
-            )
-
-    def prior_scale_for(self, n_loads: int) -> float:
-        """The prior covariance factor for ``n_loads`` Gaussians (see ``prior_scale``)."""
-        if not isinstance(self.prior_scale, tuple):
-            return float(self.prior_scale)
-        return float(self.prior_scale[min(n_loads, len(self.prior_scale)) - 1])
-
-
-def fit_mixture(
-    s: np.ndarray,
-    profile: np.ndarray,
-    n_loads: int | None = None,
-    *,
-    c: float = 1000.0,
-    max_loads: int = 3,
-    threshold: float = 0.2,
-    S: float | None = None,
-    noise_var: np.ndarray | None = None,
-) -> GaussianLoads:
-    """Gaussian mixture fitted to a sampled body-frame profile.
-
-    Peaks of ``|f|`` (local maxima, strongest first) give the initial locations, then amplitudes
-    and locations are refined by a few Gauss-Newton steps on the profile misfit. The number of
-    components is ``n_loads`` if given; else, with ``noise_var`` (the variance of the profile
-    samples), the N in 1..max_loads with the smallest BIC ``chi^2 + 3 N ln(2 n)``; else the number
-    of peaks at least ``threshold`` of the largest.
-
-    Parameters
-    ----------
-    s : ndarray, shape (n,)
-        Arc lengths (m).
-    profile : ndarray, shape (n, 2)
-        Body-frame force density (N/m).
-    n_loads : int, optional
-    c : float
-        Concentration of every component (1/m^2).
-    S : float, optional
-        Robot length (m); locations are kept inside ``(0.01 S, 0.99 S)``.
-    noise_var : ndarray, shape (n, 2), optional
-        Variance of the profile samples ((N/m)^2), e.g. a learned model's validation residual.
-
-    Returns
-    -------
-    GaussianLoads
-    """
-    s = np.asarray(s, dtype=float)
-    f = np.asarray(profile, dtype=float)
-    S = float(S if S is not None else s[-1])
-    lo, hi = 0.01 * S, 0.99 * S
-    s_f = np.linspace(s[0], s[-1], 8 * len(s))
-    f_f = np.column_stack([np.interp(s_f, s, f[:, k]) for k in range(2)])
-    mag_f = np.linalg.norm(f_f, axis=1)
-    peaks = [
-        i for i in range(1, len(mag_f) - 1) if mag_f[i] >= mag_f[i - 1] and mag_f[i] > mag_f[i + 1]
-    ]
-    peaks.sort(key=lambda i: -mag_f[i])
-    top = float(mag_f.max()) if mag_f.size else 0.0
-
-    def fit(n: int) -> tuple[GaussianLoads, float]:
-        mu = [float(np.clip(s_f[i], lo, hi)) for i in peaks[:n]]
-        while len(mu) < n:
-            grid = np.sort(np.array(mu + [lo, hi]))
-            gap = int(np.argmax(np.diff(grid)))
-            mu.append(float(0.5 * (grid[gap] + grid[gap + 1])))
-        mu_arr = np.array(mu)
-        for _ in range(5):  # variable projection: amplitudes in closed form, Gauss-Newton on mu
-            G = np.exp(-c * (s[:, None] - mu_arr[None, :]) ** 2)
-            amps = np.linalg.lstsq(G, f, rcond=None)[0]
-            r = (G @ amps - f).reshape(-1)
-            dG = G * 2 * c * (s[:, None] - mu_arr[None, :])
-            Jmu = (dG[:, :, None] * amps[None, :, :]).transpose(0, 2, 1).reshape(-1, n)
-            step = np.linalg.lstsq(Jmu, -r, rcond=None)[0]
-            mu_arr = np.clip(mu_arr + np.clip(step, -0.02, 0.02), lo, hi)
-        G = np.exp(-c * (s[:, None] - mu_arr[None, :]) ** 2)
-        amps = np.linalg.lstsq(G, f, rcond=None)[0]
-        resid = G @ amps - f
-        chi2 = (
-            float(np.sum(resid**2 / noise_var))
-            if noise_var is not None
-            else float(np.sum(resid**2))
-        )
-        order = np.argsort(mu_arr)
-        loads = GaussianLoads(
-            tuple(amps[order, 0]), tuple(amps[order, 1]), tuple(mu_arr[order]), (float(c),) * n
-        )
-        return loads, chi2
-
-    if n_loads is not None:
-        return fit(n_loads)[0]
-    if noise_var is not None:
-        best = None
-        for n in range(1, max_loads + 1):
-            loads, chi2 = fit(n)
-            bic = chi2 + 3 * n * math.log(f.size)
-            if best is None or bic < best[0]:
-                best = (bic, loads)
-        return best[1] if best is not None else fit(1)[0]
-    significant = [i for i in peaks if mag_f[i] >= threshold * top] if top > 0 else []
-    return fit(max(1, min(len(significant), max_loads)))[0]
-
-
 def _uncertainty_kind(extra: dict[str, Any], f_std: Any) -> str:
     """``ForceEstimate.uncertainty`` of a learned estimate."""
     if extra.get("uncertainty") == "network":
         return "network"
     return "validation" if f_std is not None else ""
-
-
-@dataclass(frozen=True)
-class _MixtureFit:
-    """The Gaussian mixture fitted to a learned profile and its forward solve: ``loads``, the
-    RMS marker residual (m), the frames on the profile grid ``(50, 3, 3)`` and the collocation
-    unknowns ``w`` of the solve (the hybrid's warm start; None when the solver gave none)."""
-
-    loads: GaussianLoads
-    residual: float
-    frames: np.ndarray
-    w: np.ndarray | None
 
 
 class _AtQ:
@@ -450,7 +186,6 @@ class Estimator:
         self._unloaded_cache: dict[tuple[float, ...], Any] = {}
         self._at_q: dict[tuple[float, ...], _AtQ] = {}
         self._warned: set[str] = set()
-        self._prior_cov: np.ndarray | None = None
         self._allow2: np.ndarray | None = None  # squared deflection bounds (mm^2), per marker
         self._max_missing: int | None = None
         self._n_outputs = model.n_outputs if model is not None else 1
@@ -478,6 +213,12 @@ class Estimator:
         else:
             self._profile_cov = None
             self._profile_std = None
+        self._refiner: Any = None  # the hybrid refinement (mode "hybrid")
+        if mode == "hybrid":
+            from .hybrid import HybridRefiner
+
+            self._refiner = HybridRefiner(robot, opts, self.inverse_options, self._profile_cov,
+                                          self._network_covariance)  # fmt: skip
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -754,7 +495,7 @@ class Estimator:
                                default_layout=default)  # fmt: skip
         if self.mode == "ddca":
             return ddca
-        return self._hybrid(ddca, fit, y, st.q, s, start)
+        return self._refiner.refine(ddca, fit, y, st.q, s, start)
 
     def estimate_batch(self, markers: Any, q: Any, s_markers: Any = None) -> list[ForceEstimate]:
         """:meth:`estimate` for ``markers (n, K, 3)`` and ``q (n, 2m)`` (or one q for all).
@@ -862,7 +603,7 @@ class Estimator:
         return ref
 
     def _ddca(self, y: np.ndarray, st: _AtQ, s: np.ndarray, start: float, need_fit: bool,
-              default_layout: bool = True) -> tuple[ForceEstimate, _MixtureFit | None]:  # fmt: skip
+              default_layout: bool = True) -> tuple[ForceEstimate, MixtureFit | None]:  # fmt: skip
         """The learned estimate and, when computed, the forward solve of its mixture fit."""
         if self._predictor is None or self.model is None:  # pragma: no cover - guarded in __init__
             raise ConfigurationError("no learned model")
@@ -879,7 +620,7 @@ class Estimator:
         if st.extrapolation:
             extra["extrapolation"] = list(st.extrapolation)
         f_std = self._profile_std
-        fit: _MixtureFit | None = None
+        fit: MixtureFit | None = None
         if sel == "best_fit":
             profiles = np.asarray(self._predictor.predict_all(filled, qv, ref), dtype=float)
             k = len(profiles) - 1
@@ -1032,7 +773,7 @@ class Estimator:
         return out
 
     def _forward_fit(self, f_body: np.ndarray, q: Configuration, s_grid: np.ndarray,
-                     y: np.ndarray, s: np.ndarray) -> _MixtureFit | None:  # fmt: skip
+                     y: np.ndarray, s: np.ndarray) -> MixtureFit | None:  # fmt: skip
         """Mixture fit of a profile, its forward solve, marker residual (m) and frames."""
         from .forward import solve_shape
 
@@ -1051,270 +792,6 @@ class Estimator:
         pred = shape.position(s[seen])
         residual = float(np.sqrt(np.mean(np.sum((pred - y[seen]) ** 2, axis=1))))
         w = shape.info.extra.get("w")
-        return _MixtureFit(
+        return MixtureFit(
             mix, residual, shape.frames(s_grid), w if isinstance(w, np.ndarray) else None
         )
-
-    def _prior_profile_cov(self, ddca: ForceEstimate) -> np.ndarray:
-        """Covariance of the learned profile's error, (100, 100) (N/m)^2: the uncertainty
-        head's sigma of this frame with the validation residuals' correlation
-        (``prior_covariance="network"``, when the model has a head), else the checkpoint's
-        validation residual second moment."""
-        if self.options.prior_covariance == "network" and ddca.uncertainty == "network":
-            return self._network_covariance(ddca)
-        return self._profile_cov
-
-    def _prior(self, mix: GaussianLoads, s_grid: np.ndarray, directions: str,
-               cov_f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
-        """The prior (mean, covariance) on (ax, [ay], mu) at scale 1: the profile-space error
-        covariance ``cov_f`` mapped to the mixture parameters, plus the precision floor."""
-        n = mix.n
-        ax, ay, mu = (np.asarray(v) for v in (mix.ax, mix.ay, mix.mu))
-        # Jacobian of the flattened profile [fx(s0), fy(s0), fx(s1), ...] w.r.t. theta
-        J = mix.profile_jacobian(s_grid, directions).reshape(2 * len(s_grid), -1)
-        info = J.T @ np.linalg.solve(cov_f, J)
-        # overlapping Gaussians make the profile-space information nearly singular; a floor on
-        # the prior precision (amplitudes within prior_amplitude_std, locations within
-        # prior_mu_std of the DDCA mixture) keeps the MAP problem well posed in every direction
-        o = self.options
-        n_amp = n * (2 if directions == "d1d2" else 1)
-        floor = np.concatenate(
-            [np.full(n_amp, o.prior_amplitude_std**-2), np.full(n, o.prior_mu_std**-2)]
-        )
-        cov = np.linalg.inv(info + np.diag(floor))
-        mean = np.concatenate([ax] + ([ay] if directions == "d1d2" else []) + [mu])
-        return mean, 0.5 * (cov + cov.T)
-
-    def _prior_weight(self, fit: _MixtureFit, cov: np.ndarray, y: np.ndarray, q: Configuration,
-                      s: np.ndarray) -> tuple[str, np.ndarray | None, float, float, float]:  # fmt: skip
-        """``(path, prior covariance or None, largest scale, noise scale tau, statistic)``: how
-        the markers' evidence weighs the prior, direction by direction, and themselves.
-
-        Linearised at the DDCA mixture ``theta_0``, with ``B = J chol(Sigma_0)`` (``J``: the
-        markers' Jacobian in units of the stated noise sigma) and the eigenvectors ``v_i`` of
-        ``B^T B`` (eigenvalues ``lambda_i``, ``z_i = (B v_i)^T r / sqrt(lambda_i)``), the prior
-        ``N(theta_0, L V diag(k) V^T L^T)`` makes the markers ``N(p(theta_0), sigma^2 (tau I +
-        B V diag(k) V^T B^T))``. Their log evidence separates: ``-1/2 [sum_i z_i^2 / (tau + k_i
-        lambda_i) + log(tau + k_i lambda_i) + |r_perp|^2 / tau + (n - p) log tau]``, ``r_perp``
-        the residual no load change can explain (a registration offset, a load shape the
-        mixture lacks). Each ``k_i`` has its optimum ``(z_i^2 - tau) / lambda_i`` (within
-        ``[prior_scale_min, prior_drop_scale]``), ``tau >= 1`` is then maximised on a grid. A
-        direction whose likelihood ratio against the default ``k_0 = prior_scale`` exceeds
-        the chi^2(1) point at ``prior_conflict / p`` (``p`` seen directions) is weakened to its
-        ``k_i``; the others keep ``k_0``, so directions the markers cannot see (overlapping
-        loads) keep the learned prior. "dropped": every seen direction at ``prior_drop_scale``. ``tau`` > 1 inflates the marker noise of the fit (and
-        its band). The statistic returned is the largest direction's.
-        """
-        from solvers.inverse import marker_linearisation
-
-        o = self.options
-        k0 = o.prior_scale_for(fit.loads.n)
-        k_max = max(o.prior_drop_scale, k0)
-        k_lo = min(k0, o.prior_scale_min) if o.prior_scale_min is not None else k0
-        r, J = marker_linearisation(self.robot, q, fit.loads, y, s, warm_w=fit.w,
-                                    options=self.inverse_options)  # fmt: skip
-        used = np.repeat(~np.isnan(y[:, 0]), 3)
-        r, J = r[used], J[used]
-        L = np.linalg.cholesky(cov)  # positive definite: the inverse of info + floor (> 0)
-        B = J @ L
-        lam, V = np.linalg.eigh(B.T @ B)
-        lam = np.clip(lam, 0.0, None)
-        seen = lam > 1e-12 * max(float(lam.max()), 1e-300)
-        z = np.zeros_like(lam)
-        z[seen] = (B @ V[:, seen]).T @ r / np.sqrt(lam[seen])
-        z2 = z**2
-        perp2 = max(float(r @ r - z2.sum()), 0.0)
-        n_perp = max(r.size - int(seen.sum()), 0)
-
-        def log_ev_i(k: np.ndarray, tau: np.ndarray) -> np.ndarray:
-            den = tau + k * lam
-            return -0.5 * (z2 / den + np.log(den))
-
-        taus = np.geomspace(1.0, 1e4, 41)[:, None]  # (t, 1)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            k_opt = np.where(seen, (z2 - taus) / np.where(seen, lam, 1.0), k0)
-        k_opt = np.clip(k_opt, k_lo, k_max)
-        total = np.sum(np.where(seen, log_ev_i(k_opt, taus), 0.0), axis=1)
-        total -= 0.5 * (perp2 / taus[:, 0] + n_perp * np.log(taus[:, 0]))
-        j = int(np.argmax(total))
-        tau, k_best = float(taus[j, 0]), k_opt[j]
-        stat = np.where(
-            seen, 2.0 * (log_ev_i(k_best, tau) - log_ev_i(np.full_like(lam, k0), tau)), 0.0
-        )
-        limit = _conflict_limit(o.prior_conflict, max(int(seen.sum()), 1))
-        weaken = seen & (k_best > k0) & (stat > limit)
-
-        k = np.where(weaken, k_best, np.where(k_best < k0, k_best, k0))
-        statistic = float(stat.max()) if stat.size else 0.0
-        if weaken.any() and np.all(k[seen] >= k_max * (1 - 1e-9)):
-            return "dropped", None, float("inf"), tau, statistic
-        cov_k = (L @ V) @ np.diag(k) @ (L @ V).T
-        return (
-            ("weakened" if weaken.any() else "kept"),
-            0.5 * (cov_k + cov_k.T),
-            float(k.max()),
-            tau,
-            statistic,
-        )
-
-    def _hybrid(self, ddca: ForceEstimate, fit: _MixtureFit | None, y: np.ndarray,
-                q: Configuration, s: np.ndarray, start: float) -> ForceEstimate:  # fmt: skip
-        """The hybrid refinement of ``ddca`` (see the module docstring and ``docs/hybrid.md``)."""
-        from solvers.inverse import estimate_loads, fit_tol_of
-
-        if fit is None:
-            return dataclasses.replace(
-                ddca, mode="hybrid", converged=False, prior="fallback",
-                status="fallback: forward solve of the DDCA mixture failed",
-                elapsed_s=time.perf_counter() - start,
-            )  # fmt: skip
-        o, opts = self.options, self.inverse_options
-        deadline = start + o.max_time_s
-        mean, cov1 = self._prior(fit.loads, ddca.s, opts.directions, self._prior_profile_cov(ddca))
-        try:
-            path, cov, scale, tau, stat = self._prior_weight(fit, cov1, y, q, s)
-            prior = None if cov is None else (mean, cov)
-            if tau > 1.0:  # markers the model cannot explain count for less (and widen the band)
-                opts = dataclasses.replace(opts, marker_noise=opts.marker_noise * math.sqrt(tau))
-
-            def solve(guess: GaussianLoads | None, w: Any, n: int) -> ForceEstimate:
-                p = prior if n == fit.loads.n else None
-                if p is None and prior is not None:  # one more Gaussian: its own prior
-                    m2, c2 = self._prior(guess, ddca.s, opts.directions,
-                                         self._prior_profile_cov(ddca))  # fmt: skip
-                    p = (m2, scale * c2)
-                if time.perf_counter() > deadline:
-                    raise SolverError(
-                        f"the hybrid gave up after its {o.max_time_s:g} s budget "
-                        f"(EstimatorOptions.max_time_s): {tried} Ipopt solve(s) done, prior "
-                        f"{path}, the last one {est.status if est is not None else 'none'}",
-                        status="time_budget", iterations=tried,
-                    )  # fmt: skip
-                return estimate_loads(self.robot, q, y, n, s_markers=s, guess=guess, warm_w=w,
-                                      prior=p, options=opts, multistart=False,
-                                      _deadline=deadline)  # fmt: skip
-
-            est: ForceEstimate | None = None
-            tried = 0
-
-            # the DDCA mixture as the start; a start that does not fit the markers gets a
-            # second one: the cold (linear-response) start, and with N free one more Gaussian
-            # (the DDCA profile may hide a peak). Same N: the lower posterior objective wins
-            # (marker chi^2 plus the prior's -2 log density); N + 1: only a lower residual.
-            est = solve(fit.loads, fit.w, fit.loads.n)
-            tried = 1
-            if path == "dropped" or not est.extra.get("fits", True):
-                cold = solve(None, None, fit.loads.n)
-                tried += 1
-                if _posterior_better(cold, est):
-                    est = cold
-            if not est.extra.get("fits", True) and o.n_loads is None and fit.loads.n < o.max_loads:
-                mix2 = fit_mixture(ddca.s, ddca.f_body, fit.loads.n + 1, c=o.c,
-                                   max_loads=o.max_loads, S=float(ddca.s[-1]))  # fmt: skip
-                est2 = solve(mix2, None, mix2.n)
-                tried += 1
-                if est2.extra.get("ipopt_success") and est2.residual < est.residual:
-                    est = est2
-            if path != "kept" and (
-                self._at_amplitude_bound(est) or est.residual > fit_tol_of(self.inverse_options)
-            ):
-                # the linearised evidence misled: the fit with the prior weakened or dropped
-                # still misses the markers at their stated noise (the misfit is the model's,
-                # e.g. a registration offset, not the prior's), or it put opposing loads at the
-                # amplitude bound (markers that cannot separate the loads); the learned prior at
-                # its default weight decides instead
-                path, scale = "kept", o.prior_scale_for(fit.loads.n)
-                prior = (mean, scale * cov1)
-                est = solve(fit.loads, fit.w, fit.loads.n)
-                tried += 1
-        except CtcrError as err:
-            if isinstance(err, SolverError) and err.status == "time_budget":
-                raise
-            return dataclasses.replace(
-                ddca, mode="hybrid", converged=False, prior="fallback",
-                status=f"fallback: Ipopt failed ({err})", elapsed_s=time.perf_counter() - start,
-            )  # fmt: skip
-        diag = {"prior_scale": scale, "prior_statistic": stat, "ipopt_status": est.status,
-                "ddca_residual": fit.residual, "marker_noise": opts.marker_noise}  # fmt: skip
-        if not est.extra.get("ipopt_success", False):
-            return dataclasses.replace(
-                ddca, mode="hybrid", converged=False, prior="fallback",
-                status=f"fallback: Ipopt {est.status}", elapsed_s=time.perf_counter() - start,
-                **diag,
-            )  # fmt: skip
-        if est.residual > fit.residual:
-            return dataclasses.replace(
-                ddca, mode="hybrid", converged=False, prior="fallback",
-                status=f"fallback: Ipopt residual {est.residual:.3g} m > DDCA {fit.residual:.3g} m",
-                elapsed_s=time.perf_counter() - start, **diag,
-            )  # fmt: skip
-        extra = dict(est.extra)
-        extra["starts_hybrid"] = tried
-        fields: dict[str, Any] = {"uncertainty": "laplace" if est.f_body_std is not None else ""}
-        if o.hybrid_fusion and path == "kept" and est.f_body_std is not None:
-            fields.update(self._fuse(ddca, est, fit))
-        return dataclasses.replace(
-            est,
-            mode="hybrid",
-            converged=True,
-            elapsed_s=time.perf_counter() - start,
-            extra=extra,
-            prior=path,
-            outside_domain=ddca.outside_domain,
-            **diag,
-            **fields,
-        )
-
-    def _fuse(self, ddca: ForceEstimate, est: ForceEstimate, fit: _MixtureFit) -> dict[str, Any]:
-        """The MAP profile and the learned one combined point by point by their precisions.
-
-        Only for a prior the markers' evidence kept (a contradicted learned estimate is not
-        mixed back in: even a small weight of a wrong profile costs more than it brings). The
-        two are estimates of the same profile with their own uncertainty: the Laplace band
-        ``sigma_h`` of the MAP mixture and the learned sigma ``sigma_d`` (the uncertainty head,
-        or the validation spread). ``f = f_h + w (f_d - f_h)`` with ``w = sigma_h^2 /
-        (sigma_d^2 + sigma_h^2)``: where the markers pin the mixture down the MAP counts, where
-        the mixture cannot represent the profile (other contact widths, overlapping loads) or
-        the markers say little, the learned profile does. The MAP already holds the learned prior, so the
-        two are positively correlated; the band is the conservative ``w sigma_d + (1 - w)
-        sigma_h`` (their errors fully correlated). ``loads``, ``residual`` and
-        ``resultant_cov`` stay those of the MAP mixture.
-        """
-        if ddca.f_body_std is None:
-            return {}
-        var_d = ddca.f_body_std**2
-        var_h = np.maximum(est.f_body_std**2, 1e-18)
-        w = var_h / (var_d + var_h)
-        delta = w * (ddca.f_body - est.f_body)
-        band = w * np.sqrt(var_d) + (1.0 - w) * est.f_body_std
-        # the difference goes to the world frame with the DDCA mixture's frames (the MAP
-        # shape's differ from them by the small change of the deflection: second order)
-        f_world = est.f_world + np.einsum("kij,kj->ki", fit.frames[:, :, :2], delta)
-        return {"f_body": est.f_body + delta, "f_world": f_world, "f_body_std": band,
-                "uncertainty": "fused"}  # fmt: skip
-
-    def _at_amplitude_bound(self, est: ForceEstimate) -> bool:
-        """Whether an amplitude of ``est``'s mixture sits at ``InverseOptions.amplitude_max``."""
-        if est.loads is None:
-            return False
-        amps = np.abs(np.concatenate([est.loads.ax, est.loads.ay]))
-        return bool(np.any(amps >= 0.99 * self.inverse_options.amplitude_max))
-
-
-@functools.lru_cache(maxsize=64)
-def _conflict_limit(level: float, n_directions: int) -> float:
-    """The chi^2(1) point at ``level / n_directions`` (Bonferroni); inf for level 0."""
-    if level <= 0:
-        return math.inf
-    from scipy.stats import chi2
-
-    return float(chi2.isf(level / n_directions, 1))
-
-
-def _posterior_better(a: ForceEstimate, b: ForceEstimate) -> bool:
-    """``a`` beats ``b`` (same N and prior): Ipopt success first, then the lower posterior
-    objective (``extra["chi2"]``: marker chi^2 plus the penalty and prior terms)."""
-    a_ok, b_ok = bool(a.extra.get("ipopt_success")), bool(b.extra.get("ipopt_success"))
-    if a_ok != b_ok:
-        return a_ok
-    return float(a.extra.get("chi2", math.inf)) < float(b.extra.get("chi2", math.inf))

@@ -70,12 +70,12 @@ def test_hybrid_fits_markers_at_least_as_well_as_ddca(ddca):
 
 
 def test_hybrid_falls_back_to_ddca_when_ipopt_fails(ddca, monkeypatch):
-    import solvers.inverse as inverse
+    import ctcr_est.hybrid as hybrid
 
     def broken(*args, **kwargs):
         raise ce.SolverError("synthetic failure", status="test")
 
-    monkeypatch.setattr(inverse, "estimate_loads", broken)
+    monkeypatch.setattr(hybrid, "estimate_loads", broken)  # what the refinement calls
     q, loads, y = _frame()
     r = ddca.with_mode("hybrid").estimate(y, q)
     assert not r.converged and "fallback" in r.status and "synthetic failure" in r.status

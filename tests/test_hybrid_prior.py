@@ -10,6 +10,7 @@ import pytest
 from scipy.stats import chi2
 
 import ctcr_est as ce
+from ctcr_est.hybrid import PriorWeight
 from ctcr_est.metrics import profile_error
 from solvers.inverse import InverseOptions, marker_linearisation
 
@@ -187,13 +188,15 @@ def _hybrid_with_a_weakened_prior(shipped, monkeypatch, tau=None):
     """A hybrid whose evidence check always weakens the prior 50x (``tau``: the marker noise
     scale, default the check's own)."""
     hybrid = ce.Estimator(ROBOT, "hybrid", model=shipped.model, n_loads=1)
-    real = hybrid._prior_weight
+    refiner = hybrid._refiner
+    real = refiner.prior_weight
 
     def weakened(fit, cov, *args):
-        _, _, scale, tau_real, _ = real(fit, cov, *args)
-        return "weakened", 50.0 * cov, 50.0 * scale, tau_real if tau is None else tau, 99.0
+        w = real(fit, cov, *args)
+        return PriorWeight("weakened", 50.0 * cov, 50.0 * w.scale,
+                           w.tau if tau is None else tau, 99.0)  # fmt: skip
 
-    monkeypatch.setattr(hybrid, "_prior_weight", weakened)
+    monkeypatch.setattr(refiner, "prior_weight", weakened)
     return hybrid
 
 
@@ -204,7 +207,8 @@ def test_a_weakened_fit_at_the_amplitude_bound_falls_back_to_the_default_prior(
     y = _markers(loads, seed=6)
     hybrid = _hybrid_with_a_weakened_prior(shipped, monkeypatch)
     calls = []
-    monkeypatch.setattr(hybrid, "_at_amplitude_bound", lambda est: calls.append(est) or True)
+    monkeypatch.setattr(hybrid._refiner, "at_amplitude_bound",
+                        lambda est: calls.append(est) or True)  # fmt: skip
     r = hybrid.estimate(y, Q)
     assert len(calls) == 1 and r.extra["starts_hybrid"] == 2
     assert r.prior == "kept" and r.prior_scale == hybrid.options.prior_scale_for(1)
