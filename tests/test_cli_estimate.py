@@ -9,10 +9,9 @@ import numpy as np
 import pytest
 
 import ctcr_est as ce
+import learn  # noqa: F401 - first party: a broken package fails, not skips
 from ctcr_est.cli import main
 from ctcr_est.cli_estimate import read_marker_frame
-
-pytest.importorskip("learn")
 
 ALPHA, BETA = (0.3, 0.9), (0.0, 0.0)
 ARGS = ["--alpha", "0.3,0.9", "--beta", "0,0"]

@@ -61,12 +61,9 @@ def test_hybrid_fits_markers_at_least_as_well_as_ddca(ddca):
         q, loads, y = _frame(1, index)
         r = hybrid.estimate(y, q)
         assert r.mode == "hybrid"
-        assert np.isfinite(r.residual)
-        if r.converged:
-            assert r.residual <= r.ddca_residual + 1e-12
-            assert r.loads is not None and r.f_body_std is not None
-        else:
-            assert r.status.startswith("fallback")
+        assert r.converged, r.status  # a benign frame: the refinement must not fall back
+        assert np.isfinite(r.residual) and r.residual <= r.ddca_residual + 1e-12
+        assert r.loads is not None and r.f_body_std is not None
 
 
 def test_hybrid_falls_back_to_ddca_when_ipopt_fails(ddca, monkeypatch):
@@ -159,3 +156,17 @@ def test_prior_scale_per_number_of_loads():
     for bad in (0.0, -1.0, (), (1.0, float("nan")), (1.0, True), "2"):
         with pytest.raises(ce.CtcrError, match="prior_scale"):
             ce.EstimatorOptions(prior_scale=bad)
+
+
+def test_hybrid_with_best_fit_starts_from_the_chosen_cascade():
+    """``cascade="best_fit"``: the hybrid's start and prior are the cascade whose mixture fits
+    the markers best (its residual is the hybrid's ``ddca_residual``), not the deepest one."""
+    options = ce.EstimatorOptions(cascade="best_fit")
+    learned = ce.Estimator.pretrained("paper_2tube", mode="ddca", options=options)
+    hybrid = learned.with_mode("hybrid")
+    q, loads, y = _frame(1, 0)
+    chosen = learned.estimate(y, q)
+    r = hybrid.estimate(y, q)
+    assert r.converged, r.status
+    assert r.ddca_residual == pytest.approx(chosen.residual, rel=1e-9)
+    assert r.residual <= r.ddca_residual

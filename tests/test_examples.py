@@ -9,8 +9,7 @@ from pathlib import Path
 import pytest
 
 import ctcr_est as ce
-
-pytest.importorskip("learn")
+import learn  # noqa: F401 - first party: a broken package fails, not skips
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 

@@ -11,10 +11,9 @@ import numpy as np
 import pytest
 
 import ctcr_est as ce
+import learn
 from ctcr_est import experiments as ex
 from ctcr_est.cli_learn import add_adapt, add_evaluate, add_train
-
-learn = pytest.importorskip("learn")
 
 TINY_NET = learn.NetworkOptions(hidden=32, max_cascades=2)
 TINY_TRAIN = learn.TrainingOptions(max_epochs=4, progress=False, num_threads=1)

@@ -26,10 +26,9 @@ import safetensors.torch
 import torch
 
 import ctcr_est as ce
+import learn
 from ctcr_est.dataset import _FIELDS, generate_dataset, load_dataset, seal_dataset
 from ctcr_est.errors import ConfigurationError, DataFileError
-
-learn = pytest.importorskip("learn")
 from learn.checkpoint import _sealed_header, seal_checkpoint  # noqa: E402
 
 SHIPPED = Path(ce.__file__).resolve().parent / "data" / "paper_2tube_ddca.safetensors"

@@ -13,7 +13,7 @@ import pytest
 import ctcr_est as ce
 from ctcr_est.errors import ConfigurationError, MeasurementError
 from ctcr_est.metrics import force_centroid, profile_error, resultant_force
-from solvers.inverse import InverseOptions, estimate_loads
+from solvers.inverse import InverseOptions, estimate_loads, get_problem
 
 ROBOT = ce.load_robot("paper_2tube")
 # noise-free markers: the model error (~0.3 um) is the noise; sigma = 1 um weights the misfit
@@ -77,15 +77,22 @@ def test_noisy_markers_fit_at_noise_level():
 
 
 def test_missing_markers_leave_the_objective():
+    """NaN rows are left out: the same estimate as without those markers at all, while the
+    same row with a finite outlier would change the fit."""
     q, loads, shape, y = _case(1, 0)
-    y = y.copy()
-    y[[2, 7]] = np.nan
-    y_bad = y.copy()
-    y_bad[2] = [1.0, 1.0, 1.0]  # would be absurd if it were used...
-    y_bad[2] = np.nan  # ...but a NaN row is not
-    est = estimate_loads(ROBOT, q, y_bad, 1, options=NOISE_FREE)
-    assert est.converged and est.residual <= 1e-6
-    assert np.isnan(y_bad[2]).all()
+    s = ROBOT.length(q) * np.arange(1, 13) / 12
+    y_nan = y.copy()
+    y_nan[[2, 7]] = np.nan
+    with_nan = estimate_loads(ROBOT, q, y_nan, 1, options=NOISE_FREE)
+    keep = ~np.isnan(y_nan[:, 0])
+    without = estimate_loads(ROBOT, q, y[keep], 1, s_markers=s[keep], options=NOISE_FREE)
+    assert with_nan.converged and with_nan.residual <= 1e-6
+    np.testing.assert_allclose(with_nan.loads.to_vector(), without.loads.to_vector(),
+                               rtol=1e-6, atol=1e-9)  # fmt: skip
+    y_out = y_nan.copy()
+    y_out[2] = y[2] + [0.0, 3e-3, 0.0]  # the same row, finite and 3 mm off: it is used
+    used = estimate_loads(ROBOT, q, y_out, 1, options=NOISE_FREE)
+    assert used.residual > 100 * with_nan.residual
 
 
 def test_prior_pulls_the_estimate():
@@ -175,6 +182,36 @@ def test_noise_level_is_a_parameter_of_the_cached_nlp():
     q, loads, _, y = _case(1, 2)
     a = estimate_loads(ROBOT, q, y, 1, options=InverseOptions(marker_noise=1e-4, tikhonov=0.0))
     b = estimate_loads(ROBOT, q, y, 1, options=InverseOptions(marker_noise=2e-4, tikhonov=0.0))
-    assert a.extra["nlp_build_s"] == b.extra["nlp_build_s"]  # the same cached NLP
+    s = ROBOT.length(q) * np.arange(1, 13) / 12
+    nlp_a = get_problem(ROBOT, q, 1, s, InverseOptions(marker_noise=1e-4, tikhonov=0.0))[0]
+    nlp_b = get_problem(ROBOT, q, 1, s, InverseOptions(marker_noise=2e-4, tikhonov=0.0))[0]
+    assert nlp_a is nlp_b  # the same cached NLP
     np.testing.assert_allclose(b.covariance, 4.0 * a.covariance, rtol=1e-3)
     assert b.extra["chi2"] == pytest.approx(a.extra["chi2"] / 4.0, rel=1e-3)
+
+
+def test_estimate_c_recovers_the_contact_width():
+    """``estimate_c``: c is a decision variable (within ``c_bounds``), started from ``c``."""
+    q, loads, shape, y = _case(1, 1)
+    opts = InverseOptions(marker_noise=1e-6, fit_tolerance=1e-6, estimate_c=True, c=500.0)
+    est = estimate_loads(ROBOT, q, y, 1, options=opts)
+    fixed = estimate_loads(ROBOT, q, y, 1, options=InverseOptions(
+        marker_noise=1e-6, fit_tolerance=1e-6, c=500.0))  # fmt: skip
+    assert est.converged and est.residual <= 1e-6
+    # the markers see the width weakly (they integrate the load): most of the way to the truth
+    assert abs(est.loads.c[0] - loads.c[0]) < 0.2 * abs(500.0 - loads.c[0])
+    s = np.linspace(0.0, ROBOT.length(q), 50)
+    truth = loads.profile(s)
+    assert profile_error(est.loads.profile(s), truth).mean() < 0.5 * profile_error(
+        fixed.loads.profile(s), truth).mean()  # fmt: skip
+
+
+def test_gauss_newton_hessian_recovers_the_load_like_the_exact_one():
+    q, loads, shape, y = _case(1, 0)
+    exact = estimate_loads(ROBOT, q, y, 1, options=NOISE_FREE)
+    opts = InverseOptions(marker_noise=1e-6, fit_tolerance=1e-6, hessian="gauss-newton")
+    gn = estimate_loads(ROBOT, q, y, 1, options=opts)
+    s = ROBOT.length(q) * np.arange(1, 13) / 12
+    assert get_problem(ROBOT, q, 1, s, opts)[0] is not get_problem(ROBOT, q, 1, s, NOISE_FREE)[0]
+    assert gn.converged and gn.residual <= 1e-6
+    np.testing.assert_allclose(gn.loads.to_vector(), exact.loads.to_vector(), rtol=1e-3, atol=1e-4)

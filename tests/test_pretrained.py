@@ -8,9 +8,8 @@ from pathlib import Path
 import pytest
 
 import ctcr_est as ce
+import learn
 from ctcr_est import experiments as ex
-
-learn = pytest.importorskip("learn")
 
 SHIPPED = Path(ce.__file__).resolve().parent / "data" / "paper_2tube_ddca.safetensors"
 CONFIG = (

@@ -64,6 +64,9 @@ def test_shooting_converges_or_raises(problem: tuple[ce.Configuration, ce.Gaussi
     try:
         shape = ce.solve_shape(PAPER, q, loads, method="shooting", n_points=51)
     except ce.SolverError as err:
+        # loads of at most 1 N/m: only a relative rotation near pi (the snap-through region of
+        # the paper robot) may fail; elsewhere a failure is a bug
+        assert abs(q.relative_rotations()[1]) > 2.5, f"failed away from snap-through: {err}"
         assert isinstance(err.status, str) and err.status
         assert err.iterations >= 0
         return
