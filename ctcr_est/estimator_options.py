@@ -37,15 +37,14 @@ class EstimatorOptions:
         Multiplies the prior covariance of the hybrid mode (1 = as learned; larger = weaker);
         a tuple gives one factor per number of loads N (entry N - 1; the last one for larger N).
         It is the default weight the markers' evidence may weaken further (see
-        ``docs/hybrid.md``). Default ``(16, 4, 8)``, chosen on validation sets (scenario 2,
-        0.1 mm noise, seeds 2801..2803): with one load the markers carry more information on
-        the resultant than the network, so a weaker prior wins.
+        ``docs/hybrid.md``). Default ``(16, 4, 8)``: with one load the markers carry more
+        information on the resultant than the network (how it was chosen: ``docs/hybrid.md``,
+        "Design notes").
     prior_amplitude_std, prior_mu_std : float
         Widest the hybrid prior may be: amplitudes within this many N/m, peak locations within
         this many m of the DDCA mixture (a floor on the prior precision, so overlapping
-        Gaussians cannot slide along a flat valley). Defaults 3 N/m and 0.05 m, chosen on the
-        same validation sets together with ``prior_scale`` (1 N/m and 0.02 m gave a 12 % higher
-        N = 1 and a 5 % higher N = 3 resultant error there).
+        Gaussians cannot slide along a flat valley). Defaults 3 N/m and 0.05 m
+        (``docs/hybrid.md``, "Design notes").
     prior_covariance : {"network", "validation"}
         The learned profile's error covariance the hybrid prior is mapped from: the uncertainty
         head's sigma of the frame with the validation residuals' correlation (``"network"``;
