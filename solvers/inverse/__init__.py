@@ -1,0 +1,81 @@
+"""Gaussian-mixture force estimation from markers: one sparse NLP solved by Ipopt.
+
+Decision variables: the collocation unknowns ``w`` of :mod:`solvers.collocation`, the positions
+``P`` of the mesh-interval end points (dimensionless, length scale ``L_1``), and the load
+parameters ``theta = (ax_1..ax_N, ay_1..ay_N, mu_1..mu_N)`` (N/m, N/m, and ``mu`` as a fraction
+of ``S``); optionally ``c_1..c_N`` too. Constraints: the collocation equations and boundary
+conditions ``g(w, params) = 0`` and the collocation quadrature of the positions, interval by
+interval (``P_end = P_start + h sum_r A_dr R(q_r) e3``; the stage positions inside an interval are
+the same quadrature as expressions), which keeps the KKT matrix sparse and banded. The default
+mesh is coarser than the forward model's (:func:`inverse_mesh`).
+Objective (all terms dimensionless)::
+
+    J = 1/2 sum_k m_k |p(s_k) - y_k|^2 / sigma^2                         marker misfit
+      + 1/2 lambda sum_k (ax_k^2 + ay_k^2) / a_ref^2                     Tikhonov (a_ref = 1 N/m)
+      + 1/2 (theta - theta_0)^T Sigma_0^-1 (theta - theta_0)             optional prior (SI units)
+
+Ipopt minimises ``(sigma / SIGMA_REF)^2 J`` (the same minimiser), so its numbers do not depend
+on the noise level; ``sigma`` is a parameter of the built NLP, not part of it.
+
+with ``m_k = 0`` for a missing (NaN) marker. Bounds: ``mu_lo <= mu_k / S <= mu_hi`` (inside
+(0, 1)), ``|ax_k|, |ay_k| <= a_max``. The NLP is built once per (robot, segment topology, mesh,
+N, marker-interval assignment, options) and cached; ``q``, the marker data and weights, the
+interpolation weights, the prior and the Tikhonov weight are parameters.
+
+After the solve, the Gauss-Newton (Laplace) covariance of the load parameters is computed from the
+implicit-function sensitivities of the marker positions, ``Cov = (J^T J / sigma^2 + lambda I / a^2
++ Sigma_0^-1)^-1``, and turned into a +/- 1 sigma band on the body-frame profile.
+
+Cold start (no guess given): the linear response of the unloaded robot to a dictionary of
+Gaussians on a grid of ``mu`` (one factorisation of the collocation Jacobian) gives a regularised
+least-squares profile; its ``N`` largest peaks are the initial guess. If that solve fails or fits
+poorly, a multi-start over a grid of ``mu`` follows. See :func:`estimate_loads`.
+
+Modules: ``options`` (:class:`InverseOptions`, :func:`inverse_mesh`, :data:`SIGMA_REF`),
+``nlp`` (:class:`InverseProblem`, :func:`get_problem`, :data:`PROBLEM_CACHE`), ``response``
+(the linear response of the unloaded robot and the cold-start guess, :data:`RESPONSE_CACHE`),
+``solve`` (:func:`estimate_loads`: starts, multi-start, N by BIC), ``uncertainty`` (Laplace
+covariance, profile band, resultant covariance, marker information and linearisation).
+"""
+
+from __future__ import annotations
+
+from .nlp import PROBLEM_CACHE, PROBLEM_CACHE_SIZE, InverseProblem, IpoptResult, get_problem
+from .options import SIGMA_REF, InverseOptions, fit_tol_of, inverse_mesh, profile_grid
+from .response import (
+    RESPONSE_CACHE,
+    RESPONSE_CACHE_SIZE,
+    linear_response_guess,
+    unloaded_response,
+)
+from .solve import estimate_loads
+from .uncertainty import (
+    laplace_covariance,
+    marker_information,
+    marker_linearisation,
+    profile_band,
+    resultant_covariance,
+)
+
+__all__ = [
+    "InverseOptions",
+    "InverseProblem",
+    "IpoptResult",
+    "PROBLEM_CACHE",
+    "PROBLEM_CACHE_SIZE",
+    "RESPONSE_CACHE",
+    "RESPONSE_CACHE_SIZE",
+    "SIGMA_REF",
+    "estimate_loads",
+    "fit_tol_of",
+    "get_problem",
+    "inverse_mesh",
+    "laplace_covariance",
+    "linear_response_guess",
+    "marker_information",
+    "marker_linearisation",
+    "profile_band",
+    "profile_grid",
+    "resultant_covariance",
+    "unloaded_response",
+]

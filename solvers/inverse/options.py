@@ -1,0 +1,165 @@
+"""Options of the inverse problem (:class:`InverseOptions`), its default mesh
+(:func:`inverse_mesh`), the noise scale of the NLP (:data:`SIGMA_REF`) and the profile grid."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from ctcr_est.errors import ConfigurationError
+from ctcr_est.estimate import N_PROFILE
+
+from ..collocation import CollocationOptions
+
+__all__ = ["SIGMA_REF", "InverseOptions", "fit_tol_of", "inverse_mesh", "profile_grid"]
+
+SIGMA_REF = 1e-4
+"""m: the marker-noise scale of the NLP's objective (see :class:`InverseProblem`)."""
+
+
+def inverse_mesh() -> CollocationOptions:
+    """The default mesh of the inverse problem: Radau degree 5, one interval per segment,
+    intervals at most 8 cm (see ``InverseOptions.collocation``; checked with
+    ``benchmarks/inverse_speed.py --mesh-check``, figures in docs/benchmarks.md, "Design notes:
+    solvers")."""
+    return CollocationOptions(intervals=1, max_interval=0.08, degree=5)
+
+
+@dataclass(frozen=True)
+class InverseOptions:
+    """Options of the Ipopt inverse problem.
+
+    Attributes
+    ----------
+    marker_noise : float
+        Marker noise standard deviation ``sigma`` (m) weighting the misfit (relative to the
+        Tikhonov and prior terms).
+    fit_tolerance : float, optional
+        RMS marker residual (m) below which a solution "fits" (default ``fit_factor * sigma``);
+        a start that does not fit triggers the multi-start. Give e.g. 1e-6 m for noise-free data.
+    tikhonov : float
+        Weight ``lambda`` of the amplitude penalty (dimensionless, ``a_ref = 1 N/m``). Larger
+        values bias multi-peak estimates (docs/benchmarks.md, "Design notes: solvers").
+    amplitude_max : float
+        Bound on every amplitude component (N/m).
+    mu_bounds : (float, float)
+        Bounds on ``mu / S``.
+    c : float
+        Concentration of every component (1/m^2) when not estimated.
+    estimate_c : bool
+        Make ``c`` a decision variable within ``c_bounds``.
+    c_bounds : (float, float)
+        Bounds on ``c`` (1/m^2) when estimated.
+    directions : {"d1d2", "d1"}
+        Estimate both body components, or ``ax`` only (``ay = 0``).
+    ipopt_tol : float
+        Ipopt's ``tol`` on the dimensionless NLP (misfit in units of ``SIGMA_REF``); the default
+        gives the marker residual and errors of 1e-8 (docs/benchmarks.md, "Design notes:
+        solvers").
+    max_iter : int
+        Ipopt's ``max_iter``.
+    max_time_s : float
+        Wall-time budget (s) of one :func:`estimate_loads` call (every start and, with N free,
+        every N) and Ipopt's ``max_wall_time`` of each solve. Spent, the call raises
+        :class:`SolverError` (status ``"time_budget"``) saying what was tried.
+    covariance : bool
+        Compute the Laplace covariance and the profile band.
+    hessian : {"exact", "gauss-newton"}
+        Ipopt's Hessian: the exact Hessian of the Lagrangian (default), or the objective's own
+        (Gauss-Newton: positive semidefinite, exact only at a zero-residual fit, so with noisy
+        markers Ipopt may cycle on multi-peak problems; docs/benchmarks.md, "Design notes:
+        solvers").
+    fit_factor : float
+        Default ``fit_tolerance = fit_factor * sigma``.
+    collocation : CollocationOptions
+        The mesh of the NLP (default :func:`inverse_mesh`: Radau degree 5, one interval per
+        segment up to 8 cm: markers within a micrometre of the shooting reference with fewer
+        points than the forward model's default mesh, so each Ipopt iteration is cheaper;
+        docs/benchmarks.md, "Design notes: solvers"). Warm starts (``warm_w``) must come from a
+        model with the same mesh.
+    """
+
+    marker_noise: float = 1e-4
+    fit_tolerance: float | None = None
+    tikhonov: float = 1e-3
+    amplitude_max: float = 3.0
+    mu_bounds: tuple[float, float] = (0.01, 0.99)
+    c: float = 1000.0
+    estimate_c: bool = False
+    c_bounds: tuple[float, float] = (100.0, 1e5)
+    directions: str = "d1d2"
+    ipopt_tol: float = 1e-6
+    max_iter: int = 200
+    max_time_s: float = 20.0
+    covariance: bool = True
+    hessian: str = "exact"
+    fit_factor: float = 3.0
+    collocation: CollocationOptions = field(default_factory=inverse_mesh)
+
+    def __post_init__(self) -> None:
+        def positive(name: str) -> None:
+            value = getattr(self, name)
+            if (
+                isinstance(value, bool)
+                or not isinstance(value, (int, float))
+                or not (math.isfinite(value) and value > 0)
+            ):
+                raise ConfigurationError(f"InverseOptions.{name} must be > 0, got {value!r}")
+
+        for name in ("marker_noise", "amplitude_max", "c", "ipopt_tol", "fit_factor",
+                     "max_time_s"):  # fmt: skip
+            positive(name)
+        if not (math.isfinite(self.tikhonov) and self.tikhonov >= 0):
+            raise ConfigurationError(f"InverseOptions.tikhonov must be >= 0, got {self.tikhonov!r}")
+        lo, hi = self.mu_bounds
+        if not 0.0 < lo < hi < 1.0:
+            raise ConfigurationError(
+                f"InverseOptions.mu_bounds must satisfy 0 < lo < hi < 1, got {self.mu_bounds!r}"
+            )
+        clo, chi = self.c_bounds
+        if not 0.0 < clo < chi:
+            raise ConfigurationError(f"InverseOptions.c_bounds invalid: {self.c_bounds!r}")
+        if self.directions not in ("d1d2", "d1"):
+            raise ConfigurationError(
+                f"InverseOptions.directions must be 'd1d2' or 'd1', got {self.directions!r}"
+            )
+        if self.hessian not in ("gauss-newton", "exact"):
+            raise ConfigurationError(
+                f"InverseOptions.hessian must be 'gauss-newton' or 'exact', got {self.hessian!r}"
+            )
+        if not isinstance(self.max_iter, int) or self.max_iter < 1:
+            raise ConfigurationError(f"InverseOptions.max_iter must be >= 1, got {self.max_iter!r}")
+        if not isinstance(self.collocation, CollocationOptions):
+            raise ConfigurationError("InverseOptions.collocation must be CollocationOptions")
+        if self.collocation.scheme != "radau":
+            raise ConfigurationError("the inverse problem supports the 'radau' scheme only")
+
+    @property
+    def build_key(self) -> tuple[Any, ...]:
+        """The fields fixed in a built NLP."""
+        return (
+            self.amplitude_max,
+            self.mu_bounds,
+            self.estimate_c,
+            self.c_bounds,
+            self.directions,
+            self.ipopt_tol,
+            self.max_iter,
+            self.max_time_s,
+            self.hessian,
+        )
+
+
+def profile_grid(S: float) -> np.ndarray:
+    """The 50 profile arc lengths ``linspace(0, S, 50)`` (m)."""
+    return np.linspace(0.0, S, N_PROFILE)
+
+
+def fit_tol_of(opts: InverseOptions) -> float:
+    """RMS marker residual (m) below which a solution fits (see ``InverseOptions``)."""
+    if opts.fit_tolerance is not None:
+        return float(opts.fit_tolerance)
+    return opts.fit_factor * opts.marker_noise

@@ -1,0 +1,348 @@
+"""Solving the inverse problem: :func:`estimate_loads` (the starts — the caller's warm guess or
+the linear-response cold start, then a multi-start over a grid of ``mu`` — and, with N free, the
+choice of N by BIC) and the :class:`ForceEstimate` it returns."""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import logging
+import math
+import time
+from typing import Any
+
+import numpy as np
+
+from ctcr_est._checks import check_markers
+from ctcr_est.configuration import Configuration
+from ctcr_est.errors import ConfigurationError, MeasurementError, SolverError
+from ctcr_est.estimate import ForceEstimate
+from ctcr_est.loads import GaussianLoads
+from ctcr_est.robot import Robot
+
+from ..collocation import CollocationSolution
+from .nlp import InverseProblem, IpoptResult, get_problem
+from .options import InverseOptions, fit_tol_of, profile_grid
+from .response import linear_response_guess
+from .uncertainty import laplace_covariance, profile_band, resultant_covariance
+
+__all__ = ["estimate_loads"]
+
+log = logging.getLogger(__name__)
+
+
+def estimate_loads(
+    robot: Robot,
+    q: Configuration,
+    markers: Any,
+    n_loads: int | None = None,
+    *,
+    s_markers: Any = None,
+    guess: GaussianLoads | None = None,
+    warm_w: np.ndarray | None = None,
+    prior: tuple[np.ndarray, np.ndarray] | None = None,
+    options: InverseOptions | None = None,
+    max_loads: int = 3,
+    multistart: bool = True,
+    _deadline: float | None = None,
+) -> ForceEstimate:
+    """Estimate a Gaussian-mixture load from marker positions with Ipopt.
+
+    Parameters
+    ----------
+    robot : Robot
+    q : Configuration
+        Valid, nested configuration of ``robot``.
+    markers : array_like, shape (K, 3)
+        Measured marker positions in the base frame (m); NaN rows are missing markers.
+    n_loads : int, optional
+        Number of Gaussians N. Without it, N = 1..max_loads are fitted and the one with the
+        smallest BIC (``chi^2 + k ln(3 K)``, k = free load parameters) is returned.
+    s_markers : array_like, shape (K,), optional
+        Marker arc lengths (m); default K evenly spaced on (0, S].
+    guess : GaussianLoads, optional
+        Warm start (N components). Without it, the cold-start strategy (linear-response peaks,
+        then a multi-start over a mu grid if that fails).
+    warm_w : ndarray, optional
+        Collocation unknowns of a forward solve at ``guess`` (skips that solve).
+    prior : (mean, covariance), optional
+        Gaussian prior on the SI load parameters ``(ax_1..N, [ay_1..N], mu_1..N, [c_1..N])``.
+    options : InverseOptions, optional
+    multistart : bool
+        When the first start does not fit, try a grid of starts (up to 6 more solves). False
+        bounds the call to one solve (the hybrid mode, which has its own fallbacks).
+
+    Returns
+    -------
+    ForceEstimate
+        ``mode="ipopt"``; ``converged`` is Ipopt's success and a fit at the noise level.
+
+    Raises
+    ------
+    MeasurementError
+        Wrong shapes, fewer usable markers than the problem needs, markers far from any shape.
+    ConfigurationError
+        Invalid configuration or options.
+    SolverError
+        Every start failed, or the ``options.max_time_s`` budget was spent first.
+    """
+    opts = options or InverseOptions()
+    start = time.perf_counter()
+    deadline = start + opts.max_time_s if _deadline is None else _deadline
+    robot.check_configuration(q)
+    S = robot.length(q)
+    y, s = check_markers(markers, s_markers, S)
+    mask = (~np.isnan(y).any(axis=1)).astype(float)
+    n_used = int(mask.sum())
+    if n_loads is None:
+        return _estimate_best_n(robot, q, markers, s_markers, opts, max_loads, n_used, deadline,
+                                start)  # fmt: skip
+    if not isinstance(n_loads, int) or isinstance(n_loads, bool) or n_loads < 1:
+        raise ConfigurationError(f"n_loads must be an integer >= 1, got {n_loads!r}")
+    _check_markers_suffice(y, s, mask, n_loads, opts)
+    prob, weights, params0 = get_problem(robot, q, n_loads, s, opts)
+    prior_p = _prior_precision(prior, prob)
+    p = prob.pack(params0, y, mask, weights, prior_p, opts.c, opts.tikhonov, opts.marker_noise)
+    fit_tol = fit_tol_of(opts)
+
+    starts: list[tuple[GaussianLoads, np.ndarray | None]] = []
+    newton_from: np.ndarray | None = None
+    if guess is not None:
+        if guess.n != n_loads:
+            raise ConfigurationError(f"guess has {guess.n} components, n_loads = {n_loads}")
+        starts.append((_clip_guess(guess, S, opts), warm_w))
+    else:
+        g0, w_unloaded = linear_response_guess(robot, q, y, s, mask, n_loads, opts)
+        starts.append((g0, None))
+        newton_from = w_unloaded  # the forward solves at the guesses start from it
+    best, tried = _run_starts(prob, robot, q, starts, p, y, mask, newton_from, opts, fit_tol,
+                              warm=guess is not None, multistart=multistart,
+                              deadline=deadline)  # fmt: skip
+    converged = best.success and best.rms <= fit_tol
+    loads = best.loads.sorted()
+    out = _make_estimate(prob, robot, q, best, loads, opts, start, converged, tried)
+    return out
+
+
+def _estimate_best_n(robot: Robot, q: Configuration, markers: Any, s_markers: Any,
+                     opts: InverseOptions, max_loads: int, n_used: int, deadline: float,
+                     start: float) -> ForceEstimate:  # fmt: skip
+    """N = 1..max_loads fitted, the smallest BIC ``chi^2 + k ln(3 K_used)`` returned (the BIC of
+    every N in ``extra["bic"]``); stops at the first N the markers cannot carry."""
+    if isinstance(max_loads, bool) or not isinstance(max_loads, int) or max_loads < 1:
+        raise ConfigurationError(f"max_loads must be an integer >= 1, got {max_loads!r}")
+    candidates = []
+    for n in range(1, max_loads + 1):
+        try:
+            est = estimate_loads(robot, q, markers, n, s_markers=s_markers, options=opts,
+                                 _deadline=deadline)  # fmt: skip
+        except MeasurementError:
+            if n == 1:
+                raise  # its own reason (too few markers, a marker no shape reaches)
+            break
+        k = est.extra["n_free"]
+        bic = est.extra["chi2"] + k * math.log(3 * n_used)
+        candidates.append((bic, n, est))
+    bic, n, best = min(candidates, key=lambda t: t[0])
+    best.extra["bic"] = {c[1]: c[0] for c in candidates}
+    return _replace_elapsed(best, time.perf_counter() - start)
+
+
+def _check_markers_suffice(y: np.ndarray, s: np.ndarray, mask: np.ndarray, n_loads: int,
+                           opts: InverseOptions) -> None:  # fmt: skip
+    """Raise :class:`MeasurementError` when the usable markers are too few for ``n_loads``
+    Gaussians, or one lies farther from the base than its arc length (no shape reaches it)."""
+    n_used = int(mask.sum())
+    per_load = 3 if opts.directions == "d1d2" else 2
+    if 3 * n_used < per_load * n_loads + 1 or n_used < 2:
+        raise MeasurementError(
+            f"only {n_used} usable markers (of {len(y)}): {n_loads} Gaussian load(s) need at least "
+            f"{max(2, (per_load * n_loads + 1 + 2) // 3)}"
+        )
+    reach = np.linalg.norm(np.nan_to_num(y), axis=1)
+    slack = 5 * opts.marker_noise + 1e-3
+    far = (mask > 0) & (reach > s + slack)
+    if far.any():
+        k = int(np.flatnonzero(far)[0])
+        raise MeasurementError(
+            f"markers[{k}] = {y[k].tolist()} m is {reach[k]:.4f} m from the base but sits at arc "
+            f"length {s[k]:.4f} m: no shape of the robot reaches it (check units and registration)"
+        )
+
+
+def _prior_precision(
+    prior: tuple[np.ndarray, np.ndarray] | None, prob: InverseProblem
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """``(mean, covariance)`` checked against the NLP's ``n_theta`` -> ``(mean, precision)``."""
+    if prior is None:
+        return None
+    mean, cov = prior
+    mean = np.asarray(mean, dtype=float)
+    cov = np.asarray(cov, dtype=float)
+    if mean.shape != (prob.n_theta,) or cov.shape != (prob.n_theta, prob.n_theta):
+        raise ConfigurationError(
+            f"prior must be (mean ({prob.n_theta},), covariance ({prob.n_theta}, "
+            f"{prob.n_theta})), got {mean.shape}, {cov.shape}"
+        )
+    return (mean, np.linalg.inv(cov))
+
+
+def _run_starts(prob: InverseProblem, robot: Robot, q: Configuration,
+                starts: list[tuple[GaussianLoads, np.ndarray | None]], p: np.ndarray,
+                y: np.ndarray, mask: np.ndarray, newton_from: np.ndarray | None,
+                opts: InverseOptions, fit_tol: float, *, warm: bool, multistart: bool,
+                deadline: float) -> tuple[IpoptResult, int]:  # fmt: skip
+    """Ipopt from each start until one fits (``fit_tol``, m), then (``multistart``) from a grid
+    of ``mu``; returns the best solve and the number of starts tried.
+
+    ``warm``: the first starts are the caller's guess (a warm start; the cold start's guesses
+    and the multi-start are not). Raises :class:`SolverError` when the deadline passes or every
+    start failed.
+    """
+    n_loads = prob.n
+    S = robot.length(q)
+    best: IpoptResult | None = None
+    tried = 0
+    for attempt in range(2):
+        for g, w in starts:
+            if time.perf_counter() > deadline:
+                fit = "none fitted" if best is None else f"best RMS residual {best.rms:.3g} m"
+                raise SolverError(
+                    f"Ipopt gave up after its {opts.max_time_s:g} s budget (InverseOptions."
+                    f"max_time_s) for N = {n_loads}: {tried} start(s) solved, {fit}",
+                    status="time_budget",
+                    iterations=tried,
+                    residual=float("nan") if best is None else best.rms,
+                )
+            tried += 1
+            # the caller's guess is a warm start; the cold start's guesses are not
+            res = _solve_from(prob, robot, q, g, w, p, S, opts, y, mask, newton_from,
+                              warm=warm and attempt == 0)  # fmt: skip
+            if res is not None and (best is None or _better(res, best)):
+                best = res
+            if best is not None and best.success and best.rms <= fit_tol:
+                break
+        if best is not None and best.success and best.rms <= fit_tol:
+            break
+        if attempt == 0:
+            if not multistart:
+                break
+            starts = [(g, None) for g in _multistart(n_loads, S, opts)]
+    if best is None:
+        raise SolverError(
+            f"Ipopt failed from every start ({tried}) for N = {n_loads}", status="all_starts_failed"
+        )
+    return best, tried
+
+
+def _better(a: IpoptResult, b: IpoptResult) -> bool:
+    if a.success != b.success:
+        return a.success
+    return a.objective < b.objective
+
+
+def _clip_guess(g: GaussianLoads, S: float, opts: InverseOptions) -> GaussianLoads:
+    lo, hi = opts.mu_bounds[0] * S, opts.mu_bounds[1] * S
+    a = 0.999 * opts.amplitude_max
+    return GaussianLoads(
+        tuple(np.clip(g.ax, -a, a)),
+        tuple(np.clip(g.ay, -a, a)) if opts.directions == "d1d2" else (0.0,) * g.n,
+        tuple(np.clip(g.mu, lo, hi)),
+        tuple(g.c) if opts.estimate_c else (opts.c,) * g.n,
+    )
+
+
+def _multistart(n: int, S: float, opts: InverseOptions) -> list[GaussianLoads]:
+    grid = np.linspace(0.2, 0.8, 4) * S
+    out = []
+    for combo in itertools.combinations(grid, n):
+        out.append(GaussianLoads((0.1,) * n, (0.0,) * n, tuple(combo), (opts.c,) * n))
+    return out[:6]
+
+
+def _solve_from(prob: InverseProblem, robot: Robot, q: Configuration, g: GaussianLoads,
+                w: np.ndarray | None, p: np.ndarray, S: float, opts: InverseOptions,
+                y: np.ndarray, mask: np.ndarray, newton_from: np.ndarray | None = None,
+                warm: bool = False) -> IpoptResult | None:  # fmt: skip
+    """Ipopt from the guess ``g``: states ``w`` if given (a forward solve at ``g``), else a
+    forward solve at ``g`` started from ``newton_from`` (unknowns of a nearby solution)."""
+    model = prob.model
+    if w is not None and np.shape(w) != (prob.nw,):
+        log.debug(
+            "inverse: ignoring a warm w of shape %s (model has %d unknowns)", np.shape(w), prob.nw
+        )
+        w = None
+    if w is None:
+        if newton_from is not None and np.shape(newton_from) != (prob.nw,):
+            newton_from = None
+        try:
+            sol = model.solve(q, g, warm=newton_from)
+        except SolverError:
+            sol = model.solve(q, g.scaled(0.0))
+        w = sol.w
+        params = sol.params
+    else:
+        params = model.pack_params(q, g)
+    x0 = prob.initial_x(w, params, prob.theta_from_loads(g, S))
+    res = prob.solve(x0, p, S, opts.c, y, mask, warm=warm)
+    return res
+
+
+def _make_estimate(prob: InverseProblem, robot: Robot, q: Configuration, best: IpoptResult,
+                   loads: GaussianLoads, opts: InverseOptions, start: float, converged: bool,
+                   tried: int) -> ForceEstimate:  # fmt: skip
+    S = robot.length(q)
+    s_grid = profile_grid(S)
+    f_body = loads.profile(s_grid)
+    model = prob.model
+    w = best.x[: prob.nw]
+    params = model.pack_params(q, best.loads)
+    shape = model.to_shape(
+        CollocationSolution(w, params, model.s_points(params), 0.0, 0, 0, "", 0.0)
+    )
+    R = shape.frames(s_grid)
+    f_world = np.einsum("kij,kj->ki", R[:, :, :2], f_body)
+    cov = band = res_cov = None
+    if opts.covariance and best.success:
+        try:
+            cov_unsorted = laplace_covariance(prob, best)
+            order = np.argsort(best.loads.mu, kind="stable")
+            n_blocks = prob.n_theta // prob.n
+            perm = np.concatenate([b * prob.n + order for b in range(n_blocks)])
+            cov = cov_unsorted[np.ix_(perm, perm)]
+            band = profile_band(loads, cov, s_grid, opts)
+            res_cov = resultant_covariance(loads, cov, s_grid, R, opts)
+        except (RuntimeError, ValueError, np.linalg.LinAlgError) as err:  # pragma: no cover
+            log.warning("inverse: Laplace covariance failed: %s", err)
+    # the NLP's objective is rho = (sigma / SIGMA_REF)^2 times the true one
+    chi2 = 2.0 * best.objective / float(best.params[-1])  # includes the (small) penalty terms
+    return ForceEstimate(
+        s=s_grid,
+        f_body=f_body,
+        f_world=f_world,
+        loads=loads,
+        mode="ipopt",
+        converged=converged,
+        residual=best.rms,
+        elapsed_s=time.perf_counter() - start,
+        status=best.status if converged or not best.success else f"poor_fit: {best.status}",
+        iterations=best.iterations,
+        f_body_std=band,
+        covariance=cov,
+        markers_model=best.markers_model,
+        ipopt_status=best.status,
+        marker_noise=opts.marker_noise,
+        resultant_cov=res_cov,
+        extra={
+            "starts": tried,
+            "chi2": chi2,
+            "n_free": prob.n_theta,
+            "nlp_build_s": prob.build_s,
+            "ipopt_success": bool(best.success),
+            "fits": bool(best.rms <= fit_tol_of(opts)),
+        },
+    )
+
+
+def _replace_elapsed(est: ForceEstimate, elapsed: float) -> ForceEstimate:
+    return dataclasses.replace(est, elapsed_s=elapsed)
