@@ -5,10 +5,11 @@ Each function draws one figure on a fresh :class:`matplotlib.figure.Figure` with
 infers from the suffix: ``.pdf``, ``.svg``) and returns the path written. Units on the axes:
 arc length in mm, force density and profile errors in N/m, time in s.
 
-The seed paper's numbers are here for the "paper beside ours" comparisons:
-:data:`PAPER_TABLE_II` (profile error against the number of markers) and :data:`PAPER_TABLE_III`
-(profile error per scenario, number of force peaks and learner). The paper prints them in "N";
-they are profile errors of force densities, N/m (see DESIGN.md).
+The seed paper's numbers for the "paper beside ours" comparisons, :data:`PAPER_TABLE_II`
+(profile error against the number of markers) and :data:`PAPER_TABLE_III` (profile error per
+scenario, number of force peaks and learner), are defined in :mod:`ctcr_est.experiments.paper`
+and importable from here. The paper prints them in "N"; they are profile errors of force
+densities, N/m (see DESIGN.md).
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from .errors import ConfigurationError, LoadError
+from .experiments.paper import PAPER_TABLE_II, PAPER_TABLE_III
 from .metrics import profile_error
 
 __all__ = [
@@ -35,32 +37,6 @@ __all__ = [
 ]
 
 logger = logging.getLogger(__name__)
-
-PAPER_TABLE_II: dict[str, tuple[float, ...]] = {
-    "counts": (185, 37, 18, 12, 9),
-    "spacing_mm": (1, 5, 10, 15, 20),
-    "error": (0.039, 0.020, 0.015, 0.018, 0.0195),
-}
-"""Seed paper Table II: DDCA profile error (N/m) against the number ``l`` of tracked positions."""
-
-PAPER_TABLE_III: dict[str, dict[int, dict[str, float]]] = {
-    "scenario1": {
-        1: {"MLP": 0.044, "DDCA-transfer": 0.031, "DDCA-transfer-opt": 0.030},
-        2: {"MLP": 0.055, "DDCA-transfer": 0.066, "DDCA-transfer-opt": 0.041},
-        3: {"MLP": 0.066, "DDCA-transfer": 0.070, "DDCA-transfer-opt": 0.050},
-    },
-    "scenario2": {
-        1: {"MLP": 0.050, "DDCA-transfer": 0.040, "DDCA-transfer-opt": 0.040},
-        2: {"MLP": 0.062, "DDCA-transfer": 0.050, "DDCA-transfer-opt": 0.049},
-        3: {"MLP": 0.071, "DDCA-transfer": 0.058, "DDCA-transfer-opt": 0.057},
-    },
-    "scenario3": {
-        1: {"MLP": 0.047, "DDCA-transfer": 0.057, "DDCA-transfer-opt": 0.043},
-        2: {"MLP": 0.058, "DDCA-transfer": 0.063, "DDCA-transfer-opt": 0.056},
-        3: {"MLP": 0.074, "DDCA-transfer": 0.072, "DDCA-transfer-opt": 0.071},
-    },
-}
-"""Seed paper Table III: profile error (N/m), ``scenario -> number of peaks -> learner``."""
 
 _COLOURS = (
     "#1f77b4",

@@ -125,7 +125,10 @@ def test_table_scenarios_hybrid_row_and_saved_models(tmp_path) -> None:
 
 def test_cli_evaluate_subset_saves_each_cells_model(tmp_path, capsys, monkeypatch) -> None:
     monkeypatch.setattr(ex, "default_training", lambda: TINY_TRAIN)
-    monkeypatch.setattr(ex, "_options", lambda net, tr, progress: (TINY_NET, TINY_TRAIN))
+    monkeypatch.setattr(
+        "ctcr_est.experiments.table3.resolve_options",
+        lambda net, tr, progress: (TINY_NET, TINY_TRAIN),
+    )
     rc = _run(
         ["evaluate", "--table", "3", "--scenarios", "scenario3", "--peaks", "1", "--n", "20",
          "--workers", "1", "--data", str(tmp_path / "data"), "--save-models", str(tmp_path / "m")]
