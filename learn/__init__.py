@@ -3,6 +3,11 @@
 Depends only on the domain types of :mod:`ctcr_est` (errors, robot, configuration) and its
 unloaded kinematics (:mod:`ctcr_est.kinematics`, for the ``"deflection"`` encoding).
 
+Layout: :mod:`learn.options` (``NetworkOptions``, ``TrainingOptions``), :mod:`learn.features`
+(encodings), :mod:`learn.models` (networks, normalisation, ``ForceModel``, ``Predictor``),
+:mod:`learn.train` (training data, splits, the optimisation loop, cascades, protocols),
+:mod:`learn.checkpoint`, :mod:`learn.uncertainty`, :mod:`learn.domain`, :mod:`learn.adapt`.
+
 >>> from learn import TrainingData, train_ddca, save_checkpoint, load_checkpoint
 >>> model = train_ddca([ds1, ds2], robot=robot, mode="transfer_opt")   # doctest: +SKIP
 >>> model.predict(markers, q)            # (50, 2) N/m, last cascade   # doctest: +SKIP

@@ -140,11 +140,11 @@ def test_fast_path_batch_and_torch_agree_on_missing_markers(trained, data) -> No
 
 
 def test_augmentation_redraws_noise_and_dropout(robot, data) -> None:
-    from learn.train import _augmenter
+    from learn.train.splits import augmenter
 
     td = TrainingData.from_dataset(data, missing="keep").with_unloaded(robot)
     assert td.marker_noise == 1e-4 and td.max_missing == 3 and td.markers_clean is not None
-    draw = _augmenter(td, np.arange(50), "masked")
+    draw = augmenter(td, np.arange(50), "masked")
     a, b = draw(np.random.default_rng(0)), draw(np.random.default_rng(1))
     assert a.shape == (50, 52) and not np.allclose(a, b)
     mask = a[:, 36:48]
@@ -384,20 +384,20 @@ def test_calibrated_scale_is_the_one_the_model_uses(robot) -> None:
 
 
 def test_augmentation_drops_markers_and_redraws_every_epoch(robot, data, monkeypatch) -> None:
-    import learn.train as lt
+    import learn.train.splits as ls
 
     td = TrainingData.from_dataset(data, missing="keep").with_unloaded(robot)
-    draw = lt._augmenter(td, np.arange(100), "masked")
+    draw = ls.augmenter(td, np.arange(100), "masked")
     mask = draw(np.random.default_rng(3))[:, 36:48]
     assert mask.sum(axis=1).max() == 3 and (mask.sum(axis=1) == 0).any()
     calls = []
-    real = lt._Split.augmented
+    real = ls.Split.augmented
 
     def counted(self, norm, rng):  # type: ignore[no-untyped-def]
         calls.append(1)
         return real(self, norm, rng)
 
-    monkeypatch.setattr(lt._Split, "augmented", counted)
+    monkeypatch.setattr(ls.Split, "augmented", counted)
     train_ddca(td, robot=robot, mode="single",
                network=NetworkOptions(encoding="masked", hidden=8, max_cascades=1),
                training=TrainingOptions(max_epochs=4, n_iter_no_change=10, progress=False,
