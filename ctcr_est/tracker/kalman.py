@@ -149,6 +149,7 @@ class DecoupledFilter:
             self.pvv = np.full(PROFILE_DIM, self.pv0)
 
     def reset(self) -> None:
+        """Back to the prior: zero mean, prior covariance."""
         n = PROFILE_DIM
         self.a = np.zeros(n)
         self.pxx = np.full(n, self.p0)
@@ -158,6 +159,7 @@ class DecoupledFilter:
             self.pvv = np.full(n, self.pv0)
 
     def predict(self, dt: float) -> None:
+        """Propagate mean and covariance over ``dt`` seconds (process noise included)."""
         q = self.q
         if not self.cv:
             self.pxx = self.pxx + q * dt
@@ -169,6 +171,8 @@ class DecoupledFilter:
         self.pvv = pvv + q * dt
 
     def innovation(self, z: np.ndarray, R: np.ndarray | None) -> tuple[Any, float]:
+        """``(state, d^2)`` of the measurement ``z (100,)`` (N/m) with covariance ``R`` (None: the
+        constant one); mean and covariance are left unchanged. ``state`` goes to :meth:`update`."""
         y = self.Tinv @ z - self.a
         S = self.pxx + self.D
         return (y, S), float(np.dot(y * y, 1.0 / S))
@@ -179,6 +183,7 @@ class DecoupledFilter:
         return float(np.sum(np.log(state[1])))
 
     def update(self, state: tuple[np.ndarray, np.ndarray]) -> None:
+        """Take the measurement whose :meth:`innovation` gave ``state``."""
         y, S = state
         kx = self.pxx / S
         self.a = self.a + kx * y
@@ -190,17 +195,21 @@ class DecoupledFilter:
         self.pxx = self.pxx * self.D / S
 
     def mean(self) -> np.ndarray:
+        """Filtered profile, flat (100,), N/m."""
         return self.T @ self.a
 
     def std(self) -> np.ndarray:
+        """One-sigma band of the profile, flat (100,), N/m."""
         return np.sqrt(self.T2 @ self.pxx)
 
     def snapshot(self) -> tuple[np.ndarray, ...]:
+        """What the smoother needs of this frame (arrays the filter no longer changes)."""
         if self.cv:
             return (self.a, self.v, self.pxx, self.pxv, self.pvv)
         return (self.a, self.pxx)
 
     def snapshot_bytes(self) -> int:
+        """Bytes one :meth:`snapshot` holds."""
         return (5 if self.cv else 2) * PROFILE_DIM * 8
 
     def smooth(
@@ -283,10 +292,12 @@ class DenseFilter:
         self.kf.P = self.P0.copy()
 
     def reset(self) -> None:
+        """Back to the prior: zero mean, prior covariance."""
         self.kf.x = np.zeros((self.d, 1))
         self.kf.P = self.P0.copy()
 
     def FQ(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """Transition ``F`` and process noise ``Q`` over ``dt`` seconds."""
         q, C = self.q, self.C
         if not self.cv:
             return self._F_rw, (q * dt) * C
@@ -297,10 +308,13 @@ class DenseFilter:
         return F, Q
 
     def predict(self, dt: float) -> None:
+        """Propagate mean and covariance over ``dt`` seconds (process noise included)."""
         F, Q = self.FQ(dt)
         self.kf.predict(F=F, Q=Q)
 
     def innovation(self, z: np.ndarray, R: np.ndarray | None) -> tuple[Any, float]:
+        """``(state, d^2)`` of the measurement ``z (100,)`` (N/m) with covariance ``R`` (None: the
+        constant one); mean and covariance are left unchanged. ``state`` goes to :meth:`update`."""
         # filterpy's update computes S^-1 once; a gated frame is rolled back to the prior.
         kf = self.kf
         x_prior, P_prior = kf.x.copy(), kf.P.copy()
@@ -317,19 +331,24 @@ class DenseFilter:
         return float(value) if sign > 0 else math.inf
 
     def update(self, state: Any) -> None:
+        """Take the measurement whose :meth:`innovation` gave ``state``."""
         kf = self.kf
         kf.x, kf.P = kf.x_post, kf.P_post
 
     def mean(self) -> np.ndarray:
+        """Filtered profile, flat (100,), N/m."""
         return self.kf.x[:PROFILE_DIM, 0].copy()
 
     def std(self) -> np.ndarray:
+        """One-sigma band of the profile, flat (100,), N/m."""
         return np.sqrt(np.clip(np.diag(self.kf.P)[:PROFILE_DIM], 0.0, None))
 
     def snapshot(self) -> tuple[np.ndarray, ...]:
+        """What the smoother needs of this frame (arrays the filter no longer changes)."""
         return (self.kf.x[:, 0].copy(), self.kf.P.copy())
 
     def snapshot_bytes(self) -> int:
+        """Bytes one :meth:`snapshot` holds."""
         return (self.d + self.d * self.d) * 8
 
     def smooth(
