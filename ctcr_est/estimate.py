@@ -87,7 +87,18 @@ class ForceEstimate:
         Where ``f_body_std`` comes from: ``"network"`` (the learned model's uncertainty head, per
         sample), ``"validation"`` (the checkpoint's validation residual spread, the same for
         every sample), ``"laplace"`` (the optimisation's Laplace band), ``"fused"`` (the hybrid:
-        the Laplace band and the learned sigma combined, see ``Estimator._fuse``) or ``""``.
+        the Laplace band and the learned sigma combined, see ``ctcr_est.hybrid.HybridRefiner.fuse``) or ``""``.
+    ipopt_success : bool
+        Ipopt reported success for the returned solution (ipopt, hybrid; False otherwise).
+    fits : bool
+        The solution's marker residual is within the fit tolerance
+        (``InverseOptions.fit_tolerance``; ipopt, hybrid; False otherwise).
+    objective : float
+        The optimisation's objective in chi^2 units: the marker chi^2 plus the penalty and
+        prior terms (the posterior's -2 log density up to a constant; ipopt, hybrid; NaN
+        otherwise). Compares solutions of one problem.
+    n_free : int
+        Free load parameters of the optimisation (0 for learned estimates).
     extra : dict
         Method-specific diagnostics.
     """
@@ -115,6 +126,10 @@ class ForceEstimate:
     ipopt_status: str = ""
     marker_noise: float = float("nan")
     resultant_cov: np.ndarray | None = None
+    ipopt_success: bool = False
+    fits: bool = False
+    objective: float = float("nan")
+    n_free: int = 0
 
     @property
     def resultant(self) -> np.ndarray:
@@ -155,6 +170,10 @@ class ForceEstimate:
             "prior_statistic": _finite_or_none(self.prior_statistic),
             "ipopt_status": self.ipopt_status,
             "marker_noise": _finite_or_none(self.marker_noise),
+            "ipopt_success": self.ipopt_success,
+            "fits": self.fits,
+            "objective": _finite_or_none(self.objective),
+            "n_free": self.n_free,
         }
         arrays["info_json"] = np.array(json.dumps(info))
         return atomic_savez(path, **arrays)

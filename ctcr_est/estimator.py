@@ -791,7 +791,7 @@ class Estimator:
         seen = ~np.isnan(y).any(axis=1)
         pred = shape.position(s[seen])
         residual = float(np.sqrt(np.mean(np.sum((pred - y[seen]) ** 2, axis=1))))
-        w = shape.info.extra.get("w")
+        w = shape.info.unknowns if shape.info.method == "collocation" else None
         return MixtureFit(
             mix, residual, shape.frames(s_grid), w if isinstance(w, np.ndarray) else None
         )

@@ -230,7 +230,7 @@ class HybridRefiner:
         diag = {"prior_scale": weight.scale, "prior_statistic": weight.statistic,
                 "ipopt_status": est.status, "ddca_residual": fit.residual,
                 "marker_noise": opts.marker_noise}  # fmt: skip
-        if not est.extra.get("ipopt_success", False):
+        if not est.ipopt_success:
             return self._fallback(ddca, f"Ipopt {est.status}", start, **diag)
         if est.residual > fit.residual:
             why = f"Ipopt residual {est.residual:.3g} m > DDCA {fit.residual:.3g} m"
@@ -302,15 +302,15 @@ class HybridRefiner:
                                   _deadline=deadline)  # fmt: skip
 
         est = attempts.best = solve(fit.loads, fit.w, fit.loads.n)
-        if weight.path == "dropped" or not est.extra.get("fits", True):
+        if weight.path == "dropped" or not est.fits:
             cold = solve(None, None, fit.loads.n)
             if _posterior_better(cold, est):
                 est = attempts.best = cold
-        if not est.extra.get("fits", True) and o.n_loads is None and fit.loads.n < o.max_loads:
+        if not est.fits and o.n_loads is None and fit.loads.n < o.max_loads:
             mix2 = fit_mixture(ddca.s, ddca.f_body, fit.loads.n + 1, c=o.c,
                                max_loads=o.max_loads, S=float(ddca.s[-1]))  # fmt: skip
             est2 = solve(mix2, None, mix2.n)
-            if est2.extra.get("ipopt_success") and est2.residual < est.residual:
+            if est2.ipopt_success and est2.residual < est.residual:
                 est = attempts.best = est2
         if weight.path != "kept" and (
             self.at_amplitude_bound(est) or est.residual > fit_tol_of(self.inverse_options)
@@ -369,8 +369,9 @@ def _conflict_limit(level: float, n_directions: int) -> float:
 
 def _posterior_better(a: ForceEstimate, b: ForceEstimate) -> bool:
     """``a`` beats ``b`` (same N and prior): Ipopt success first, then the lower posterior
-    objective (``extra["chi2"]``: marker chi^2 plus the penalty and prior terms)."""
-    a_ok, b_ok = bool(a.extra.get("ipopt_success")), bool(b.extra.get("ipopt_success"))
+    objective (:attr:`ForceEstimate.objective`: marker chi^2 plus the penalty and prior
+    terms)."""
+    a_ok, b_ok = a.ipopt_success, b.ipopt_success
     if a_ok != b_ok:
         return a_ok
-    return float(a.extra.get("chi2", math.inf)) < float(b.extra.get("chi2", math.inf))
+    return a.objective < b.objective

@@ -34,6 +34,13 @@ class SolveInfo:
         Continuation steps taken (1 when the target was reached directly).
     elapsed_s : float
         Wall time of the solve (s).
+    unknowns : ndarray, optional
+        The solver's unknowns at the solution, its warm start for a nearby problem: the
+        collocation unknowns ``w`` (``solve_shape(..., warm=shape)`` reuses them exactly when
+        the model is the same) or the shooting base unknowns (``solve_shooting(...,
+        warm_start=info.unknowns)``).
+    model_key : tuple, optional
+        The collocation model the solution belongs to (its cache key); None for shooting.
     extra : dict
         Solver-specific diagnostics (for collocation e.g. the rotation orthonormality defect).
     """
@@ -45,6 +52,8 @@ class SolveInfo:
     continuation_steps: int = 1
     elapsed_s: float = 0.0
     extra: dict[str, Any] = field(default_factory=dict)
+    unknowns: np.ndarray | None = None
+    model_key: tuple[Any, ...] | None = None
 
 
 @dataclass(frozen=True)

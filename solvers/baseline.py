@@ -256,7 +256,7 @@ class _Evaluator:
             self.shooting_s += time.perf_counter() - t0
         if not shape.info.extra.get("warm_started", False):
             self.n_continuation += 1
-        return _Point(shape, shape.position(self.s), np.asarray(shape.info.extra["unknowns"]))
+        return _Point(shape, shape.position(self.s), np.asarray(shape.info.unknowns))
 
     def point(self, z: np.ndarray) -> _Point | None:
         key = np.asarray(z, dtype=float).tobytes()
@@ -354,7 +354,7 @@ def estimate_baseline(
         clipped into the bounds). Default: :func:`solvers.inverse.linear_response_guess`, the
         Ipopt cold start.
     warm_unknowns : array_like, shape (5 + m,), optional
-        Shooting base unknowns of a solve near the guess, e.g. ``extra["unknowns"]`` of the
+        Shooting base unknowns of a solve near the guess, e.g. ``info.unknowns`` of the
         previous frame's estimate; default: continuation from the unloaded robot at the start.
     options : BaselineOptions, optional
 
@@ -507,6 +507,8 @@ def estimate_baseline(
         f_body_std=band,
         covariance=cov,
         markers_model=markers_model,
+        objective=2.0 * float(res.cost),  # chi^2 + penalty, as the Ipopt problem's
+        n_free=int(z.size),
         extra={
             "nfev": int(res.nfev),
             "njev": int(res.njev) if res.njev is not None else 0,
@@ -518,7 +520,6 @@ def estimate_baseline(
             "guess": guess,
             "cost": float(res.cost),
             "chi2": float(np.sum((d / opts.marker_noise) ** 2)),
-            "n_free": int(z.size),
             "optimality": float(res.optimality),
             "unknowns": final.unknowns.copy(),
         },

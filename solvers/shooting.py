@@ -382,7 +382,7 @@ def solve_shooting(
         World-frame tip force (N) and moment (N m).
     options : ShootingOptions, optional
     warm_start : array_like, shape (5 + m,), optional
-        Dimensionless base unknowns of an earlier solution, ``shape.info.extra["unknowns"]``
+        Dimensionless base unknowns of an earlier solution, ``shape.info.unknowns``
         (for the same robot and, normally, the same ``q`` with nearby loads). Newton is tried
         directly at the target from it (at most 6 iterations); when that fails the usual
         continuation from the unloaded, aligned state follows. A warm start with an entry beyond
@@ -515,7 +515,8 @@ def _continue(
         iterations=total_iter,
         continuation_steps=steps,
         elapsed_s=time.perf_counter() - start,
-        extra={"unknowns": x.copy(), "newton_residual": last_norm, "warm_started": warm_started},
+        extra={"newton_residual": last_norm, "warm_started": warm_started},
+        unknowns=x.copy(),
     )
     if not info.converged:
         raise SolverError(
@@ -536,7 +537,7 @@ def _check_warm_start(warm_start: object, n_unknown: int) -> np.ndarray:
         ) from err
     if x0.size != n_unknown:
         raise ConfigurationError(
-            f"warm_start must have {n_unknown} entries (shape.info.extra['unknowns'] of a solve "
+            f"warm_start must have {n_unknown} entries (shape.info.unknowns of a solve "
             f"for this robot), got {x0.size}"
         )
     if not np.all(np.isfinite(x0)):

@@ -118,12 +118,12 @@ def test_iteration_budget_exhausted_is_not_converged(case1: Case) -> None:
 def test_shooting_warm_start_matches_continuation(case1: Case) -> None:
     nearby = ce.GaussianLoads(ax=(0.66,), ay=(0.02,), mu=(0.115,), c=(1000.0,))
     cold = solve_shooting(case1.robot, Q, nearby)
-    warm = solve_shooting(case1.robot, Q, nearby, warm_start=case1.shape.info.extra["unknowns"])
+    warm = solve_shooting(case1.robot, Q, nearby, warm_start=case1.shape.info.unknowns)
     assert warm.info.extra["warm_started"] and not cold.info.extra["warm_started"]
     assert warm.info.continuation_steps == 1
     assert warm.info.iterations < cold.info.iterations
     np.testing.assert_allclose(warm.p, cold.p, atol=1e-9)
-    np.testing.assert_allclose(warm.info.extra["unknowns"], cold.info.extra["unknowns"], atol=1e-7)
+    np.testing.assert_allclose(warm.info.unknowns, cold.info.unknowns, atol=1e-7)
 
 
 @pytest.mark.parametrize(

@@ -101,8 +101,9 @@ def test_paper_example_and_rotation_report() -> None:
     extra = shape.info.extra
     assert extra["orthonormality_defect"] < 1e-12
     assert 0.0 <= extra["quat_norm_defect"] < 1e-5
-    for key in ("status", "mesh", "w"):
+    for key in ("status", "mesh"):
         assert key in extra
+    assert shape.info.unknowns is not None and shape.info.model_key is not None  # warm start
 
 
 def test_model_cache_reuses_built_function() -> None:

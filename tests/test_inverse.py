@@ -187,7 +187,7 @@ def test_noise_level_is_a_parameter_of_the_cached_nlp():
     nlp_b = get_problem(ROBOT, q, 1, s, InverseOptions(marker_noise=2e-4, tikhonov=0.0))[0]
     assert nlp_a is nlp_b  # the same cached NLP
     np.testing.assert_allclose(b.covariance, 4.0 * a.covariance, rtol=1e-3)
-    assert b.extra["chi2"] == pytest.approx(a.extra["chi2"] / 4.0, rel=1e-3)
+    assert b.objective == pytest.approx(a.objective / 4.0, rel=1e-3)
 
 
 def test_estimate_c_recovers_the_contact_width():

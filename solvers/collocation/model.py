@@ -227,15 +227,15 @@ class CollocationModel:
         """``w`` sampled from a solved :class:`Shape` (any method) at this model's points.
 
         The shape's states are interpolated linearly in the normalised arc length ``s / S``.
-        A collocation Shape of this very model is reused exactly (its ``info.extra["w"]``).
+        A collocation Shape of this very model is reused exactly (its ``info.unknowns``).
         """
-        extra = shape.info.extra
+        info = shape.info
         if (
-            extra.get("model_key") == self.key
-            and isinstance(extra.get("w"), np.ndarray)
-            and extra["w"].shape == (self.layout.nw,)
+            info.model_key == self.key
+            and info.unknowns is not None
+            and info.unknowns.shape == (self.layout.nw,)
         ):
-            return np.array(extra["w"], dtype=float)
+            return np.array(info.unknowns, dtype=float)
         lay = self.layout
         sc = self.equations.scales
         Ls, F, M = sc["length"], sc["force"], sc["moment"]
@@ -637,9 +637,9 @@ class CollocationModel:
                     "segments": lay.n_seg,
                     "unknowns": lay.nw,
                 },
-                "w": sol.w.copy(),
-                "model_key": self.key,
             },
+            unknowns=sol.w.copy(),
+            model_key=self.key,
         )
         if m != theta.shape[1]:
             raise SolverError("internal theta layout error", status="internal")

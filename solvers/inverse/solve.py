@@ -140,8 +140,7 @@ def _estimate_best_n(robot: Robot, q: Configuration, markers: Any, s_markers: An
             if n == 1:
                 raise  # its own reason (too few markers, a marker no shape reaches)
             break
-        k = est.extra["n_free"]
-        bic = est.extra["chi2"] + k * math.log(3 * n_used)
+        bic = est.objective + est.n_free * math.log(3 * n_used)
         candidates.append((bic, n, est))
     bic, n, best = min(candidates, key=lambda t: t[0])
     best.extra["bic"] = {c[1]: c[0] for c in candidates}
@@ -333,14 +332,11 @@ def _make_estimate(prob: InverseProblem, robot: Robot, q: Configuration, best: I
         ipopt_status=best.status,
         marker_noise=opts.marker_noise,
         resultant_cov=res_cov,
-        extra={
-            "starts": tried,
-            "chi2": chi2,
-            "n_free": prob.n_theta,
-            "nlp_build_s": prob.build_s,
-            "ipopt_success": bool(best.success),
-            "fits": bool(best.rms <= fit_tol_of(opts)),
-        },
+        ipopt_success=bool(best.success),
+        fits=bool(best.rms <= fit_tol_of(opts)),
+        objective=chi2,
+        n_free=prob.n_theta,
+        extra={"starts": tried, "nlp_build_s": prob.build_s},
     )
 
 
