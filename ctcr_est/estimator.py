@@ -55,7 +55,7 @@ import logging
 import os
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 
@@ -71,6 +71,9 @@ from .estimate import N_PROFILE, ForceEstimate
 from .estimator_options import EstimatorOptions
 from .mixture import MixtureFit, fit_mixture
 from .robot import Robot
+
+if TYPE_CHECKING:
+    from learn.models import ForceModel, Predictor
 
 __all__ = ["Estimator", "EstimatorOptions", "fit_mixture", "MODES", "PRETRAINED"]
 
@@ -188,6 +191,7 @@ class Estimator:
         self._warned: set[str] = set()
         self._allow2: np.ndarray | None = None  # squared deflection bounds (mm^2), per marker
         self._max_missing: int | None = None
+        self._ranges: dict[str, Any] | None = None  # the training ranges, read once
         self._n_outputs = model.n_outputs if model is not None else 1
         self._k = self._cascade_index()
         if model is not None and model.domain:
@@ -374,7 +378,7 @@ class Estimator:
 
     def _training_ranges(self) -> dict[str, Any]:
         """alpha_range and retraction_max of the training data (from the checkpoint's scenario)."""
-        if hasattr(self, "_ranges"):
+        if self._ranges is not None:
             return self._ranges
         sc = dict(self.model.scenario) if self.model is not None else {}
         ranges: dict[str, Any] = {k: sc[k] for k in ("alpha_range", "retraction_max") if k in sc}
@@ -602,11 +606,15 @@ class Estimator:
             st.reference = ref
         return ref
 
+    def _learned(self) -> tuple[ForceModel, Predictor]:
+        """The learned model and its predictor (present in every mode but ``"ipopt"``, whose
+        estimates never take the learned paths)."""
+        return cast("ForceModel", self.model), cast("Predictor", self._predictor)
+
     def _ddca(self, y: np.ndarray, st: _AtQ, s: np.ndarray, start: float, need_fit: bool,
               default_layout: bool = True) -> tuple[ForceEstimate, MixtureFit | None]:  # fmt: skip
         """The learned estimate and, when computed, the forward solve of its mixture fit."""
-        if self._predictor is None or self.model is None:  # pragma: no cover - guarded in __init__
-            raise ConfigurationError("no learned model")
+        model, predictor = self._learned()
         missing = np.isnan(y[:, 0])
         n_missing = int(missing.sum())
         filled = y
@@ -622,7 +630,7 @@ class Estimator:
         f_std = self._profile_std
         fit: MixtureFit | None = None
         if sel == "best_fit":
-            profiles = np.asarray(self._predictor.predict_all(filled, qv, ref), dtype=float)
+            profiles = np.asarray(predictor.predict_all(filled, qv, ref), dtype=float)
             k = len(profiles) - 1
             for j, prof in enumerate(profiles):
                 fit_j = self._forward_fit(prof, q, s_grid, y, s)
@@ -631,14 +639,14 @@ class Estimator:
             f_body = profiles[k]
         else:
             k = self._k
-            if k == self._n_outputs - 1 and self._predictor.has_uncertainty:
-                f_body, f_std = self._predictor.with_std(filled, qv, ref)
+            if k == self._n_outputs - 1 and predictor.has_uncertainty:
+                f_body, f_std = predictor.with_std(filled, qv, ref)
                 f_body, f_std = f_body.astype(float), f_std.astype(float)
                 extra["uncertainty"] = "network"
             elif k == self._n_outputs - 1:
-                f_body = self._predictor(filled, qv, ref).astype(float)
+                f_body = predictor(filled, qv, ref).astype(float)
             else:
-                f_body = np.asarray(self._predictor.predict_all(filled, qv, ref)[k], dtype=float)
+                f_body = np.asarray(predictor.predict_all(filled, qv, ref)[k], dtype=float)
             if need_fit or self.options.ddca_frames == "fit":
                 fit = self._forward_fit(f_body, q, s_grid, y, s)
         residual = fit.residual if fit is not None else float("nan")
@@ -687,10 +695,11 @@ class Estimator:
         from learn.features import UnloadedReference
 
         start = time.perf_counter()
+        model, predictor = self._learned()
         n, K = mk.shape[0], mk.shape[1]
-        if K != self.model.n_markers:
+        if K != model.n_markers:
             raise MeasurementError(
-                f"markers has {K} rows but the checkpoint was trained with K = {self.model.n_markers}"
+                f"markers has {K} rows but the checkpoint was trained with K = {model.n_markers}"
             )
         states = [self._state(qi) for qi in qs] if n else []
         unique: dict[int, int] = {}
@@ -708,7 +717,7 @@ class Estimator:
         n_missing = np.isnan(mk[:, :, 0]).sum(axis=1)
         if n_missing.any():
             filled = mk.copy()
-            for i in np.flatnonzero(n_missing):
+            for i in np.flatnonzero(n_missing).tolist():
                 st = states[i]
                 y, s = check_markers(mk[i], None, st.S)
                 filled[i] = self._check_masked(y) if self._masked else self._fill_missing(y, s)
@@ -726,11 +735,11 @@ class Estimator:
             M = np.stack([r[2] for r in refs])[sel] if refs[0][2] is not None else None
             ref = UnloadedReference(p0, R0, M)
         f_std = None
-        if self._predictor.has_uncertainty:
-            f_body, f_std = self._predictor.batch(filled, qv, ref, with_std=True)
+        if predictor.has_uncertainty:
+            f_body, f_std = predictor.batch(filled, qv, ref, with_std=True)
             f_body, f_std = f_body.astype(float), f_std.astype(float)
         else:
-            f_body = self._predictor.batch(filled, qv, ref).astype(float)  # (n, 50, 2)
+            f_body = predictor.batch(filled, qv, ref).astype(float)  # (n, 50, 2)
         f_world = np.empty(f_body.shape[:2] + (3,))
         for j, st in enumerate(table):
             R = self._frames(st)  # (50, 3, 3)

@@ -167,7 +167,7 @@ class HybridRefiner:
         perp2 = max(float(r @ r - z2.sum()), 0.0)
         n_perp = max(r.size - int(seen.sum()), 0)
 
-        def log_ev_i(k: np.ndarray, tau: np.ndarray) -> np.ndarray:
+        def log_ev_i(k: np.ndarray, tau: np.ndarray | float) -> np.ndarray:
             den = tau + k * lam
             return -0.5 * (z2 / den + np.log(den))
 
@@ -227,7 +227,7 @@ class HybridRefiner:
             if isinstance(err, SolverError) and err.status == "time_budget":
                 raise
             return self._fallback(ddca, f"Ipopt failed ({err})", start)
-        diag = {"prior_scale": weight.scale, "prior_statistic": weight.statistic,
+        diag: dict[str, Any] = {"prior_scale": weight.scale, "prior_statistic": weight.statistic,
                 "ipopt_status": est.status, "ddca_residual": fit.residual,
                 "marker_noise": opts.marker_noise}  # fmt: skip
         if not est.ipopt_success:
@@ -285,7 +285,7 @@ class HybridRefiner:
 
         def solve(guess: GaussianLoads | None, w: Any, n: int) -> ForceEstimate:
             p = prior if n == fit.loads.n else None
-            if p is None and prior is not None:  # one more Gaussian: its own prior
+            if p is None and prior is not None and guess is not None:  # one more Gaussian
                 m2, c2 = self.prior(guess, ddca.s, opts.directions, self.prior_profile_cov(ddca))
                 p = (m2, weight.scale * c2)
             if time.perf_counter() > deadline:
@@ -317,7 +317,7 @@ class HybridRefiner:
         ):
             scale = o.prior_scale_for(fit.loads.n)
             weight = dataclasses.replace(weight, path="kept", scale=scale, cov=scale * cov1)
-            prior = (mean, weight.cov)
+            prior = (mean, scale * cov1)
             est = attempts.best = solve(fit.loads, fit.w, fit.loads.n)
         return weight, est, attempts, opts
 
@@ -336,7 +336,7 @@ class HybridRefiner:
         sigma_h`` (their errors fully correlated). ``loads``, ``residual`` and
         ``resultant_cov`` stay those of the MAP mixture.
         """
-        if ddca.f_body_std is None:
+        if ddca.f_body_std is None or est.f_body_std is None:
             return {}
         var_d = ddca.f_body_std**2
         var_h = np.maximum(est.f_body_std**2, 1e-18)
