@@ -71,6 +71,7 @@ from .estimate import N_PROFILE, ForceEstimate
 from .estimator_options import EstimatorOptions
 from .mixture import MixtureFit, fit_mixture
 from .robot import Robot
+from .shape import body_to_world
 
 if TYPE_CHECKING:
     from learn.models import ForceModel, Predictor
@@ -656,7 +657,7 @@ class Estimator:
         if outside or st.extrapolation:
             extra["outside_domain"] = list(st.extrapolation) + outside
         extra["cascade"] = int(k)
-        f_world = R[:, :, 0] * f_body[:, 0:1] + R[:, :, 1] * f_body[:, 1:2]
+        f_world = body_to_world(R, f_body)
         mix = fit.loads if fit is not None else None
         extra["frames"] = "fitted mixture" if mix is not None else "unloaded shape"
         est = ForceEstimate(
@@ -745,7 +746,7 @@ class Estimator:
             R = self._frames(st)  # (50, 3, 3)
             rows = slice(None) if len(table) == 1 else index == j
             fb = f_body[rows]
-            f_world[rows] = R[:, :, 0] * fb[..., 0:1] + R[:, :, 1] * fb[..., 1:2]
+            f_world[rows] = body_to_world(R, fb)
         k = self._cascade_index()
         elapsed = (time.perf_counter() - start) / max(n, 1)
         out = []

@@ -30,6 +30,7 @@ from .estimator_options import EstimatorOptions
 from .loads import GaussianLoads
 from .mixture import MixtureFit, fit_mixture
 from .robot import Robot
+from .shape import body_to_world
 
 __all__ = ["HybridRefiner", "PriorWeight"]
 
@@ -345,7 +346,7 @@ class HybridRefiner:
         band = w * np.sqrt(var_d) + (1.0 - w) * est.f_body_std
         # the difference goes to the world frame with the DDCA mixture's frames (the MAP
         # shape's differ from them by the small change of the deflection: second order)
-        f_world = est.f_world + np.einsum("kij,kj->ki", fit.frames[:, :, :2], delta)
+        f_world = est.f_world + body_to_world(fit.frames, delta)
         return {"f_body": est.f_body + delta, "f_world": f_world, "f_body_std": band,
                 "uncertainty": "fused"}  # fmt: skip
 

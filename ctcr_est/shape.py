@@ -13,7 +13,25 @@ from scipy.interpolate import CubicHermiteSpline
 from ._checks import finite_vector
 from .errors import CtcrError, LoadError
 
-__all__ = ["Shape", "SolveInfo"]
+__all__ = ["Shape", "SolveInfo", "body_to_world"]
+
+
+def body_to_world(frames: np.ndarray, f_body: np.ndarray) -> np.ndarray:
+    """A body-frame force density in the world frame: ``R(s) [fx, fy, 0]``.
+
+    Parameters
+    ----------
+    frames : ndarray, shape (..., n, 3, 3)
+        Material frames ``R(s)`` (columns d1, d2, d3) at the profile points.
+    f_body : ndarray, shape (..., n, 2)
+        ``(fx, fy)`` along d1 and d2 (N/m); leading dimensions broadcast against ``frames``'.
+
+    Returns
+    -------
+    ndarray, shape (..., n, 3)
+        World-frame force density (N/m).
+    """
+    return frames[..., :, 0] * f_body[..., 0:1] + frames[..., :, 1] * f_body[..., 1:2]
 
 
 @dataclass(frozen=True)
@@ -149,8 +167,7 @@ class Shape:
 
         if not isinstance(loads, GaussianLoads):
             raise LoadError(f"loads must be GaussianLoads, got {type(loads).__name__}")
-        fb = loads.profile(self.s)
-        return np.einsum("nij,nj->ni", self.R[:, :, :2], fb)
+        return body_to_world(self.R, loads.profile(self.s))
 
     def to_npz(self, path: str | os.PathLike[str]) -> Path:
         """Write every array and the solve report to ``path`` (.npz), atomically."""

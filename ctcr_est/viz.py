@@ -54,7 +54,7 @@ from .errors import ConfigurationError, CtcrError, LoadError, MeasurementError
 from .estimate import ForceEstimate
 from .metrics import force_centroid, resultant_force
 from .robot import Robot
-from .shape import Shape
+from .shape import Shape, body_to_world
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
     import rerun as rr
@@ -422,7 +422,7 @@ def _world_profile(
         raise LoadError(f"{name}[{k}] must be finite, got {f[k].tolist()}")
     if f.shape[1] == 2 and shape is not None:
         R = shape.frames(s_arr)
-        f = np.einsum("nij,nj->ni", R[:, :, :2], f)
+        f = body_to_world(R, f)
     return s_arr, f
 
 

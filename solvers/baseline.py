@@ -47,7 +47,7 @@ from ctcr_est.errors import ConfigurationError, MeasurementError, SolverError
 from ctcr_est.estimate import ForceEstimate
 from ctcr_est.loads import GaussianLoads
 from ctcr_est.robot import Robot
-from ctcr_est.shape import Shape
+from ctcr_est.shape import Shape, body_to_world
 
 from .inverse import (
     InverseOptions,
@@ -465,7 +465,7 @@ def estimate_baseline(
     s_grid = profile_grid(S)
     f_body = loads.profile(s_grid)
     R = final.shape.frames(s_grid)
-    f_world = np.einsum("kij,kj->ki", R[:, :, :2], f_body)
+    f_world = body_to_world(R, f_body)
     d = final.markers - y[used]
     rms = float(np.sqrt(np.mean(np.sum(d**2, axis=1))))
     markers_model = np.full_like(y, np.nan)

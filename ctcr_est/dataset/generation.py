@@ -23,6 +23,7 @@ from ..errors import ConfigurationError, CtcrError, DataFileError
 from ..estimate import N_PROFILE
 from ..robot import Robot, load_robot
 from ..scenario import Scenario, load_scenario
+from ..shape import body_to_world
 from .reading import ShardEntry, read_shard
 from .samples import FIELDS, FORMAT_VERSION, Dataset, ShardLayout
 
@@ -70,7 +71,7 @@ def _solve_shard(start: int, stop: int) -> dict[str, Any]:
             S = robot.length(q)
             s_grid = np.linspace(0.0, S, N_PROFILE)
             f_body = loads.profile(s_grid)
-            f_world = np.einsum("kij,kj->ki", shape.frames(s_grid)[:, :, :2], f_body)
+            f_world = body_to_world(shape.frames(s_grid), f_body)
         except CtcrError as err:
             failures.append(
                 {

@@ -21,6 +21,7 @@ from ..dataset import generate_dataset
 from ..errors import CheckpointMismatchError, ConfigurationError, DataFileError, MeasurementError
 from ..robot import Robot, load_robot
 from ..scenario import Scenario, load_scenario
+from ..shape import body_to_world
 from .evaluation import test_error
 from .protocol import CALIBRATION_OFFSET
 
@@ -232,7 +233,7 @@ def simulate_recorded(
                 ),
             )
             R = shape.frames(s_forces[i])
-            forces[i] = np.einsum("jik,jk->ji", R[:, :, :2], F_body[i])
+            forces[i] = body_to_world(R, F_body[i])
     elif frame == "body":
         forces = F_body
     else:

@@ -19,6 +19,7 @@ from ctcr_est.errors import ConfigurationError, MeasurementError, SolverError
 from ctcr_est.estimate import ForceEstimate
 from ctcr_est.loads import GaussianLoads
 from ctcr_est.robot import Robot
+from ctcr_est.shape import body_to_world
 
 from ..collocation import CollocationSolution
 from .nlp import InverseProblem, IpoptResult, get_problem
@@ -300,7 +301,7 @@ def _make_estimate(prob: InverseProblem, robot: Robot, q: Configuration, best: I
         CollocationSolution(w, params, model.s_points(params), 0.0, 0, 0, "", 0.0)
     )
     R = shape.frames(s_grid)
-    f_world = np.einsum("kij,kj->ki", R[:, :, :2], f_body)
+    f_world = body_to_world(R, f_body)
     cov = band = res_cov = None
     if opts.covariance and best.success:
         try:
