@@ -26,8 +26,8 @@ from learn import (
     encoding_width,
     extend_ddca,
     invariant_features,
-    profile_error,
-    profile_rms,
+    mean_profile_error,
+    mean_profile_rms,
     train_ddca,
     train_mlp,
 )
@@ -224,13 +224,13 @@ def test_profile_error_and_rms_by_hand() -> None:
     pred = np.zeros((2, 50, 2))
     pred[0, :, 0] = 3.0
     pred[0, :, 1] = 4.0  # norm 5 on every point of sample 0, 0 on sample 1
-    assert profile_error(pred, target) == pytest.approx(2.5)
-    assert profile_rms(pred, target) == pytest.approx(math.sqrt(12.5))
+    assert mean_profile_error(pred, target) == pytest.approx(2.5)
+    assert mean_profile_rms(pred, target) == pytest.approx(math.sqrt(12.5))
     with pytest.raises(MeasurementError, match="same shape"):
-        profile_error(pred, target[:, :, :1])
+        mean_profile_error(pred, target[:, :, :1])
     pred[1, 3, 1] = np.nan
     with pytest.raises(MeasurementError, match="non-finite"):
-        profile_rms(pred, target)
+        mean_profile_rms(pred, target)
 
 
 def test_training_data_validation() -> None:
@@ -285,8 +285,10 @@ def test_single_mode_learns_and_is_deterministic(robot: ce.Robot) -> None:
     test = make_data(100, 1, seed=11)
     pred = m1.predict(test.markers, test.q)
     assert pred.shape == (100, N_S, 2)
-    baseline = profile_error(np.broadcast_to(data.f_body.mean(0), test.f_body.shape), test.f_body)
-    assert profile_error(pred, test.f_body) < 0.85 * baseline
+    baseline = mean_profile_error(
+        np.broadcast_to(data.f_body.mean(0), test.f_body.shape), test.f_body
+    )
+    assert mean_profile_error(pred, test.f_body) < 0.85 * baseline
     kept = [h for h in m1.history if h["kept"]]
     assert [h["cascade"] for h in kept] == list(range(m1.n_cascades))
     assert all(len(h["train_loss"]) == h["epochs"] <= 30 for h in m1.history)
@@ -357,8 +359,8 @@ def test_extend_and_adapt_keep_earlier_cascades_frozen(robot: ce.Robot) -> None:
         assert torch.equal(base.net.state_dict()[k], v)  # the original is untouched
     assert adapted.history[-1]["round"] == 1
     # the new cascade is fitted to the recorded data
-    err_base = profile_error(base.predict(recorded.markers, recorded.q), recorded.f_body)
-    err_new = profile_error(adapted.predict(recorded.markers, recorded.q), recorded.f_body)
+    err_base = mean_profile_error(base.predict(recorded.markers, recorded.q), recorded.f_body)
+    err_new = mean_profile_error(adapted.predict(recorded.markers, recorded.q), recorded.f_body)
     assert err_new < err_base
     more = extend_ddca(adapted, [make_data(60, 3, seed=32)], mode="transfer", training=fast_opts())
     assert more.n_cascades == adapted.n_cascades + 1
@@ -462,8 +464,8 @@ def test_paper_sized_ddca_beats_linear_regression(robot: ce.Robot) -> None:
     A = np.c_[encode(data.markers, data.q), np.ones(data.n)]
     W = np.linalg.lstsq(A, data.f_body.reshape(data.n, -1), rcond=None)[0]
     linear = (np.c_[encode(test.markers, test.q), np.ones(test.n)] @ W).reshape(test.f_body.shape)
-    err = profile_error(m.predict(test.markers, test.q), test.f_body)
-    assert err < 0.95 * profile_error(linear, test.f_body)
+    err = mean_profile_error(m.predict(test.markers, test.q), test.f_body)
+    assert err < 0.95 * mean_profile_error(linear, test.f_body)
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
@@ -473,6 +475,6 @@ def test_training_on_cuda_returns_a_cpu_model(robot: ce.Robot) -> None:
     assert m.device.type == "cpu"
     cpu = train_ddca(data, robot=robot, network=NET, training=fast_opts(device="cpu"))
     test = make_data(50, 1, seed=91)
-    err_gpu = profile_error(m.predict(test.markers, test.q), test.f_body)
-    err_cpu = profile_error(cpu.predict(test.markers, test.q), test.f_body)
+    err_gpu = mean_profile_error(m.predict(test.markers, test.q), test.f_body)
+    err_cpu = mean_profile_error(cpu.predict(test.markers, test.q), test.f_body)
     assert err_gpu < 1.2 * err_cpu

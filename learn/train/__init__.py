@@ -32,7 +32,7 @@ Modules, by job: :mod:`~learn.train.data` (:class:`TrainingData`), :mod:`~learn.
 (encoded training/validation splits, augmentation), :mod:`~learn.train.loop` (Adam with
 scikit-learn's loss, validation errors and residual statistics), :mod:`~learn.train.cascades`
 (growing a DDCA, the linear cascade), :mod:`~learn.train.protocols` (the public training
-functions), :mod:`~learn.train.metrics` (:func:`profile_error`, :func:`profile_rms`).
+functions), :mod:`~learn.train.metrics` (:func:`mean_profile_error`, :func:`mean_profile_rms`).
 :class:`TrainingOptions` lives in :mod:`learn.options`.
 """
 
@@ -42,7 +42,7 @@ from ..options import TrainingOptions
 from .cascades import LINEAR_PENALTIES, Mode, fit_linear_cascade, n_geometry_features
 from .data import TrainingData, marker_layout_dict
 from .loop import TrainingDivergedError
-from .metrics import profile_error, profile_rms
+from .metrics import mean_profile_error, mean_profile_rms, profile_error, profile_rms
 from .protocols import extend_ddca, train_ddca, train_mlp
 
 __all__ = [
@@ -55,6 +55,8 @@ __all__ = [
     "fit_linear_cascade",
     "marker_layout_dict",
     "n_geometry_features",
+    "mean_profile_error",
+    "mean_profile_rms",
     "profile_error",
     "profile_rms",
     "train_ddca",

@@ -15,7 +15,7 @@ from ..models.networks import DDCA, LinearCascade
 from ..models.normalization import Normalization
 from ..options import NetworkOptions, TrainingOptions
 from .loop import fit_module, validation_errors
-from .metrics import profile_error, profile_rms
+from .metrics import mean_profile_error, mean_profile_rms
 from .splits import Split
 
 __all__ = ["LINEAR_PENALTIES", "Mode", "fit_linear_cascade", "grow_cascades", "n_geometry_features"]
@@ -153,9 +153,9 @@ def fit_linear_cascade(
         W = evecs @ (rhs / (evals.clamp(min=0.0) + lam)[:, None])  # (F, P)
         z = (phi_va - mean_phi) @ W + mean_y
         pred = norm.y_inverse(z.numpy()).reshape(target.shape)
-        err = profile_error(pred, target)
+        err = mean_profile_error(pred, target)
         if best is None or err < best[0]:
-            best = (err, profile_rms(pred, target), t, W)
+            best = (err, mean_profile_rms(pred, target), t, W)
     assert best is not None
     err, rms, t, W = best
     with torch.no_grad():

@@ -35,7 +35,7 @@ from ctcr_est.errors import ConfigurationError, CtcrError
 from ..models.networks import DDCA, MLP, weight_matrices
 from ..models.normalization import Normalization
 from ..options import TrainingOptions
-from .metrics import profile_error, profile_rms
+from .metrics import mean_profile_error, mean_profile_rms
 from .splits import Split
 
 __all__ = [
@@ -169,7 +169,7 @@ def validation_errors(
     assert split.tx_va is not None  # set by to_tensors (internal invariant)
     pred = _outputs_nm(net, split.tx_va, norm)[-1].reshape(split.y_va.shape[0], n_s, -1)
     target = split.y_va.reshape(pred.shape)
-    return profile_error(pred, target), profile_rms(pred, target)
+    return mean_profile_error(pred, target), mean_profile_rms(pred, target)
 
 
 def residual_stats(

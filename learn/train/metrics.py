@@ -9,7 +9,7 @@ import numpy as np
 
 from ctcr_est.errors import MeasurementError
 
-__all__ = ["profile_error", "profile_rms"]
+__all__ = ["mean_profile_error", "mean_profile_rms", "profile_error", "profile_rms"]
 
 
 def _diff(pred: Any, target: Any) -> np.ndarray:
@@ -25,10 +25,11 @@ def _diff(pred: Any, target: Any) -> np.ndarray:
     return d
 
 
-def profile_error(pred: Any, target: Any) -> float:
+def mean_profile_error(pred: Any, target: Any) -> float:
     """The paper's "RMSE": mean over samples and grid points of the Euclidean error norm.
 
-    ``E = 1/N sum_k 1/I sum_i ||pred_k(i) - target_k(i)||_2``.
+    ``E = 1/N sum_k 1/I sum_i ||pred_k(i) - target_k(i)||_2``: the mean over the set of
+    :func:`ctcr_est.metrics.profile_error` (which gives one value per sample).
 
     Parameters
     ----------
@@ -43,10 +44,16 @@ def profile_error(pred: Any, target: Any) -> float:
     return float(np.sqrt((d * d).sum(-1)).mean())
 
 
-def profile_rms(pred: Any, target: Any) -> float:
+def mean_profile_rms(pred: Any, target: Any) -> float:
     """True root-mean-square of the error norm, ``sqrt(mean ||pred - target||^2)`` (N/m).
 
-    Same shapes as :func:`profile_error`.
+    Same shapes as :func:`mean_profile_error`.
     """
     d = _diff(pred, target)
     return float(np.sqrt((d * d).sum(-1).mean()))
+
+
+profile_error = mean_profile_error
+"""Old name of :func:`mean_profile_error` (kept for scripts that import it from ``learn``)."""
+profile_rms = mean_profile_rms
+"""Old name of :func:`mean_profile_rms`."""
