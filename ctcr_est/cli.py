@@ -1,26 +1,145 @@
 """The ``ctcr-est`` command line: a thin shell over the public API.
 
-Exit codes: 0 success, 1 a solver or data failure, 2 a usage or configuration error.
+Exit codes: 0 success, 1 a solver or data failure, 2 a usage or configuration error, 130
+interrupted (Ctrl-C). Every failure is one line on stderr (``--verbose`` adds its traceback);
+an interrupted command says what it kept and how to resume. Every output path a command names
+is checked before any work: its folder must exist and be writable (missing folders are never
+created, except the last one of a folder output such as ``generate --out``).
 Results go to stdout as short tables; progress and log messages go to stderr.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import logging
+import math
+import os
 import re
+import signal
 import sys
+import tempfile
+import threading
+import traceback
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 from .cli_estimate import add_estimate
 from .cli_learn import add_adapt, add_evaluate, add_train
 from .cli_track import add_bench, add_demo, add_track
-from .errors import ConfigurationError, CtcrError, LoadError
+from .errors import ConfigurationError, CtcrError, DataFileError, LoadError
 
 log = logging.getLogger("ctcr_est")
 
 EXIT_OK, EXIT_FAILURE, EXIT_USAGE = 0, 1, 2
+#: Ctrl-C: 128 + SIGINT, the shell's convention for a command ended by an interrupt.
+EXIT_INTERRUPTED = 130
+
+#: Kinds of output path (the ``outputs`` of a subcommand): a file, a folder the command
+#: creates or fills, the same written with matplotlib (extra ``plot``), and a cache folder
+#: (created with its parents, as a cache is on demand).
+OUTPUT_KINDS = ("file", "folder", "figure", "figures", "cache")
+
+
+class _InterruptGuard:
+    """Ctrl-C that ends a command at once, whatever it is running.
+
+    * CasADi's C++ code checks for signals while it runs and, about half the time in a
+      solve-heavy loop, swallows the KeyboardInterrupt it finds (or wraps it in a
+      ``SystemError``): the first SIGINT also starts a thread that sends SIGINT again every
+      ``resend_s`` until :meth:`acknowledge` (the interrupt reached ``main``, or a command that
+      handles Ctrl-C itself took it).
+    * A process pool that is shut down on the way out waits for every queued task: the first
+      SIGINT ends the worker processes the command started (what they had not written is
+      lost anyway; finished shards and chunks are on disk). Forked workers inherit the
+      handler and ignore SIGINT themselves.
+    * A KeyboardInterrupt raised in a finaliser (``Exception ignored in ...``) is not printed.
+
+    Installed only over Python's default handler: a SIGINT that is ignored (a shell's
+    background job) stays ignored.
+    """
+
+    resend_s = 0.2
+
+    def __init__(self) -> None:
+        self._pid = os.getpid()
+        self._acknowledged = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._installed = False
+        self._children = _children()
+        self._unraisable = sys.unraisablehook
+
+    def __enter__(self) -> _InterruptGuard:
+        if (
+            threading.current_thread() is threading.main_thread()
+            and signal.getsignal(signal.SIGINT) is signal.default_int_handler
+        ):
+            signal.signal(signal.SIGINT, self._handler)
+            sys.unraisablehook = self._quiet_unraisable
+            self._installed = True
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.acknowledge()
+        if self._thread is not None:
+            self._thread.join()
+        if self._installed:  # after the join: no SIGINT of ours can arrive any more
+            signal.signal(signal.SIGINT, signal.default_int_handler)
+            sys.unraisablehook = self._unraisable
+
+    def acknowledge(self) -> None:
+        """The interrupt was taken: stop sending it again (and ignore the ones in flight)."""
+        self._acknowledged.set()
+
+    def stop_children(self) -> None:
+        """End the worker processes started since the guard was made."""
+        _stop_children(self._children)
+
+    def _handler(self, signum: int, frame: object) -> None:
+        if self._acknowledged.is_set() or os.getpid() != self._pid:
+            return
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._resend, daemon=True)
+            self._thread.start()
+            self.stop_children()
+        raise KeyboardInterrupt
+
+    def _resend(self) -> None:
+        while not self._acknowledged.wait(self.resend_s):
+            os.kill(os.getpid(), signal.SIGINT)
+
+    def _quiet_unraisable(self, unraisable: Any) -> None:
+        if not isinstance(unraisable.exc_value, KeyboardInterrupt):
+            self._unraisable(unraisable)
+
+
+def _children() -> set[int]:
+    """The pids of this process's multiprocessing children (none when it is not loaded)."""
+    mp = sys.modules.get("multiprocessing")
+    return {c.pid for c in mp.active_children() if c.pid is not None} if mp is not None else set()
+
+
+def _stop_children(before: set[int]) -> None:
+    """Terminate the multiprocessing children that are not in ``before`` and wait for them."""
+    mp = sys.modules.get("multiprocessing")
+    if mp is None:
+        return
+    started = [c for c in mp.active_children() if c.pid not in before]
+    for child in started:
+        child.terminate()
+    for child in started:
+        child.join(timeout=5.0)
+
+
+_GUARD: _InterruptGuard | None = None
+
+
+def acknowledge_interrupt() -> None:
+    """For a command that handles Ctrl-C itself (``track --natnet`` saves what it tracked):
+    the KeyboardInterrupt was taken, do not send it again."""
+    if _GUARD is not None:
+        _GUARD.acknowledge()
 
 
 class _UsageError(Exception):
@@ -35,6 +154,73 @@ def _floats(text: str, name: str, count: int | None = None) -> list[float]:
     if count is not None and len(values) != count:
         raise _UsageError(f"{name}: expected {count} comma-separated numbers, got {text!r}")
     return values
+
+
+def check_output(option: str, path: str | os.PathLike[str] | None, kind: str = "file") -> None:
+    """Refuse, before any work, an output that cannot be written.
+
+    Parameters
+    ----------
+    option : str
+        The option that named it (``"--out"``), for the message.
+    path : path-like or None
+        The output; None (the option not given) is accepted.
+    kind : {"file", "folder", "figure", "figures", "cache"}
+        A file (its folder must exist and be writable; it must not be a folder), or a folder
+        the command fills (if it exists it must be a writable folder, else its parent must
+        exist and be writable: the command creates the last folder only). ``figure(s)`` are
+        the same written with matplotlib, which must be installed. A ``cache`` (a dataset
+        cache such as ``evaluate --data``) may lack parents: its nearest existing ancestor
+        must be a writable folder.
+
+    Raises
+    ------
+    ConfigurationError
+        The folder it goes in does not exist, a file stands where a folder is expected or the
+        other way round, or matplotlib is missing for a figure (exit code 2).
+    DataFileError
+        The folder exists but cannot be written in (permissions, a read-only or virtual file
+        system such as /proc; exit code 1).
+    """
+    if path is None:
+        return
+    if kind not in OUTPUT_KINDS:
+        raise ValueError(f"check_output: kind must be one of {OUTPUT_KINDS}, got {kind!r}")
+    p = Path(path)
+    what = f"{option} {str(path)!r}"
+    if str(path) == "":
+        raise ConfigurationError(f"{option}: give a path, got an empty string")
+    if kind in ("file", "figure"):
+        if p.is_dir():
+            raise ConfigurationError(f"{what} is a folder; give a file name")
+        if p.exists() and not p.is_file():  # a device, FIFO or socket: never replaced
+            raise ConfigurationError(f"{what} exists and is not a regular file")
+        folder = p.parent
+    else:
+        if p.exists() and not p.is_dir():
+            raise ConfigurationError(f"{what} is a file; give a folder")
+        folder = p if p.is_dir() else p.parent
+        while kind == "cache" and not folder.exists() and folder != folder.parent:
+            folder = folder.parent
+    if not folder.is_dir():
+        if folder.exists():
+            raise ConfigurationError(f"{what}: {str(folder)!r} is not a folder")
+        raise ConfigurationError(
+            f"{what}: the folder {str(folder)!r} does not exist (create it first; it is not "
+            "created for you)"
+        )
+    try:
+        with tempfile.TemporaryFile(dir=folder, prefix=".ctcr-est-write-test-"):
+            pass
+    except OSError as err:
+        raise DataFileError(
+            f"{what}: cannot create files in {str(folder)!r} ({err.strerror or err})"
+        ) from err
+    if kind in ("figure", "figures") and importlib.util.find_spec("matplotlib") is None:
+        raise ConfigurationError(
+            f"{option} writes figures with matplotlib, which is not installed: "
+            "pip install 'ctcr-est[plot]'"
+        )
 
 
 def _table(rows: Sequence[tuple[str, str]]) -> str:
@@ -69,12 +255,15 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--out", default="shape.csv", help="output file, .npz or .csv (default shape.csv)"
     )
-    p.set_defaults(func=_run_simulate)
+    p.set_defaults(func=_run_simulate, outputs=lambda args: [("--out", args.out, "file")])
 
 
 def _run_simulate(args: argparse.Namespace) -> int:
     import ctcr_est as ce
 
+    out = Path(args.out)
+    if out.suffix not in (".npz", ".csv"):
+        raise ConfigurationError(f"--out must end in .npz or .csv, got {args.out!r}")
     robot = ce.load_robot(args.robot)
     m = robot.n_tubes
     alpha = _floats(args.alpha, "--alpha", m) if args.alpha else [0.0] * m
@@ -95,13 +284,7 @@ def _run_simulate(args: argparse.Namespace) -> int:
     if args.n_points is not None:
         kwargs["n_points"] = args.n_points
     shape = ce.solve_shape(robot, q, loads, tip_force=tip_force, tip_moment=tip_moment, **kwargs)
-    out = Path(args.out)
-    if out.suffix == ".npz":
-        written = shape.to_npz(out)
-    elif out.suffix == ".csv":
-        written = shape.to_csv(out)
-    else:
-        raise ConfigurationError(f"--out must end in .npz or .csv, got {args.out!r}")
+    written = shape.to_npz(out) if out.suffix == ".npz" else shape.to_csv(out)
     tip_mm = shape.tip * 1e3
     print(
         _table(
@@ -145,7 +328,24 @@ def _add_generate(sub: argparse._SubParsersAction) -> None:
         default=None,
         help="Dask scheduler address, or 'local' for a local Dask cluster of --workers processes",
     )
-    p.set_defaults(func=_run_generate)
+    p.set_defaults(
+        func=_run_generate,
+        outputs=lambda args: [("--out", args.out, "folder")],
+        interrupted=_generate_interrupted,
+    )
+
+
+def _generate_interrupted(args: argparse.Namespace) -> str:
+    """What an interrupted ``generate`` kept: the finished shards in ``--out``."""
+    from .scenario import load_scenario
+
+    n = args.n_samples if args.n_samples is not None else load_scenario(args.scenario).n_samples
+    total = math.ceil(n / args.shard_size) if n > 0 and args.shard_size > 0 else 0
+    kept = len(list((Path(args.out) / "shards").glob("shard-*.npz")))
+    return (
+        f"{min(kept, total)} of {total} shards ({args.shard_size} samples each) kept in "
+        f"{args.out}; run the same command again to resume"
+    )
 
 
 def _run_generate(args: argparse.Namespace) -> int:
@@ -240,7 +440,12 @@ def _join_negative_values(argv: Sequence[str]) -> list[str]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``ctcr-est`` console script; returns the exit code."""
+    """Entry point of the ``ctcr-est`` console script; returns the exit code.
+
+    0 ok, 1 a solver or data failure (an unreadable or unwritable file, an unexpected internal
+    error), 2 a usage or configuration error, 130 interrupted. A failure is one line on stderr;
+    with ``--verbose`` the traceback comes before it.
+    """
     parser = build_parser()
     args = parser.parse_args(_join_negative_values(sys.argv[1:] if argv is None else argv))
     logging.basicConfig(
@@ -252,17 +457,104 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help(sys.stderr)
         return EXIT_USAGE
     args.progress = not args.quiet and sys.stderr.isatty()
+    global _GUARD
+    with _InterruptGuard() as guard:
+        _GUARD = guard
+        try:
+            code = _run(args, guard)
+        finally:
+            _GUARD = None
+        if code == EXIT_INTERRUPTED:  # also when no SIGINT reached the handler
+            guard.stop_children()
+    return code
+
+
+def _run(args: argparse.Namespace, guard: _InterruptGuard) -> int:
+    """The command, every failure mapped to one line and its exit code."""
     try:
-        return int(args.func(args))
-    except _UsageError as err:
-        print(f"ctcr-est {args.command}: {err}", file=sys.stderr)
-        return EXIT_USAGE
-    except (ConfigurationError, LoadError) as err:
-        print(f"ctcr-est {args.command}: {err}", file=sys.stderr)
-        return EXIT_USAGE
-    except CtcrError as err:
-        print(f"ctcr-est {args.command}: {err}", file=sys.stderr)
+        return _dispatch(args)
+    except KeyboardInterrupt:
+        guard.acknowledge()
+        return _fail(args, f"interrupted: {_kept(args)}", EXIT_INTERRUPTED)
+    except BrokenPipeError:  # stdout closed early (`ctcr-est ... | head`): nothing to say
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
         return EXIT_FAILURE
+    except Exception as err:
+        if _interrupted(err):  # a KeyboardInterrupt that a C extension (CasADi) wrapped
+            guard.acknowledge()
+            return _fail(args, f"interrupted: {_kept(args)}", EXIT_INTERRUPTED)
+        return _report(args, err)
+
+
+def _report(args: argparse.Namespace, err: Exception) -> int:
+    """One line for ``err`` and its exit code (see :func:`main`)."""
+    if isinstance(err, (_UsageError, ConfigurationError, LoadError)):
+        return _fail(args, str(err), EXIT_USAGE)
+    if isinstance(err, CtcrError):
+        return _fail(args, str(err), EXIT_FAILURE)
+    if isinstance(err, ImportError):  # an optional extra that is not installed
+        hint = (
+            " (an optional dependency is missing)" if isinstance(err, ModuleNotFoundError) else ""
+        )
+        return _fail(args, f"{_one_line(err)}{hint}", EXIT_USAGE)
+    if isinstance(err, OSError):
+        where = f": {err.filename!s}" if err.filename is not None else ""
+        return _fail(args, f"{_one_line(err.strerror or err)}{where}", EXIT_FAILURE)
+    if isinstance(err, MemoryError):
+        return _fail(args, "out of memory", EXIT_FAILURE)
+    return _fail(
+        args,
+        f"internal error: {type(err).__name__}: {_one_line(err)} (run with --verbose for the "
+        "traceback)",
+        EXIT_FAILURE,
+    )
+
+
+def _interrupted(err: BaseException) -> bool:
+    """Whether ``err`` was caused by a KeyboardInterrupt (CasADi's ``SystemError: ...
+    returned a result with an exception set`` has it as its cause)."""
+    seen: set[int] = set()
+    cause: BaseException | None = err
+    while cause is not None and id(cause) not in seen:
+        if isinstance(cause, KeyboardInterrupt):
+            return True
+        seen.add(id(cause))
+        cause = cause.__cause__ or cause.__context__
+    return False
+
+
+def _dispatch(args: argparse.Namespace) -> int:
+    """Check every output of the command, then run it."""
+    outputs = getattr(args, "outputs", None)
+    for option, path, kind in outputs(args) if outputs is not None else ():
+        check_output(option, path, kind)
+    return int(args.func(args))
+
+
+def _kept(args: argparse.Namespace) -> str:
+    """What an interrupted command kept (its ``interrupted`` hook), or that nothing was."""
+    hook = getattr(args, "interrupted", None)
+    if hook is not None:
+        try:
+            return str(hook(args))
+        except Exception:  # the note must not fail the exit
+            log.debug("the interrupted note failed", exc_info=True)
+    return "nothing was kept; run the command again to start over"
+
+
+def _one_line(err: object, limit: int = 300) -> str:
+    """``str(err)`` on one line, at most ``limit`` characters."""
+    text = " ".join(str(err).split())
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _fail(args: argparse.Namespace, message: str, code: int) -> int:
+    """The failure's line on stderr, after the traceback with ``--verbose``."""
+    if args.verbose:
+        traceback.print_exc(file=sys.stderr)
+    print(f"ctcr-est {args.command}: {message}", file=sys.stderr)
+    return code
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -238,7 +238,7 @@ def add_estimate(sub: argparse._SubParsersAction) -> None:
         help="number of Gaussian loads (default: from the DDCA peaks / by BIC)",
     )
     p.add_argument("--out", default=None, metavar="FILE.npz", help="write the full result")
-    p.set_defaults(func=_run_estimate)
+    p.set_defaults(func=_run_estimate, outputs=lambda args: [("--out", args.out, "file")])
 
 
 def _estimator(args: argparse.Namespace) -> Estimator:

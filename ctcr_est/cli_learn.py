@@ -86,7 +86,35 @@ def add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--out", default=None, metavar="CKPT", help="checkpoint path (required without --config)"
     )
-    p.set_defaults(func=_run_train)
+    p.set_defaults(func=_run_train, outputs=_train_outputs, interrupted=_train_interrupted)
+
+
+def _train_outputs(args: argparse.Namespace) -> list[tuple[str, str | None, str]]:
+    """The checkpoint (its ``.config.json`` goes beside it) and, from a training TOML, the
+    dataset cache ``data_dir``."""
+    if args.config is None:
+        return [("--out", args.out, "file")]
+    from .experiments import load_train_config
+
+    cfg = load_train_config(args.config)
+    out = ("--out", args.out, "file") if args.out else (f"out of {args.config}", cfg.out, "file")
+    return [out, (f"data_dir of {args.config}", cfg.data_dir, "cache")]
+
+
+def _train_interrupted(args: argparse.Namespace) -> str:
+    """What an interrupted ``train`` kept: no checkpoint (training does not resume), but the
+    datasets a training TOML generates into its ``data_dir``."""
+    data_dir = None
+    if args.config is not None:
+        from .experiments import load_train_config
+
+        data_dir = load_train_config(args.config).data_dir
+    if data_dir is not None and Path(data_dir).is_dir():
+        return (
+            f"no checkpoint written; the datasets generated so far are kept in {data_dir} "
+            "(run the same command again: it reuses them, then trains from the start)"
+        )
+    return "no checkpoint written (training does not resume); run the command again to start over"
 
 
 def _run_train(args: argparse.Namespace) -> int:
@@ -239,7 +267,33 @@ def add_evaluate(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--out", default=None, metavar="MD", help="also write the markdown here")
     p.add_argument("--plots", default=None, metavar="DIR", help="also write PNG figures here")
-    p.set_defaults(func=_run_evaluate)
+    p.set_defaults(
+        func=_run_evaluate,
+        outputs=lambda args: [
+            ("--out", args.out, "file"),  # and its .json beside it
+            ("--plots", args.plots, "figures"),
+            ("--save-models", args.save_models, "folder"),
+            ("--data", args.data, "cache"),
+        ],
+        interrupted=_evaluate_interrupted,
+    )
+
+
+def _evaluate_interrupted(args: argparse.Namespace) -> str:
+    """What an interrupted ``evaluate`` kept: the dataset cache ``--data`` and the models of
+    the finished cells in ``--save-models``."""
+    kept = []
+    if args.data is not None and Path(args.data).is_dir():
+        kept.append(f"the datasets generated so far are kept in {args.data}")
+    if args.save_models is not None and Path(args.save_models).is_dir():
+        n = len(list(Path(args.save_models).rglob("*.safetensors")))
+        kept.append(f"{n} finished models are in {args.save_models}")
+    if not kept:
+        return (
+            "nothing was kept (give --data DIR to keep the generated datasets, so that a rerun "
+            "reuses them); run the command again to start over"
+        )
+    return "; ".join(kept) + "; run the same command again to reuse the datasets"
 
 
 def _run_evaluate(args: argparse.Namespace) -> int:
@@ -332,7 +386,11 @@ def add_adapt(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--mode", choices=("transfer", "transfer_opt"), default="transfer")
-    p.set_defaults(func=_run_adapt)
+    p.set_defaults(
+        func=_run_adapt,
+        outputs=lambda args: [("--out", args.out, "file")],
+        interrupted=lambda args: "no checkpoint written; run the command again to start over",
+    )
 
 
 def _run_adapt(args: argparse.Namespace) -> int:

@@ -112,7 +112,41 @@ def add_track(sub: Any) -> None:
     )
     p.add_argument("--spawn", action="store_true", help="also open the rerun viewer")
     p.add_argument("--out", default="tracked.npz", help="output .npz (default tracked.npz)")
-    p.set_defaults(func=run_track)
+    p.set_defaults(func=run_track, outputs=_track_outputs, interrupted=_track_interrupted)
+
+
+def _frames_folder(args: argparse.Namespace) -> str | None:
+    """Where parallel per-frame estimates are kept (None: the frames are estimated serially)."""
+    if args.natnet is not None or (args.workers == 1 and not args.scheduler):
+        return None
+    return args.frames_dir or str(Path(args.out).with_suffix(".frames"))
+
+
+def _track_outputs(args: argparse.Namespace) -> list[tuple[str, str | None, str]]:
+    return [
+        ("--out", args.out, "file"),
+        ("--rerun", args.rerun, "file"),
+        ("--plot", args.plot, "figure"),
+        ("--frames-dir", _frames_folder(args), "folder"),
+    ]
+
+
+def _track_interrupted(args: argparse.Namespace) -> str:
+    """What an interrupted ``track`` kept: the finished chunks of per-frame estimates of a
+    parallel run (``--workers`` > 1 or ``--scheduler``)."""
+    folder = _frames_folder(args)
+    if args.natnet is not None:
+        return "nothing was tracked yet"
+    if folder is None:
+        return (
+            "nothing was written (with --workers 2 or more the per-frame estimates are kept in "
+            "--frames-dir and a rerun resumes); run the command again to start over"
+        )
+    n = len(list(Path(folder).glob("chunk_*.npz"))) if Path(folder).is_dir() else 0
+    return (
+        f"{n} finished chunk{'' if n == 1 else 's'} of per-frame estimates kept in {folder}; run "
+        "the same command again to resume"
+    )
 
 
 def _configuration(args: argparse.Namespace, m: int) -> Any:
@@ -290,6 +324,9 @@ def _run_live(args: argparse.Namespace) -> int:
                     stopped = f"{args.duration:g} s"
                     break
     except KeyboardInterrupt:
+        from .cli import acknowledge_interrupt
+
+        acknowledge_interrupt()  # taken: save what was tracked
         stopped = "Ctrl-C"
     except ce.mocap.StreamTimeoutError as err:
         if not latency:
@@ -501,7 +538,14 @@ def add_demo(sub: Any) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-rerun", action="store_true", help="skip demo.rrd")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
-    p.set_defaults(func=run_demo_command)
+    p.set_defaults(
+        func=run_demo_command,
+        outputs=lambda args: [("--out", args.out, "folder")],
+        interrupted=lambda args: (
+            f"the demo does not resume (files in {args.out} may be from an earlier run); run it "
+            "again to start over"
+        ),
+    )
 
 
 def run_demo_command(args: argparse.Namespace) -> int:
@@ -544,7 +588,10 @@ def add_bench(sub: Any) -> None:
     )
     p.add_argument("--repeats", type=int, default=20, help="repetitions per operation")
     p.add_argument("--seed", type=int, default=0)
-    p.set_defaults(func=run_bench_command)
+    p.set_defaults(
+        func=run_bench_command,
+        interrupted=lambda args: "nothing was written (bench writes no files)",
+    )
 
 
 def run_bench_command(args: argparse.Namespace) -> int:

@@ -20,12 +20,13 @@ log = logging.getLogger(__name__)
 C3D_UNITS: dict[str, float] = {"m": 1.0, "cm": 1e-2, "mm": 1e-3}
 
 
-def _import_ezc3d() -> Any:
+def _import_ezc3d(path: Path) -> Any:
     try:
         import ezc3d
     except ImportError as err:
-        raise ImportError(
-            "reading .c3d files needs the 'ezc3d' package: pip install ctcr-est[mocap]"
+        raise DataFileError(
+            f"{path}: reading .c3d files needs the 'ezc3d' package of the extra 'mocap': "
+            "pip install 'ctcr-est[mocap]' (or pip install ezc3d)"
         ) from err
     return ezc3d
 
@@ -58,15 +59,14 @@ def read_c3d(path: str | os.PathLike[str], *, zero_is_missing: bool = True) -> M
 
     Raises
     ------
-    ImportError
-        ``ezc3d`` is not installed (``pip install ctcr-est[mocap]``).
     DataFileError
-        The file is missing or unreadable, or has an unknown unit or a bad rate.
+        The file is missing or unreadable, has an unknown unit or a bad rate, or ``ezc3d`` is
+        not installed (the message names ``pip install 'ctcr-est[mocap]'``).
     """
-    ezc3d = _import_ezc3d()
     p = Path(path)
     if not p.is_file():
         raise DataFileError(f"marker file {str(p)!r} does not exist")
+    ezc3d = _import_ezc3d(p)
     try:
         c = ezc3d.c3d(str(p))
     except Exception as err:  # ezc3d raises plain RuntimeError/IOError on bad files

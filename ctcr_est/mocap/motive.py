@@ -35,6 +35,7 @@ from __future__ import annotations
 import csv
 import logging
 import math
+import operator
 import os
 from collections.abc import Sequence
 from pathlib import Path
@@ -163,12 +164,44 @@ def read_motive_csv(
         prefixes = tuple(label_prefix)
     try:
         with open(p, newline="", encoding="utf-8-sig") as fh:
-            rows = list(csv.reader(fh))
+            return _read_open(
+                p, fh, marker_sets, unlabeled, rigid_body_markers, label_prefix, prefixes,
+                length_units, partial_last_row,
+            )  # fmt: skip
     except FileNotFoundError as err:
         raise DataFileError(f"marker file {str(p)!r} does not exist") from err
     except (OSError, UnicodeDecodeError, csv.Error) as err:
         raise DataFileError(f"{p}: cannot read as CSV text ({err})") from err
 
+
+def _count_newlines(path: Path) -> int:
+    """Newline bytes in ``path`` (an upper bound on its rows, read in 64 KiB blocks)."""
+    n = 0
+    with open(path, "rb") as fb:
+        for block in iter(lambda: fb.read(1 << 16), b""):
+            n += block.count(b"\n")
+    return n
+
+
+def _read_open(
+    p: Path,
+    fh: Any,
+    marker_sets: Sequence[str] | None,
+    unlabeled: bool,
+    rigid_body_markers: bool,
+    label_prefix: str | Sequence[str] | None,
+    prefixes: tuple[str, ...] | None,
+    length_units: str | None,
+    partial_last_row: str,
+) -> MarkerTrajectory:
+    """The body of :func:`read_motive_csv` on the open file ``fh``: the header rows are read
+    into lists, the data rows are streamed into preallocated arrays (the file's text is never
+    held whole)."""
+    reader = csv.reader(fh)
+    rows: list[list[str]] = []  # the header rows only (at most _MAX_HEADER_ROWS)
+    first_row = next(reader, None)
+    if first_row is not None:
+        rows.append(first_row)
     # ---- line 1: the header information --------------------------------------------------
     if not rows or not rows[0] or rows[0][0].strip() != "Format Version":
         first = rows[0][:4] if rows else []
@@ -217,8 +250,12 @@ def read_motive_csv(
 
     # ---- the column header row ("Frame,Time (Seconds),...") and the labelled rows ---------
     hdr_index = None
-    for i in range(1, min(len(rows), _MAX_HEADER_ROWS)):
-        if rows[i] and rows[i][0].strip().lower() == "frame":
+    for i in range(1, _MAX_HEADER_ROWS):
+        row = next(reader, None)
+        if row is None:
+            break
+        rows.append(row)
+        if row and row[0].strip().lower() == "frame":
             hdr_index = i
             break
     if hdr_index is None:
@@ -324,37 +361,35 @@ def read_motive_csv(
         dup = next(lab for lab in labels if labels.count(lab) > 1)
         raise DataFileError(f"{p}: marker {dup!r} appears in more than one column group")
 
-    # ---- data rows ------------------------------------------------------------------------
-    data_rows = rows[hdr_index + 1 :]
-    last_nonempty = len(data_rows) - 1
-    while last_nonempty >= 0 and not any(c.strip() for c in data_rows[last_nonempty]):
-        last_nonempty -= 1
-    times: list[float] = []
-    frames: list[int] = []
-    values: list[list[float]] = []
+    # ---- data rows, streamed into preallocated arrays ------------------------------------
+    # Sized by the newlines left (rows end in \n or \r\n; a file of bare \r grows the arrays)
+    # and at most the file size over ncols (a kept row has ncols cells, so ncols bytes).
+    k = len(chosen)
+    size = max(_count_newlines(p) - hdr_index, 1)
+    size = min(size, os.path.getsize(p) // max(ncols, 1) + 1)
+    values = np.empty((size, 3 * k))
+    times = np.empty(size)
+    frames = np.empty(size, dtype=np.int64)
+    cells_of = operator.itemgetter(*[col + d for _l, _t, col, _m, _p in chosen for d in range(3)])
+    n = 0
     dropped_partial = 0
     blank_rows = 0
-    nan = math.nan
-    for r, row in enumerate(data_rows[: last_nonempty + 1]):
-        line = hdr_index + 2 + r
-        if not any(c.strip() for c in row):
-            blank_rows += 1
+    pending_blank = 0  # blank rows not yet known to lie before another data row
+    short: tuple[int, int] | None = None  # (line, cells) of a short row, fine only if last
+    nan, inf = math.nan, math.inf
+    line = hdr_index + 1
+    for row in reader:
+        line += 1
+        if not (row and (row[0].strip() or any(c.strip() for c in row))):
+            pending_blank += 1
             continue
+        if short is not None:  # the short row was not the last one
+            _short_row_error(p, short, ncols)
+        blank_rows += pending_blank
+        pending_blank = 0
         if len(row) < ncols:
-            if r == last_nonempty and partial_last_row == "drop":
-                dropped_partial += 1
-                log.warning(
-                    "%s: line %d has %d of %d cells (file truncated?); dropping that last row",
-                    p,
-                    line,
-                    len(row),
-                    ncols,
-                )
-                continue
-            raise DataFileError(
-                f"{p}: line {line} has {len(row)} cells but the column header has {ncols} "
-                "(truncated row)"
-            )
+            short = (line, len(row))
+            continue
         if len(row) > ncols and any(c.strip() for c in row[ncols:]):
             raise DataFileError(
                 f"{p}: line {line} has {len(row)} cells but the column header has {ncols}; "
@@ -369,36 +404,41 @@ def read_motive_csv(
             ) from err
         if not math.isfinite(t):
             raise DataFileError(f"{p}: line {line} (frame {frame}): time must be finite, got {t!r}")
-        if times and t <= times[-1]:
+        if n and t <= times[n - 1]:
             raise DataFileError(
                 f"{p}: line {line}: time goes backwards or repeats at frame {frame}: {t!r} s "
-                f"after {times[-1]!r} s (frame {frames[-1]})"
+                f"after {float(times[n - 1])!r} s (frame {int(frames[n - 1])})"
             )
-        vals: list[float] = []
-        for label, _typ, col, _mid, _par in chosen:
-            for d in range(3):
-                c = row[col + d].strip()
-                if c == "":
-                    vals.append(nan)
-                    continue
-                try:
-                    v = float(c)
-                except ValueError as err:
-                    raise DataFileError(
-                        f"{p}: line {line}, column {col + d + 1} ({label!r} {'XYZ'[d]}): "
-                        f"not a number: {c!r}"
-                    ) from err
-                if math.isinf(v):
-                    raise DataFileError(
-                        f"{p}: line {line}, column {col + d + 1} ({label!r}): infinite value {c!r}"
-                    )
-                vals.append(v)
-        times.append(t)
-        frames.append(frame)
-        values.append(vals)
+        cells = cells_of(row)
+        try:
+            vals = [float(c) if c else nan for c in cells]
+            if inf in vals or -inf in vals:
+                raise ValueError("infinite")
+        except ValueError:
+            vals = _parse_cells(p, line, cells, chosen)
+        if n == len(times):  # more rows than newlines (bare \r line ends): grow by half
+            values, times, frames = (np.resize(a, (n + n // 2 + 1, *a.shape[1:]))
+                                     for a in (values, times, frames))  # fmt: skip
+        values[n] = vals
+        times[n] = t
+        frames[n] = frame
+        n += 1
+    if short is not None:
+        if partial_last_row != "drop":
+            _short_row_error(p, short, ncols)
+        dropped_partial += 1
+        log.warning(
+            "%s: line %d has %d of %d cells (file truncated?); dropping that last row",
+            p,
+            short[0],
+            short[1],
+            ncols,
+        )
 
-    k = len(chosen)
-    positions = np.array(values, dtype=float).reshape(len(times), k, 3) * scale
+    positions = values[:n].reshape(n, k, 3)
+    positions *= scale
+    times = times[:n]
+    frame_arr = frames[:n]
     nan_mask = np.isnan(positions)
     partial = nan_mask.any(axis=2) & ~nan_mask.all(axis=2)
     n_partial = int(partial.sum())
@@ -406,7 +446,6 @@ def read_motive_csv(
         positions[partial] = np.nan
         log.warning("%s: %d markers had only some of X, Y, Z; made missing", p, n_partial)
     missing = np.isnan(positions[:, :, 0])
-    frame_arr = np.array(frames, dtype=np.int64)
     source: dict[str, Any] = {
         "file": str(p),
         "format": "motive-csv",
@@ -422,9 +461,9 @@ def read_motive_csv(
         "original_units": units,
         "length_scale_to_m": scale,
         "has_timecode": has_timecode,
-        "first_frame": int(frame_arr[0]) if frames else None,
-        "last_frame": int(frame_arr[-1]) if frames else None,
-        "frame_gaps": int((np.diff(frame_arr) > 1).sum()) if len(frames) > 1 else 0,
+        "first_frame": int(frame_arr[0]) if n else None,
+        "last_frame": int(frame_arr[-1]) if n else None,
+        "frame_gaps": int((np.diff(frame_arr) > 1).sum()) if n > 1 else 0,
         "ids": {c[0]: c[3] for c in chosen},
         "marker_types": {c[0]: c[1] for c in chosen},
         "missing_cells": int(missing.sum()),
@@ -437,8 +476,40 @@ def read_motive_csv(
     if parents:
         source["parents"] = {c[0]: c[4] for c in chosen}
     declared = source["total_exported_frames"]
-    if declared is not None and declared != len(times):
-        log.warning(
-            "%s: header declares %d exported frames but %d were read", p, declared, len(times)
-        )
-    return MarkerTrajectory(np.array(times), positions, labels, source)
+    if declared is not None and declared != n:
+        log.warning("%s: header declares %d exported frames but %d were read", p, declared, n)
+    return MarkerTrajectory(times, positions, labels, source)
+
+
+def _short_row_error(p: Path, short: tuple[int, int], ncols: int) -> None:
+    raise DataFileError(
+        f"{p}: line {short[0]} has {short[1]} cells but the column header has {ncols} "
+        "(truncated row)"
+    )
+
+
+def _parse_cells(
+    p: Path, line: int, cells: tuple[str, ...], chosen: list[tuple[str, str, int, str, str]]
+) -> list[float]:
+    """The marker cells of one row, cell by cell (the slow path: blank cells with spaces, or a
+    cell that is not a finite number, named by line, column and marker)."""
+    vals: list[float] = []
+    for i, raw in enumerate(cells):
+        label, col, d = chosen[i // 3][0], chosen[i // 3][2], i % 3
+        c = raw.strip()
+        if c == "":
+            vals.append(math.nan)
+            continue
+        try:
+            v = float(c)
+        except ValueError as err:
+            raise DataFileError(
+                f"{p}: line {line}, column {col + d + 1} ({label!r} {'XYZ'[d]}): "
+                f"not a number: {c!r}"
+            ) from err
+        if math.isinf(v):
+            raise DataFileError(
+                f"{p}: line {line}, column {col + d + 1} ({label!r}): infinite value {c!r}"
+            )
+        vals.append(v)
+    return vals
