@@ -326,8 +326,8 @@ def _counts(name: str, value: Any) -> np.ndarray:
 
 # ---------------------------------------------------------------------------- scenarios
 def plot_scenario_bars(
-    table: Mapping[str, Mapping[Hashable, Mapping[str, float]]],
-    paper: Mapping[str, Mapping[Hashable, Mapping[str, float]]] | None = None,
+    table: Mapping[str, Mapping[Any, Mapping[str, float]]],
+    paper: Mapping[str, Mapping[Any, Mapping[str, float]]] | None = None,
     *,
     path: str | os.PathLike[str],
     title: str | None = None,

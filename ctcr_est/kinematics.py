@@ -260,7 +260,7 @@ class UnloadedKinematics:
             if ops is not None:
                 qc = Configuration.from_vector(unique_q[u])
                 for i in rows:
-                    ops[i] = self.response_operator(qc, s[i], **response)
+                    ops[i] = self.response_operator(qc, s[i], **(response or {}))
         if bar is not None:
             bar.close()
         return p0, R0, ops

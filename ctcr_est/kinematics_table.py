@@ -193,6 +193,7 @@ class KinematicsTable:
             raise ConfigurationError(
                 f"a kinematics table needs a two-tube robot, {robot.name!r} has {robot.n_tubes}"
             )
+        self.centre_error_mm: np.ndarray | None = None  # a fresh table's check (not saved)
         vals = np.asarray(values)
         width = int(n_markers) * 9 + int(n_profile) * 6
         if vals.ndim != 4 or vals.shape[-1] != width or min(vals.shape[:3]) < 3:

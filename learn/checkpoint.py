@@ -142,7 +142,7 @@ def _tensor_digest(tensors: Mapping[str, torch.Tensor]) -> str:
         t = tensors[name].detach().cpu().contiguous()
         head = json.dumps([name, str(t.dtype).removeprefix("torch."), list(t.shape)])
         h.update(head.encode("utf-8") + b"\0")
-        h.update(memoryview(t.reshape(-1).view(torch.uint8).numpy()))
+        h.update(t.reshape(-1).view(torch.uint8).numpy().data)
     return h.hexdigest()
 
 

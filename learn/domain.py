@@ -52,7 +52,7 @@ def deflection_norms(markers: np.ndarray, p0: np.ndarray) -> np.ndarray:
     return 1e3 * np.linalg.norm(np.asarray(markers) - np.asarray(p0), axis=-1)
 
 
-def _union(values: Sequence[Sequence[float]]) -> list[float] | None:
+def _union(values: Sequence[Sequence[float] | None]) -> list[float] | None:
     vals = [v for v in values if v is not None]
     if not vals:
         return None

@@ -504,6 +504,8 @@ def deflection_features(markers: Any, reference: UnloadedReference) -> Any:
         The reference has another marker count or sample count, or is not finite.
     """
     n, K = _check_reference(markers, reference)
+    d: Any  # torch tensors or numpy arrays, like the markers
+    R0: Any
     if _is_torch(markers):
         p0 = torch.as_tensor(reference.p0, dtype=markers.dtype, device=markers.device)
         R0 = torch.as_tensor(reference.R0, dtype=markers.dtype, device=markers.device)
@@ -534,6 +536,8 @@ def response_features(markers: Any, reference: UnloadedReference) -> Any:
             "learn.features.unloaded_reference(robot, q, K, response=True)"
         )
     n, _ = _check_reference(markers, reference)
+    d: Any  # torch tensors or numpy arrays, like the markers
+    M: Any
     if _is_torch(markers):
         M = torch.as_tensor(reference.response, dtype=markers.dtype, device=markers.device)
         p0 = torch.as_tensor(reference.p0, dtype=markers.dtype, device=markers.device)
@@ -559,6 +563,8 @@ def masked_features(markers: Any, reference: UnloadedReference) -> Any:
     1.0 missing, 0.0 seen).
     """
     n, K = _check_reference(markers, reference)
+    miss: Any  # torch tensors or numpy arrays, like the markers
+    filled: Any
     if _is_torch(markers):
         miss = torch.isnan(markers).all(-1)  # (n, K)
         p0 = torch.as_tensor(reference.p0, dtype=markers.dtype, device=markers.device)

@@ -56,6 +56,8 @@ class UncertaintyHead(nn.Module):
         Calibration factor applied to every sigma (buffer, saved with the weights).
     """
 
+    scale: torch.Tensor  # a buffer (registered in __init__): the calibration factor
+
     def __init__(self, n_inputs: int, n_outputs: int, hidden: int = 128) -> None:
         super().__init__()
         self.hidden = nn.Linear(int(n_inputs), int(hidden))

@@ -117,7 +117,7 @@ def _versions() -> dict[str, str]:
     try:
         import casadi
 
-        out["casadi"] = casadi.__version__
+        out["casadi"] = str(getattr(casadi, "__version__", "unknown"))
     except ImportError:  # pragma: no cover
         pass
     return out

@@ -311,10 +311,10 @@ def _shard_entry(raw: Any, at: str) -> ShardEntry:
     file = raw.get("file")
     if not isinstance(file, str) or Path(file).is_absolute() or ".." in Path(file).parts:
         raise DataFileError(f"{at}.file is {_short(file)}, expected a path inside the folder")
-    counts = {}
+    counts: dict[str, int] = {}
     for key in ("start", "stop", "n_ok", "n_failed"):
         value = raw.get(key)
-        if not _is_int(value) or value < 0:
+        if not isinstance(value, int) or isinstance(value, bool) or value < 0:
             raise DataFileError(f"{at}.{key} is {_short(value)}, expected an integer >= 0")
         counts[key] = value
     if counts["n_ok"] + counts["n_failed"] != counts["stop"] - counts["start"]:

@@ -19,7 +19,7 @@ from typing import Any
 
 __all__ = ["PAPER", "PAPER_TABLE_II", "PAPER_TABLE_III", "PAPER_PEAKS7"]
 
-PAPER_TABLE_II: dict[str, tuple[float, ...]] = {
+PAPER_TABLE_II: dict[str, tuple[Any, ...]] = {  # counts and spacings int, errors N/m
     "counts": (185, 37, 18, 12, 9),
     "spacing_mm": (1, 5, 10, 15, 20),
     "error": (0.039, 0.020, 0.015, 0.018, 0.0195),

@@ -11,7 +11,7 @@ import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
@@ -29,6 +29,9 @@ from .config import (
 from .evaluation import evaluate_model
 from .protocol import stage_bar
 from .specs import dataset_for, training_data, with_cached_reference
+
+if TYPE_CHECKING:
+    from learn.train import Mode
 
 __all__ = [
     "TrainResult",
@@ -296,7 +299,7 @@ def _scenario_description(loaded: list[Dataset]) -> dict[str, Any]:
 
 def _fit(
     model: str,
-    mode: str,
+    mode: Mode,
     items: list[Any],
     rob: Robot,
     network: Any,

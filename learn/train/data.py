@@ -162,7 +162,7 @@ class TrainingData:
             them (for the ``"masked"`` encoding, which takes missing markers as input).
         """
         markers = np.asarray(ds.markers, dtype=float)
-        arrays = {
+        arrays: dict[str, Any] = {
             "markers": markers,
             "q": np.asarray(ds.q, dtype=float),
             "f_body": np.asarray(ds.f_body, dtype=float),

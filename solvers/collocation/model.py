@@ -382,9 +382,9 @@ class CollocationModel:
         left = deadline - time.perf_counter()
         if opts.shooting_fallback and opts.continuation != "never" and left > 0:
             tried.append("the shooting solution as a guess")
-            w0 = self._shooting_guess(params, _problem, left)
-            if w0 is not None:
-                w, res, its, ok = self._newton(w0, params)
+            guess = self._shooting_guess(params, _problem, left)
+            if guess is not None:
+                w, res, its, ok = self._newton(guess, params)
                 total_its += its
                 last_res = res
                 if ok:

@@ -186,7 +186,7 @@ def _collocation_residual(model: CollocationModel, v: _Variables, prm: _Paramete
         colloc_params[pl.ay] = v.ay
         colloc_params[pl.mu] = mu
         colloc_params[pl.c] = c_used
-    if model.tip_load:
+    if pl.tip_force is not None and pl.tip_moment is not None:  # a model with a tip load
         colloc_params[pl.tip_force] = prm.tipF
         colloc_params[pl.tip_moment] = prm.tipM
     return g_fn(v.w, colloc_params)
@@ -517,7 +517,7 @@ class InverseProblem:
             if used.any()
             else float("nan")
         )
-        ok = bool(stats.get("success", False)) and np.all(np.isfinite(x))
+        ok = bool(stats.get("success", False)) and bool(np.all(np.isfinite(x)))
         return IpoptResult(
             loads=loads,
             x=x,
