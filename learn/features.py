@@ -179,7 +179,7 @@ class UnloadedReference:
         with_ops = [p.response is not None for p in parts]
         if any(with_ops) and not all(with_ops):
             raise MeasurementError("cannot join references with and without response operators")
-        M = np.concatenate([p.response for p in parts]) if all(with_ops) else None  # type: ignore[misc]
+        M = np.concatenate([p.response for p in parts]) if all(with_ops) else None
         return UnloadedReference(
             np.concatenate([p.p0 for p in parts]), np.concatenate([p.R0 for p in parts]), M
         )
