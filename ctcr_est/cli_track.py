@@ -410,6 +410,10 @@ def run_track(args: argparse.Namespace) -> int:
 
     if (args.recording is None) == (args.natnet is None):
         raise ConfigurationError("give a recording file or --natnet HOST[:PORT] (one of them)")
+    if not isinstance(args.workers, int) or args.workers < 1:
+        raise ConfigurationError(f"--workers must be >= 1, got {args.workers!r}")
+    if not (np.isfinite(args.gate) and args.gate > 0):
+        raise ConfigurationError(f"--gate must be a distance > 0 (m), got {args.gate!r}")
     if args.natnet is not None:
         return _run_live(args)
     traj = ce.read_markers(args.recording)
@@ -447,8 +451,6 @@ def run_track(args: argparse.Namespace) -> int:
     tracker = ce.ForceTracker.from_estimator(est, **opts)
     t0 = time.perf_counter()
     estimates = None
-    if not isinstance(args.workers, int) or args.workers < 1:
-        raise ConfigurationError(f"--workers must be >= 1, got {args.workers!r}")
     if args.workers > 1 or args.scheduler:
         tracker.check_recording(traj, q)  # before any work: marker count, units, q
         from .frames import EstimatorSpec, estimate_frames

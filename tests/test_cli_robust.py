@@ -153,6 +153,12 @@ def test_plot_without_matplotlib_is_refused_before_work(tmp_path, capsys, no_wor
     assert code == 2 and "ctcr-est[plot]" in _one_line(err)
 
 
+@pytest.mark.parametrize("option", [["--gate", "-1"], ["--gate", "nan"], ["--workers", "0"]])
+def test_track_bad_gate_or_workers_is_refused_before_work(option, capsys, no_work) -> None:
+    code, err = _run(["track", "rec.npz", "--alpha", "0,0", *option], capsys)
+    assert code == 2 and option[0] in _one_line(err)
+
+
 # ---------------------------------------------------------------- unexpected exceptions
 def test_internal_error_is_one_line_exit_1_and_verbose_shows_traceback(
     tmp_path, capsys, monkeypatch
