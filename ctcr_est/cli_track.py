@@ -315,7 +315,7 @@ def _run_live(args: argparse.Namespace) -> int:
                     pts = transform.apply(pts)
                 step = tracker.step(frame.time_s, pts, q)
                 latency.append(time.perf_counter() - received)
-                if rec is not None:
+                if rec is not None and shape is not None:
                     viz.log_frame(rec, i, frame.time_s, robot, q, shape, pts, tracked=step.mean)
                 if args.frames is not None and i + 1 >= args.frames:
                     stopped = f"{args.frames} frames"
@@ -442,7 +442,7 @@ def run_track(args: argparse.Namespace) -> int:
                 "fixed --register FILE.toml and let the markers be assigned"
             )
         traj, registered = _register(traj, args.register, est, q0)
-    if unordered:
+    if unordered and K is not None:
         traj, used = _assign(traj, K, est, q0, args.gate)
     opts: dict[str, Any] = {}
     auto = args.process_noise == "auto"
