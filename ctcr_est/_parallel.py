@@ -1,9 +1,12 @@
-"""Shared helpers of the parallel and long-running jobs: progress bars and Dask clients."""
+"""Shared helpers of the parallel and long-running jobs: progress bars, process pools and Dask
+clients."""
 
 from __future__ import annotations
 
+import signal
 import sys
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from concurrent.futures import ProcessPoolExecutor
 from contextlib import contextmanager
 from typing import Any
 
@@ -17,6 +20,32 @@ def progress_bar(enabled: bool, total: int, *, unit: str, desc: str, initial: in
     from tqdm.auto import tqdm
 
     return tqdm(total=total, initial=initial, unit=unit, desc=desc, leave=False, file=sys.stderr)
+
+
+def _quiet_worker(initializer: Callable[..., None] | None, *initargs: Any) -> None:
+    """Worker start: Ctrl-C is the parent's to handle (no traceback per worker), then the job's
+    own initializer."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if initializer is not None:
+        initializer(*initargs)
+
+
+@contextmanager
+def process_pool(
+    workers: int, initializer: Callable[..., None] | None = None, initargs: tuple[Any, ...] = ()
+) -> Iterator[ProcessPoolExecutor]:
+    """A process pool of ``workers`` processes that ignore SIGINT. Left normally, it waits for
+    its tasks; left by an exception (Ctrl-C, an error, a consumer that stopped), it cancels the
+    queued tasks instead of running them all first (only the running ones finish)."""
+    pool = ProcessPoolExecutor(
+        max_workers=workers, initializer=_quiet_worker, initargs=(initializer, *initargs)
+    )
+    try:
+        yield pool
+    except BaseException:
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
+    pool.shutdown(wait=True)
 
 
 @contextmanager

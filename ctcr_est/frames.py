@@ -15,7 +15,7 @@ import hashlib
 import json
 import os
 from collections.abc import Iterator
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import as_completed
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from ._io import atomic_savez
-from ._parallel import dask_client, progress_bar
+from ._parallel import dask_client, process_pool, progress_bar
 from .errors import ConfigurationError, DataFileError
 from .estimate import ForceEstimate
 
@@ -151,7 +151,7 @@ def _run(spec: EstimatorSpec, pos: np.ndarray, qs: np.ndarray, todo: list[tuple[
         for a, b in todo:
             yield a, _chunk(spec_d, pos[a:b], qs[a:b])
         return
-    with ProcessPoolExecutor(max_workers=workers) as pool:
+    with process_pool(workers) as pool:
         futures = {pool.submit(_chunk, spec_d, pos[a:b], qs[a:b], True): a for a, b in todo}
         for fut in as_completed(futures):
             yield futures[fut], fut.result()

@@ -11,14 +11,13 @@ import logging
 import os
 import time
 from collections.abc import Iterator
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from .._io import atomic_write_bytes, atomic_write_text
-from .._parallel import dask_client, progress_bar
+from .._parallel import dask_client, process_pool, progress_bar
 from ..errors import ConfigurationError, CtcrError, DataFileError
 from ..estimate import N_PROFILE
 from ..robot import Robot, load_robot
@@ -430,9 +429,7 @@ def _run(
         for a, b in todo:
             yield _solve_shard(a, b)
         return
-    with ProcessPoolExecutor(
-        max_workers=workers, initializer=_init_worker, initargs=init_args
-    ) as pool:
+    with process_pool(workers, _init_worker, init_args) as pool:
         futures = [pool.submit(_solve_shard, a, b) for a, b in todo]
         from concurrent.futures import as_completed
 
