@@ -25,6 +25,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+from .cli_common import format_table, parse_floats
 from .cli_estimate import add_estimate
 from .cli_learn import add_adapt, add_evaluate, add_train
 from .cli_track import add_bench, add_demo, add_track
@@ -142,20 +143,6 @@ def acknowledge_interrupt() -> None:
         _GUARD.acknowledge()
 
 
-class _UsageError(Exception):
-    """A command-line value that cannot be parsed (exit code 2)."""
-
-
-def _floats(text: str, name: str, count: int | None = None) -> list[float]:
-    try:
-        values = [float(v) for v in text.split(",") if v.strip() != ""]
-    except ValueError as err:
-        raise _UsageError(f"{name}: expected comma-separated numbers, got {text!r}") from err
-    if count is not None and len(values) != count:
-        raise _UsageError(f"{name}: expected {count} comma-separated numbers, got {text!r}")
-    return values
-
-
 def check_output(option: str, path: str | os.PathLike[str] | None, kind: str = "file") -> None:
     """Refuse, before any work, an output that cannot be written.
 
@@ -223,11 +210,6 @@ def check_output(option: str, path: str | os.PathLike[str] | None, kind: str = "
         )
 
 
-def _table(rows: Sequence[tuple[str, str]]) -> str:
-    width = max(len(k) for k, _ in rows)
-    return "\n".join(f"{k.ljust(width)}  {v}" for k, v in rows)
-
-
 # ---------------------------------------------------------------------------- simulate
 def _add_simulate(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
@@ -266,18 +248,18 @@ def _run_simulate(args: argparse.Namespace) -> int:
         raise ConfigurationError(f"--out must end in .npz or .csv, got {args.out!r}")
     robot = ce.load_robot(args.robot)
     m = robot.n_tubes
-    alpha = _floats(args.alpha, "--alpha", m) if args.alpha else [0.0] * m
-    beta = _floats(args.beta, "--beta", m) if args.beta else [0.0] * m
+    alpha = parse_floats(args.alpha, "--alpha", m) if args.alpha else [0.0] * m
+    beta = parse_floats(args.beta, "--beta", m) if args.beta else [0.0] * m
     q = ce.Configuration(alpha=tuple(alpha), beta=tuple(beta))
-    comps = [_floats(text, "--load", 4) for text in args.load]
+    comps = [parse_floats(text, "--load", 4) for text in args.load]
     loads = ce.GaussianLoads(
         ax=tuple(c[0] for c in comps),
         ay=tuple(c[1] for c in comps),
         mu=tuple(c[2] for c in comps),
         c=tuple(c[3] for c in comps),
     )
-    tip_force = _floats(args.tip_force, "--tip-force", 3) if args.tip_force else None
-    tip_moment = _floats(args.tip_moment, "--tip-moment", 3) if args.tip_moment else None
+    tip_force = parse_floats(args.tip_force, "--tip-force", 3) if args.tip_force else None
+    tip_moment = parse_floats(args.tip_moment, "--tip-moment", 3) if args.tip_moment else None
     kwargs = {}
     if args.method:
         kwargs["method"] = args.method
@@ -287,7 +269,7 @@ def _run_simulate(args: argparse.Namespace) -> int:
     written = shape.to_npz(out) if out.suffix == ".npz" else shape.to_csv(out)
     tip_mm = shape.tip * 1e3
     print(
-        _table(
+        format_table(
             [
                 ("robot", f"{robot.name} ({m} tubes, S = {shape.length * 1e3:.2f} mm)"),
                 ("method", shape.info.method),
@@ -370,7 +352,7 @@ def _run_generate(args: argparse.Namespace) -> int:
     )
     meta = ds.meta
     print(
-        _table(
+        format_table(
             [
                 (
                     "scenario",
@@ -489,7 +471,7 @@ def _run(args: argparse.Namespace, guard: _InterruptGuard) -> int:
 
 def _report(args: argparse.Namespace, err: Exception) -> int:
     """One line for ``err`` and its exit code (see :func:`main`)."""
-    if isinstance(err, (_UsageError, ConfigurationError, LoadError)):
+    if isinstance(err, (ConfigurationError, LoadError)):
         return _fail(args, str(err), EXIT_USAGE)
     if isinstance(err, CtcrError):
         return _fail(args, str(err), EXIT_FAILURE)

@@ -26,6 +26,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from .cli_common import format_table, parse_floats
 from .errors import ConfigurationError, DataFileError
 
 if TYPE_CHECKING:
@@ -34,21 +35,6 @@ if TYPE_CHECKING:
 __all__ = ["add_estimate", "MarkerFrameData", "read_marker_frame"]
 
 EXIT_OK, EXIT_FAILURE = 0, 1
-
-
-def _table(rows: list[tuple[str, str]]) -> str:
-    width = max(len(k) for k, _ in rows)
-    return "\n".join(f"{k.ljust(width)}  {v}" for k, v in rows)
-
-
-def _floats(text: str, name: str, count: int | None = None) -> tuple[float, ...]:
-    try:
-        values = tuple(float(v) for v in text.split(",") if v.strip() != "")
-    except ValueError as err:
-        raise ConfigurationError(f"{name}: expected comma-separated numbers, got {text!r}") from err
-    if count is not None and len(values) != count:
-        raise ConfigurationError(f"{name}: expected {count} comma-separated numbers, got {text!r}")
-    return values
 
 
 # ---------------------------------------------------------------------------- marker files
@@ -274,12 +260,12 @@ def _run_estimate(args: argparse.Namespace) -> int:
     frame = read_marker_frame(args.markers, args.frame)
     est = _estimator(args)
     m = est.robot.n_tubes
-    alpha = _floats(args.alpha, "--alpha", m)
-    beta = _floats(args.beta, "--beta", m) if args.beta else (0.0,) * m
+    alpha = parse_floats(args.alpha, "--alpha", m)
+    beta = parse_floats(args.beta, "--beta", m) if args.beta else (0.0,) * m
     q = ce.Configuration(alpha=alpha, beta=beta)
     s_markers = frame.s_markers
     if args.s_markers:
-        s_markers = np.array(_floats(args.s_markers, "--s-markers", frame.markers.shape[0]))
+        s_markers = np.array(parse_floats(args.s_markers, "--s-markers", frame.markers.shape[0]))
     r = est.estimate(frame.markers, q, s_markers=s_markers)
 
     rows = [
@@ -325,5 +311,5 @@ def _run_estimate(args: argparse.Namespace) -> int:
         rows.append(("warning", "; ".join(r.extra["extrapolation"])))
     if args.out is not None:
         rows.append(("written to", str(r.save(args.out))))
-    print(_table(rows))
+    print(format_table(rows))
     return EXIT_OK if r.converged else EXIT_FAILURE

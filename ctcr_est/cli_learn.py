@@ -13,16 +13,12 @@ import dataclasses
 import sys
 from pathlib import Path
 
+from .cli_common import format_table
 from .errors import ConfigurationError
 
 __all__ = ["add_adapt", "add_evaluate", "add_train"]
 
 EXIT_OK = 0
-
-
-def _table(rows: list[tuple[str, str]]) -> str:
-    width = max(len(k) for k, _ in rows)
-    return "\n".join(f"{k.ljust(width)}  {v}" for k, v in rows)
 
 
 def _progress(args: argparse.Namespace) -> bool:
@@ -200,7 +196,7 @@ def _run_train(args: argparse.Namespace) -> int:
         ("checkpoint", str(res.checkpoint)),
         ("configuration", str(res.config_file)),
     ]
-    print(_table(rows))
+    print(format_table(rows))
     return EXIT_OK
 
 
@@ -414,7 +410,7 @@ def _run_adapt(args: argparse.Namespace) -> int:
         return "-" if v is None else f"{v:.4f} ± {s:.4f} N/m"
 
     print(
-        _table(
+        format_table(
             [
                 ("samples", f"{res.n_adapt} to adapt, {res.n_test} held out"),
                 ("held-out error before", fmt(res.error_before, res.sem_before)),

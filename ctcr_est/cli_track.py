@@ -10,21 +10,10 @@ from typing import Any
 
 import numpy as np
 
+from .cli_common import format_table, parse_floats
 from .errors import ConfigurationError
 
 __all__ = ["add_bench", "add_demo", "add_track"]
-
-
-def _table(rows: list[tuple[str, str]]) -> str:
-    width = max(len(k) for k, _ in rows)
-    return "\n".join(f"{k.ljust(width)}  {v}" for k, v in rows)
-
-
-def _floats(text: str, name: str) -> tuple[float, ...]:
-    try:
-        return tuple(float(v) for v in text.split(",") if v.strip())
-    except ValueError as err:
-        raise ConfigurationError(f"{name}: expected comma-separated numbers, got {text!r}") from err
 
 
 # ---------------------------------------------------------------------------- track
@@ -157,7 +146,7 @@ def _configuration(args: argparse.Namespace, m: int) -> Any:
     values = {}
     for name in ("alpha", "beta"):
         text = getattr(args, name)
-        vals = _floats(text, f"--{name}") if text else (0.0,) * m
+        vals = parse_floats(text, f"--{name}") if text else (0.0,) * m
         if len(vals) != m:
             raise ConfigurationError(
                 f"--{name}: expected {m} comma-separated values (the robot has {m} tubes), got "
@@ -342,7 +331,7 @@ def _run_live(args: argparse.Namespace) -> int:
     lat = np.asarray(latency)
     span = arrivals[-1] - arrivals[0]
     rate = (len(arrivals) - 1) / span if span > 0 else float("nan")
-    print(_table([
+    print(format_table([
         ("stream", f"NatNet {host}:{command_port} ({len(lat)} frames, stopped: {stopped})"),
         ("estimator", f"{args.mode} ({robot.name})"),
         ("frames", f"{len(tracked)}, missing {int(tracked.missing.sum())}, "
@@ -361,7 +350,7 @@ def _live_noise(text: str | None) -> dict[str, float]:
         return {}
     if text == "auto":
         raise ConfigurationError("--process-noise auto needs a recording; give a number live")
-    return {"process_noise": _floats(text, "--process-noise")[0]}
+    return {"process_noise": parse_floats(text, "--process-noise")[0]}
 
 
 def _live_columns(labels: tuple[str, ...], wanted: list[str] | None, K: int | None) -> list[int]:
@@ -447,7 +436,7 @@ def run_track(args: argparse.Namespace) -> int:
     opts: dict[str, Any] = {}
     auto = args.process_noise == "auto"
     if args.process_noise is not None and not auto:
-        opts["process_noise"] = _floats(args.process_noise, "--process-noise")[0]
+        opts["process_noise"] = parse_floats(args.process_noise, "--process-noise")[0]
     tracker = ce.ForceTracker.from_estimator(est, **opts)
     t0 = time.perf_counter()
     estimates = None
@@ -516,7 +505,7 @@ def run_track(args: argparse.Namespace) -> int:
         ("frames/s", f"{T / wall:.0f} (estimate + filter{' + smoother' if args.smooth else ''})"),
         ("written", ", ".join(str(x) for x in (written, rrd, plotted) if x)),
     ]
-    print(_table(rows))
+    print(format_table(rows))
     return 0
 
 

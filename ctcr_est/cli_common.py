@@ -1,0 +1,32 @@
+"""Helpers every ``ctcr-est`` subcommand shares: parsing list options and printing a result."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+from .errors import ConfigurationError
+
+__all__ = ["format_table", "parse_floats"]
+
+
+def parse_floats(text: str, name: str, count: int | None = None) -> tuple[float, ...]:
+    """``"0.3,-0.01"`` -> ``(0.3, -0.01)``; empty items are skipped.
+
+    Raises
+    ------
+    ConfigurationError
+        (exit code 2) An item is not a number, or ``count`` numbers were expected.
+    """
+    try:
+        values = tuple(float(v) for v in text.split(",") if v.strip() != "")
+    except ValueError as err:
+        raise ConfigurationError(f"{name}: expected comma-separated numbers, got {text!r}") from err
+    if count is not None and len(values) != count:
+        raise ConfigurationError(f"{name}: expected {count} comma-separated numbers, got {text!r}")
+    return values
+
+
+def format_table(rows: Sequence[tuple[str, str]]) -> str:
+    """Two aligned columns, one ``name  value`` line per row (the commands' stdout)."""
+    width = max(len(k) for k, _ in rows)
+    return "\n".join(f"{k.ljust(width)}  {v}" for k, v in rows)
