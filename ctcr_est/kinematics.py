@@ -207,35 +207,14 @@ class UnloadedKinematics:
         M : np.ndarray, shape (n, 2G, 3K), float32, or None
             The stacked response operators (None unless ``response`` is given).
         """
-        qa = np.asarray(q, dtype=float)
-        if qa.ndim == 1:
-            qa = qa[None]
-        m = self.robot.n_tubes
-        if qa.ndim != 2 or qa.shape[1] != 2 * m:
-            raise MeasurementError(f"q must have shape (n, {2 * m}), got {qa.shape}")
+        qa = self._configurations(q)
         n = qa.shape[0]
-        S = self.robot.lengths[0] + qa[:, m]
-        if s_markers is None:
-            if n_markers is None or n_markers < 1:
-                raise ConfigurationError("n_markers is needed when s_markers is not given")
-            s = default_marker_arc_lengths(S, int(n_markers))
-        else:
-            s = np.asarray(s_markers, dtype=float)
-            if s.ndim == 1:
-                s = np.broadcast_to(s, (n, s.shape[0]))
-            if s.ndim != 2 or s.shape[0] != n:
-                raise MeasurementError(f"s_markers must have shape ({n}, K), got {s.shape}")
+        S = self.robot.lengths[0] + qa[:, self.robot.n_tubes]
+        s = _marker_arc_lengths(s_markers, n_markers, S, n)
         K = s.shape[1]
         p0 = np.full((n, K, 3), np.nan)
         R0 = np.full((n, K, 3, 3), np.nan)
-        ops = None
-        if response is not None:
-            if not np.isfinite(s).all():
-                raise MeasurementError(
-                    "the linear-response features need every marker exposed (finite s_markers)"
-                )
-            n_rows = 2 * int(response.get("n_grid", 24)) * len(response.get("penalties", (1e-3,)))
-            ops = np.empty((n, n_rows, 3 * K), dtype=np.float32)
+        ops = _operator_buffer(response, s, n)
         keys = np.unique(qa, axis=0, return_inverse=True)
         unique_q, inverse = keys[0], np.asarray(keys[1]).reshape(-1)
         bar = None
@@ -246,21 +225,75 @@ class UnloadedKinematics:
         for u in range(unique_q.shape[0]):
             if bar is not None:
                 bar.update(1)
-            shape = self.shape(Configuration.from_vector(unique_q[u]))
             rows = np.flatnonzero(inverse == u)
-            su = s[rows]
-            seen = np.isfinite(su)
-            if seen.any():
-                # one interpolation per configuration (a fixed-q dataset has a single one)
-                flat, where = np.unique(su[seen], return_inverse=True)
-                pu, Ru = p0[rows], R0[rows]
-                pu[seen] = shape.position(flat)[where]
-                Ru[seen] = shape.frames(flat)[where]
-                p0[rows], R0[rows] = pu, Ru
-            if ops is not None:
-                qc = Configuration.from_vector(unique_q[u])
-                for i in rows:
-                    ops[i] = self.response_operator(qc, s[i], **(response or {}))
+            self._fill_rows(unique_q[u], rows, s, p0, R0, ops, response)
         if bar is not None:
             bar.close()
         return p0, R0, ops
+
+    def _configurations(self, q: Any) -> np.ndarray:
+        """``q`` of :meth:`at_markers` as an ``(n, 2m)`` array (one row for a single q)."""
+        qa = np.asarray(q, dtype=float)
+        if qa.ndim == 1:
+            qa = qa[None]
+        m = self.robot.n_tubes
+        if qa.ndim != 2 or qa.shape[1] != 2 * m:
+            raise MeasurementError(f"q must have shape (n, {2 * m}), got {qa.shape}")
+        return qa
+
+    def _fill_rows(
+        self,
+        qu: np.ndarray,
+        rows: np.ndarray,
+        s: np.ndarray,
+        p0: np.ndarray,
+        R0: np.ndarray,
+        ops: np.ndarray | None,
+        response: Mapping[str, Any] | None,
+    ) -> None:
+        """Write the unloaded markers, frames (and operators) of the samples ``rows``, which
+        share the configuration ``qu (2m,)``, into ``p0``, ``R0`` (and ``ops``) in place."""
+        shape = self.shape(Configuration.from_vector(qu))
+        su = s[rows]
+        seen = np.isfinite(su)
+        if seen.any():
+            # one interpolation per configuration (a fixed-q dataset has a single one)
+            flat, where = np.unique(su[seen], return_inverse=True)
+            pu, Ru = p0[rows], R0[rows]
+            pu[seen] = shape.position(flat)[where]
+            Ru[seen] = shape.frames(flat)[where]
+            p0[rows], R0[rows] = pu, Ru
+        if ops is not None:
+            qc = Configuration.from_vector(qu)
+            for i in rows:
+                ops[i] = self.response_operator(qc, s[i], **(response or {}))
+
+
+def _marker_arc_lengths(s_markers: Any, n_markers: int | None, S: np.ndarray, n: int) -> np.ndarray:
+    """Marker arc lengths ``(n, K)`` (m) of :meth:`UnloadedKinematics.at_markers`: the given
+    ``s_markers`` ((K,) for every sample, or (n, K)), else the default layout on (0, S]."""
+    if s_markers is None:
+        if n_markers is None or n_markers < 1:
+            raise ConfigurationError("n_markers is needed when s_markers is not given")
+        return default_marker_arc_lengths(S, int(n_markers))
+    s = np.asarray(s_markers, dtype=float)
+    if s.ndim == 1:
+        s = np.broadcast_to(s, (n, s.shape[0]))
+    if s.ndim != 2 or s.shape[0] != n:
+        raise MeasurementError(f"s_markers must have shape ({n}, K), got {s.shape}")
+    return s
+
+
+def _operator_buffer(
+    response: Mapping[str, Any] | None, s: np.ndarray, n: int
+) -> np.ndarray | None:
+    """The (uninitialised) ``(n, 2G * len(penalties), 3K)`` float32 array of the response
+    operators, or None without ``response``; every marker must be exposed."""
+    if response is None:
+        return None
+    if not np.isfinite(s).all():
+        raise MeasurementError(
+            "the linear-response features need every marker exposed (finite s_markers)"
+        )
+    n_rows = 2 * int(response.get("n_grid", 24)) * len(response.get("penalties", (1e-3,)))
+    return np.empty((n, n_rows, 3 * s.shape[1]), dtype=np.float32)

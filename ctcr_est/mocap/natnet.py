@@ -39,7 +39,7 @@ import struct
 import time
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -70,6 +70,10 @@ DEFAULT_MULTICAST = "239.255.42.99"
 _I32 = struct.Struct("<i")
 _U16x2 = struct.Struct("<HH")
 _V3 = struct.Struct("<fff")
+_RIGID_BODY_SIZE = 4 + 12 + 16 + 4 + 2
+"""Bytes of one rigid body: id, position, quaternion, mean error, params."""
+_LABELED_MARKER_SIZE = 4 + 12 + 4 + 2 + 4
+"""Bytes of one labeled marker: id, position, size, params, residual."""
 
 
 class StreamTimeoutError(MeasurementError, TimeoutError):
@@ -137,6 +141,13 @@ class _Reader:
                 f"NatNet packet: {what} {n} does not fit in the {len(self.data) - self.pos} "
                 f"bytes left at byte {self.pos}"
             )
+        return n
+
+    def section(self, what: str, item_size: int, sized: bool) -> int:
+        """A section's item count, then (``sized``: NatNet >= 4.1) its size in bytes, skipped."""
+        n = self.count(f"{what} count", item_size)
+        if sized:
+            self.i32(f"{what} size")
         return n
 
     def floats(self, n: int, what: str) -> np.ndarray:
@@ -221,33 +232,59 @@ def parse_frame_packet(packet: bytes, version: Sequence[int] | str) -> NatNetFra
     if size != len(packet) - 4:
         log.debug("NatNet frame: header size %d, datagram payload %d", size, len(packet) - 4)
     frame_number = r.i32("frame number")
+    marker_sets = _marker_sets(r, sized)
+    n_other = r.section("other marker", 12, sized)
+    other = r.floats(3 * n_other, "other markers").reshape(n_other, 3)
+    _skip_bodies_and_assets(r, sized)
+    labeled = _labeled_markers(r, sized)
+    _skip_analog(r, sized)
+    timestamp = _frame_suffix(r, sized)
+    return NatNetFrame(
+        frame_number=frame_number,
+        timestamp=timestamp,
+        marker_sets=marker_sets,
+        other_markers=other,
+        labeled_ids=labeled.ids,
+        labeled_positions=labeled.positions,
+        labeled_params=labeled.params,
+    )
 
-    def section(what: str, item_size: int) -> int:
-        n = r.count(f"{what} count", item_size)
-        if sized:
-            r.i32(f"{what} size")
-        return n
 
+def _marker_sets(r: _Reader, sized: bool) -> dict[str, np.ndarray]:
+    """The marker-set section: each set's positions (k, 3) m, by name."""
     marker_sets: dict[str, np.ndarray] = {}
-    for _ in range(section("marker set", 5)):
+    for _ in range(r.section("marker set", 5, sized)):
         name = r.cstring("marker set name")
         k = r.count(f"marker count of set {name!r}", 12)
         marker_sets[name] = r.floats(3 * k, f"markers of set {name!r}").reshape(k, 3)
-    n_other = section("other marker", 12)
-    other = r.floats(3 * n_other, "other markers").reshape(n_other, 3)
-    rb_size = 4 + 12 + 16 + 4 + 2
-    n_rb = section("rigid body", rb_size)
-    r.skip(n_rb * rb_size, "rigid bodies")
-    for _ in range(section("skeleton", 8)):
+    return marker_sets
+
+
+def _skip_bodies_and_assets(r: _Reader, sized: bool) -> None:
+    """Skip the rigid bodies, the skeletons and (NatNet >= 4.1) the assets."""
+    n_rb = r.section("rigid body", _RIGID_BODY_SIZE, sized)
+    r.skip(n_rb * _RIGID_BODY_SIZE, "rigid bodies")
+    for _ in range(r.section("skeleton", 8, sized)):
         r.i32("skeleton id")
-        m = r.count("skeleton rigid body count", rb_size)
-        r.skip(m * rb_size, "skeleton rigid bodies")
+        m = r.count("skeleton rigid body count", _RIGID_BODY_SIZE)
+        r.skip(m * _RIGID_BODY_SIZE, "skeleton rigid bodies")
     if sized:
         r.count("asset count", 0)
         nbytes = r.i32("asset size")
         r.skip(nbytes, "assets")
-    lm_size = 4 + 12 + 4 + 2 + 4
-    n_lm = section("labeled marker", lm_size)
+
+
+class _LabeledMarkers(NamedTuple):
+    """The labeled-marker section: ids (n,), positions (n, 3) m, params (n,)."""
+
+    ids: np.ndarray
+    positions: np.ndarray
+    params: np.ndarray
+
+
+def _labeled_markers(r: _Reader, sized: bool) -> _LabeledMarkers:
+    """Read the labeled-marker section (sizes and residuals skipped)."""
+    n_lm = r.section("labeled marker", _LABELED_MARKER_SIZE, sized)
     ids = np.zeros(n_lm, dtype=np.int64)
     lpos = np.zeros((n_lm, 3))
     params = np.zeros(n_lm, dtype=np.int64)
@@ -257,27 +294,28 @@ def parse_frame_packet(packet: bytes, version: Sequence[int] | str) -> NatNetFra
         r.skip(4, "labeled marker size")
         params[i] = r.unpack(struct.Struct("<h"), "labeled marker params")[0]
         r.skip(4, "labeled marker residual")
+    return _LabeledMarkers(ids, lpos, params)
+
+
+def _skip_analog(r: _Reader, sized: bool) -> None:
+    """Skip the force plates and the devices (channels of analog frames)."""
     for what in ("force plate", "device"):
-        for _ in range(section(what, 8)):
+        for _ in range(r.section(what, 8, sized)):
             r.i32(f"{what} id")
             for _ in range(r.count(f"{what} channel count", 4)):
                 f = r.count(f"{what} channel frame count", 4)
                 r.skip(4 * f, f"{what} channel data")
+
+
+def _frame_suffix(r: _Reader, sized: bool) -> float:
+    """Read the frame's suffix; returns its software time stamp (s)."""
     r.skip(8, "timecode")
     (timestamp,) = r.unpack(struct.Struct("<d"), "timestamp")
     r.skip(24, "clock stamps")
     if sized:
         r.skip(8, "precision timestamp")
     r.skip(2, "frame params")
-    return NatNetFrame(
-        frame_number=frame_number,
-        timestamp=float(timestamp),
-        marker_sets=marker_sets,
-        other_markers=other,
-        labeled_ids=ids,
-        labeled_positions=lpos,
-        labeled_params=params,
-    )
+    return float(timestamp)
 
 
 class NatNetSource(ClosingSource):
