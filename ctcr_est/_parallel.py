@@ -36,14 +36,23 @@ def process_pool(
 ) -> Iterator[ProcessPoolExecutor]:
     """A process pool of ``workers`` processes that ignore SIGINT. Left normally, it waits for
     its tasks; left by an exception (Ctrl-C, an error, a consumer that stopped), it cancels the
-    queued tasks instead of running them all first (only the running ones finish)."""
+    queued tasks and ends its workers instead of running every task first."""
+    import multiprocessing as mp
+
+    before = {c.pid for c in mp.active_children()}
     pool = ProcessPoolExecutor(
         max_workers=workers, initializer=_quiet_worker, initargs=(initializer, *initargs)
     )
     try:
         yield pool
     except BaseException:
-        pool.shutdown(wait=False, cancel_futures=True)
+        started = [c for c in mp.active_children() if c.pid not in before]
+        for child in started:  # the running tasks' results would be dropped anyway
+            child.terminate()
+        for child in started:
+            child.join(timeout=5.0)
+        # quick now (the pool is broken): its manager thread ends before the interpreter exits
+        pool.shutdown(wait=True, cancel_futures=True)
         raise
     pool.shutdown(wait=True)
 
