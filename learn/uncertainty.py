@@ -161,8 +161,7 @@ def fit_uncertainty(
     parts = [data] if isinstance(data, TrainingData) else list(data)
     if not parts:
         raise ConfigurationError("fit_uncertainty needs at least one dataset")
-    xs, rs = zip(*(_residuals(model, d) for d in parts), strict=True)
-    x, r = np.concatenate(xs), np.concatenate(rs)
+    x, r = _stacked_residuals(model, parts)
     n = x.shape[0]
     gen = torch.Generator().manual_seed(int(seed))
     perm = torch.randperm(n, generator=gen).numpy()
@@ -173,60 +172,18 @@ def fit_uncertainty(
     with torch.no_grad():
         head.out.weight.mul_(0.1)
         head.out.bias.copy_(torch.from_numpy(np.log(r[tr].std(axis=0) + 1e-9)).to(dtype))
-    xt, rt = torch.from_numpy(x[tr]).to(dtype), torch.from_numpy(r[tr]).to(dtype)
-    xv, rv = torch.from_numpy(x[va]).to(dtype), torch.from_numpy(r[va]).to(dtype)
-
-    def nll(xb: torch.Tensor, rb: torch.Tensor) -> torch.Tensor:
-        log_s = head(xb)
-        return (log_s + 0.5 * (rb * torch.exp(-log_s)) ** 2).mean()
-
-    opt = torch.optim.Adam(head.parameters(), lr=learning_rate)
-    best, best_state, stale, n_epochs = math.inf, None, 0, 0
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=max_epochs, desc="uncertainty head", unit="epoch")
-    for epoch in range(1, max_epochs + 1):
-        n_epochs = epoch
-        head.train()
-        order = torch.randperm(xt.shape[0], generator=gen)
-        for start in range(0, xt.shape[0], batch_size):
-            idx = order[start : start + batch_size]
-            opt.zero_grad()
-            loss = nll(xt[idx], rt[idx])
-            loss.backward()
-            opt.step()
-        head.eval()
-        with torch.no_grad():
-            val = float(nll(xv, rv))
-        if bar is not None:
-            bar.update(1)
-            bar.set_postfix(nll=f"{val:.4f}")
-        if val < best - 1e-4:
-            best, stale = val, 0
-            best_state = {k: v.detach().clone() for k, v in head.state_dict().items()}
-        else:
-            stale += 1
-            if stale >= n_iter_no_change:
-                break
-    if bar is not None:
-        bar.close()
-    if best_state is not None:
-        head.load_state_dict(best_state)
-    head.eval()
+    train = (torch.from_numpy(x[tr]).to(dtype), torch.from_numpy(r[tr]).to(dtype))
+    valid = (torch.from_numpy(x[va]).to(dtype), torch.from_numpy(r[va]).to(dtype))
+    n_epochs = _fit_head(head, train, valid, gen, max_epochs=max_epochs, batch_size=batch_size,
+                         learning_rate=learning_rate, n_iter_no_change=n_iter_no_change,
+                         progress=progress)  # fmt: skip
     # calibration: one factor so that 68.3 % of held-out residuals lie within +-1 sigma
     if calibration is None:
         xc, rc = x[va], r[va]
     else:
         cparts = [calibration] if isinstance(calibration, TrainingData) else list(calibration)
-        xcs, rcs = zip(*(_residuals(model, d) for d in cparts), strict=True)
-        xc, rc = np.concatenate(xcs), np.concatenate(rcs)
-    with torch.no_grad():
-        sig = torch.exp(head(torch.from_numpy(xc).to(dtype))).double().numpy()
-    scale = float(np.quantile(np.abs(rc) / sig, ONE_SIGMA))
-    head.scale.fill_(scale)
-    sig = sig * scale
+        xc, rc = _stacked_residuals(model, cparts)
+    scale, sig = _calibrate(head, xc, rc, dtype)
     info = {
         "hidden": int(hidden),
         "scale": scale,
@@ -245,6 +202,86 @@ def fit_uncertainty(
     model.uncertainty = head
     model.uncertainty_info = info
     return info
+
+
+def _stacked_residuals(model: Any, parts: list[Any]) -> tuple[np.ndarray, np.ndarray]:
+    """Head inputs (n, d + P) and mean-model residuals (n, P) of several TrainingData, stacked."""
+    xs, rs = zip(*(_residuals(model, d) for d in parts), strict=True)
+    return np.concatenate(xs), np.concatenate(rs)
+
+
+def _nll(head: UncertaintyHead, xb: torch.Tensor, rb: torch.Tensor) -> torch.Tensor:
+    """Mean Gaussian negative log-likelihood of residuals ``rb`` under the head's sigma
+    (constant terms left out)."""
+    log_s = head(xb)
+    return (log_s + 0.5 * (rb * torch.exp(-log_s)) ** 2).mean()
+
+
+def _fit_head(
+    head: UncertaintyHead,
+    train: tuple[torch.Tensor, torch.Tensor],
+    valid: tuple[torch.Tensor, torch.Tensor],
+    gen: torch.Generator,
+    *,
+    max_epochs: int,
+    batch_size: int,
+    learning_rate: float,
+    n_iter_no_change: int,
+    progress: bool,
+) -> int:
+    """Adam on the likelihood of the ``(inputs, residuals)`` of ``train``, mini-batches drawn
+    with ``gen``, early stopping on ``valid``; the head keeps the best validation weights and
+    ends in eval mode. Returns the epochs run."""
+    xt, rt = train
+    xv, rv = valid
+    opt = torch.optim.Adam(head.parameters(), lr=learning_rate)
+    best, best_state, stale, n_epochs = math.inf, None, 0, 0
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=max_epochs, desc="uncertainty head", unit="epoch")
+    for epoch in range(1, max_epochs + 1):
+        n_epochs = epoch
+        head.train()
+        order = torch.randperm(xt.shape[0], generator=gen)
+        for start in range(0, xt.shape[0], batch_size):
+            idx = order[start : start + batch_size]
+            opt.zero_grad()
+            loss = _nll(head, xt[idx], rt[idx])
+            loss.backward()
+            opt.step()
+        head.eval()
+        with torch.no_grad():
+            val = float(_nll(head, xv, rv))
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(nll=f"{val:.4f}")
+        if val < best - 1e-4:
+            best, stale = val, 0
+            best_state = {k: v.detach().clone() for k, v in head.state_dict().items()}
+        else:
+            stale += 1
+            if stale >= n_iter_no_change:
+                break
+    if bar is not None:
+        bar.close()
+    if best_state is not None:
+        head.load_state_dict(best_state)
+    head.eval()
+    return n_epochs
+
+
+def _calibrate(
+    head: UncertaintyHead, xc: np.ndarray, rc: np.ndarray, dtype: torch.dtype
+) -> tuple[float, np.ndarray]:
+    """Set ``head.scale`` so that 68.3 % of the residuals ``rc`` lie within +-1 sigma; returns
+    the scale and the calibrated sigma (N/m) of the inputs ``xc``."""
+    with torch.no_grad():
+        sig = torch.exp(head(torch.from_numpy(xc).to(dtype))).double().numpy()
+    scale = float(np.quantile(np.abs(rc) / sig, ONE_SIGMA))
+    head.scale.fill_(scale)
+    return scale, sig * scale
 
 
 def head_arrays(head: UncertaintyHead, dtype: Any) -> tuple[np.ndarray, ...]:

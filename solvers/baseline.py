@@ -392,63 +392,25 @@ def estimate_baseline(
     n_loads = int(n_loads)
     S = robot.length(q)
     y, s = check_markers(markers, s_markers, S)
-    used = ~np.isnan(y).any(axis=1)
-    n_used = int(used.sum())
-    per_load = 3 if opts.directions == "d1d2" else 2
-    if 3 * n_used < per_load * n_loads + 1 or n_used < 2:
-        raise MeasurementError(
-            f"only {n_used} usable markers (of {len(y)}): {n_loads} Gaussian load(s) need at least "
-            f"{max(2, (per_load * n_loads + 1 + 2) // 3)}"
-        )
-    reach = np.linalg.norm(np.nan_to_num(y), axis=1)
-    far = used & (reach > s + 5 * opts.marker_noise + 1e-3)
-    if far.any():
-        k = int(np.flatnonzero(far)[0])
-        raise MeasurementError(
-            f"markers[{k}] = {y[k].tolist()} m is {reach[k]:.4f} m from the base but sits at arc "
-            f"length {s[k]:.4f} m: no shape of the robot reaches it (check units and registration)"
-        )
-
-    n_amp = n_loads * (2 if opts.directions == "d1d2" else 1)
-    a_max = opts.amplitude_max
-    lb = np.concatenate([np.full(n_amp, -a_max), np.full(n_loads, opts.mu_bounds[0])])
-    ub = np.concatenate([np.full(n_amp, a_max), np.full(n_loads, opts.mu_bounds[1])])
-    sigma_c = 1.0 / math.sqrt(2.0 * opts.c)
-    x_scale = np.concatenate([np.full(n_amp, _A_REF), np.full(n_loads, sigma_c / S)])
-
+    used = _usable_markers(y, s, n_loads, opts)
+    bounds = _Bounds.of(n_loads, S, opts)
     t_guess = time.perf_counter()
-    if guess is None:
-        mask = used.astype(float)
-        guess, _ = linear_response_guess(robot, q, y, s, mask, n_loads, opts.inverse_options())
-    elif not isinstance(guess, GaussianLoads):
-        raise ConfigurationError(f"guess must be GaussianLoads, got {type(guess).__name__}")
-    elif guess.n != n_loads:
-        raise ConfigurationError(f"guess has {guess.n} components, n_loads = {n_loads}")
+    guess = _initial_guess(robot, q, y, s, used, n_loads, guess, opts)
     guess_s = time.perf_counter() - t_guess
-    z0 = _z_from_loads(guess, S, opts, lb, ub)
+    z0 = _z_from_loads(guess, S, opts, bounds.lb, bounds.ub)
 
     ev = _Evaluator(
-        robot, q, y[used], s[used], n_loads, opts, lb, ub, x_scale,
+        robot, q, y[used], s[used], n_loads, opts, bounds.lb, bounds.ub, bounds.x_scale,
         None if warm_unknowns is None else np.asarray(warm_unknowns, dtype=float),
     )  # fmt: skip
-    first = ev.point(z0)
-    if first is None and warm_unknowns is not None:
-        ev.anchor = None  # a bad warm start: retry by continuation
-        first = ev.point(z0)
-    if first is None:
-        raise SolverError(
-            f"baseline: shooting failed at the initial guess {ev.loads(z0)} for robot "
-            f"{robot.name!r}, q.alpha={q.alpha}, q.beta={q.beta}",
-            status="initial_point_failed",
-        )
-    ev.anchor = first.unknowns
+    _start_point(ev, z0, warm_unknowns is not None)
     res = least_squares(
         ev.residuals,
         z0,
         jac=ev.jacobian,
-        bounds=(lb, ub),
+        bounds=(bounds.lb, bounds.ub),
         method="trf",
-        x_scale=x_scale,
+        x_scale=bounds.x_scale,
         ftol=opts.ftol,
         xtol=opts.xtol,
         gtol=opts.gtol,
@@ -458,7 +420,24 @@ def estimate_baseline(
     final = ev.point(z)
     if final is None:  # pragma: no cover - res.x was evaluated successfully
         raise SolverError("baseline: shooting failed at the solution", status="shooting_failed")
+    return _estimate(ev, res, final, y, used, guess, guess_s, start)
 
+
+def _estimate(
+    ev: _Evaluator,
+    res: Any,
+    final: _Point,
+    y: np.ndarray,
+    used: np.ndarray,
+    guess: GaussianLoads,
+    guess_s: float,
+    start: float,
+) -> ForceEstimate:
+    """The :class:`ForceEstimate` of :func:`estimate_baseline` from least_squares' result
+    ``res`` and the forward solve at its solution ``final``, for the markers ``y (K, 3)`` of
+    which ``used`` were measured (see its Returns)."""
+    S, opts = ev.S, ev.opts
+    z = res.x
     loads_raw = ev.loads(z)
     order = np.argsort(loads_raw.mu, kind="stable")
     loads = loads_raw.sorted()
@@ -466,23 +445,11 @@ def estimate_baseline(
     f_body = loads.profile(s_grid)
     R = final.shape.frames(s_grid)
     f_world = body_to_world(R, f_body)
-    d = final.markers - y[used]
+    d = final.markers - ev.y
     rms = float(np.sqrt(np.mean(np.sum(d**2, axis=1))))
     markers_model = np.full_like(y, np.nan)
     markers_model[used] = final.markers
-
-    # Gauss-Newton covariance of the SI parameters (ax, [ay], mu), components sorted by mu
-    cov = band = None
-    try:
-        J = np.asarray(res.jac)
-        T = np.concatenate([np.full(n_amp, 1.0), np.full(n_loads, S)])  # d theta_si / d z
-        cov_z = np.linalg.inv(J.T @ J)
-        n_blocks = z.size // n_loads
-        perm = np.concatenate([b * n_loads + order for b in range(n_blocks)])
-        cov = (T[:, None] * cov_z * T[None, :])[np.ix_(perm, perm)]
-        band = profile_band(loads, cov, s_grid, opts.inverse_options())
-    except np.linalg.LinAlgError as err:
-        log.warning("baseline: Gauss-Newton covariance failed: %s", err)
+    cov, band = _covariance(res.jac, order, loads, S, s_grid, opts)
 
     fit_tol = opts.fit_factor * opts.marker_noise + 1e-6
     success = bool(res.success)
@@ -491,7 +458,7 @@ def estimate_baseline(
     elapsed = time.perf_counter() - start
     log.debug(
         "baseline: N=%d %s in %.2f s (%d shooting solves, %d by continuation), rms %.2e m",
-        n_loads, status, elapsed, ev.n_solves, ev.n_continuation, rms,
+        loads.n, status, elapsed, ev.n_solves, ev.n_continuation, rms,
     )  # fmt: skip
     return ForceEstimate(
         s=s_grid,
@@ -524,3 +491,112 @@ def estimate_baseline(
             "unknowns": final.unknowns.copy(),
         },
     )
+
+
+def _usable_markers(
+    y: np.ndarray, s: np.ndarray, n_loads: int, opts: BaselineOptions
+) -> np.ndarray:
+    """The measured (non-NaN) markers ``(K,)`` bool, checked: enough of them for ``n_loads``
+    Gaussians, and none farther from the base than its arc length allows."""
+    used = ~np.isnan(y).any(axis=1)
+    n_used = int(used.sum())
+    per_load = 3 if opts.directions == "d1d2" else 2
+    if 3 * n_used < per_load * n_loads + 1 or n_used < 2:
+        raise MeasurementError(
+            f"only {n_used} usable markers (of {len(y)}): {n_loads} Gaussian load(s) need at least "
+            f"{max(2, (per_load * n_loads + 1 + 2) // 3)}"
+        )
+    reach = np.linalg.norm(np.nan_to_num(y), axis=1)
+    far = used & (reach > s + 5 * opts.marker_noise + 1e-3)
+    if far.any():
+        k = int(np.flatnonzero(far)[0])
+        raise MeasurementError(
+            f"markers[{k}] = {y[k].tolist()} m is {reach[k]:.4f} m from the base but sits at arc "
+            f"length {s[k]:.4f} m: no shape of the robot reaches it (check units and registration)"
+        )
+    return used
+
+
+@dataclass(frozen=True)
+class _Bounds:
+    """Bounds ``lb``, ``ub`` and ``x_scale`` of the parameters ``z = (ax, [ay], mu / S)``."""
+
+    lb: np.ndarray
+    ub: np.ndarray
+    x_scale: np.ndarray
+
+    @classmethod
+    def of(cls, n_loads: int, S: float, opts: BaselineOptions) -> _Bounds:
+        """``|a| <= amplitude_max``, ``mu / S`` within ``mu_bounds``; scales 1 N/m and the
+        Gaussian's ``sigma / S``."""
+        n_amp = n_loads * (2 if opts.directions == "d1d2" else 1)
+        a_max = opts.amplitude_max
+        lb = np.concatenate([np.full(n_amp, -a_max), np.full(n_loads, opts.mu_bounds[0])])
+        ub = np.concatenate([np.full(n_amp, a_max), np.full(n_loads, opts.mu_bounds[1])])
+        sigma_c = 1.0 / math.sqrt(2.0 * opts.c)
+        x_scale = np.concatenate([np.full(n_amp, _A_REF), np.full(n_loads, sigma_c / S)])
+        return cls(lb, ub, x_scale)
+
+
+def _initial_guess(
+    robot: Robot,
+    q: Configuration,
+    y: np.ndarray,
+    s: np.ndarray,
+    used: np.ndarray,
+    n_loads: int,
+    guess: GaussianLoads | None,
+    opts: BaselineOptions,
+) -> GaussianLoads:
+    """The caller's ``guess`` (checked), else the Ipopt cold start's linear-response guess."""
+    if guess is None:
+        mask = used.astype(float)
+        guess, _ = linear_response_guess(robot, q, y, s, mask, n_loads, opts.inverse_options())
+    elif not isinstance(guess, GaussianLoads):
+        raise ConfigurationError(f"guess must be GaussianLoads, got {type(guess).__name__}")
+    elif guess.n != n_loads:
+        raise ConfigurationError(f"guess has {guess.n} components, n_loads = {n_loads}")
+    return guess
+
+
+def _start_point(ev: _Evaluator, z0: np.ndarray, warm: bool) -> None:
+    """Solve at the initial parameters ``z0`` (from the warm start, then by continuation if
+    that fails) and anchor the evaluator's warm starts there."""
+    first = ev.point(z0)
+    if first is None and warm:
+        ev.anchor = None  # a bad warm start: retry by continuation
+        first = ev.point(z0)
+    if first is None:
+        raise SolverError(
+            f"baseline: shooting failed at the initial guess {ev.loads(z0)} for robot "
+            f"{ev.robot.name!r}, q.alpha={ev.q.alpha}, q.beta={ev.q.beta}",
+            status="initial_point_failed",
+        )
+    ev.anchor = first.unknowns
+
+
+def _covariance(
+    jac: Any,
+    order: np.ndarray,
+    loads: GaussianLoads,
+    S: float,
+    s_grid: np.ndarray,
+    opts: BaselineOptions,
+) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """Gauss-Newton covariance of the SI parameters ``(ax, [ay], mu)`` from least_squares'
+    Jacobian, components sorted by mu (``order``), and its profile band (50, 2) N/m; both None
+    (logged) when ``J^T J`` is singular."""
+    n_loads = loads.n
+    n_amp = n_loads * (2 if opts.directions == "d1d2" else 1)
+    cov = band = None
+    try:
+        J = np.asarray(jac)
+        T = np.concatenate([np.full(n_amp, 1.0), np.full(n_loads, S)])  # d theta_si / d z
+        cov_z = np.linalg.inv(J.T @ J)
+        n_blocks = J.shape[1] // n_loads
+        perm = np.concatenate([b * n_loads + order for b in range(n_blocks)])
+        cov = (T[:, None] * cov_z * T[None, :])[np.ix_(perm, perm)]
+        band = profile_band(loads, cov, s_grid, opts.inverse_options())
+    except np.linalg.LinAlgError as err:
+        log.warning("baseline: Gauss-Newton covariance failed: %s", err)
+    return cov, band

@@ -437,17 +437,30 @@ def _continue(
     progress: dict[str, float],
 ) -> Shape:
     """The continuation of :func:`solve_shooting`; ``progress`` says how far it got."""
+    state = _warm_start(prob, opts, warm_start)
+    _continuation(prob, robot, q, opts, state, progress)
+    return _final_pass(prob, opts, state, start)
 
-    max_rel = float(np.max(np.abs(prob.rel))) if prob.mt > 1 else 0.0
-    x_prev: np.ndarray | None = None
-    x = np.zeros(prob.n_unknown)
-    t = 0.0
-    t_prev = 0.0
-    dt = 1.0 if max_rel == 0.0 else min(1.0, opts.max_rotation_step / max_rel)
-    total_iter = 0
-    steps = 0
-    last_norm = float("nan")
-    warm_started = False
+
+@dataclass
+class _State:
+    """Where a shooting solve stands: base unknowns ``x`` solving the problem at load fraction
+    ``t``, Newton iterations and continuation steps so far, the last Newton residual, and
+    whether the caller's warm start reached ``t = 1``."""
+
+    x: np.ndarray
+    t: float = 0.0
+    iterations: int = 0
+    steps: int = 0
+    residual: float = float("nan")
+    warm_started: bool = False
+
+
+def _warm_start(prob: _Problem, opts: ShootingOptions, warm_start: np.ndarray | None) -> _State:
+    """Newton at the target (``t = 1``) from the caller's warm start (at most
+    ``_WARM_NEWTON`` iterations); the unloaded state at ``t = 0`` when there is none, it is
+    beyond ``_WARM_LIMIT`` or it does not converge (its iterations are counted)."""
+    state = _State(x=np.zeros(prob.n_unknown))
     x0 = None if warm_start is None else _check_warm_start(warm_start, prob.n_unknown)
     if x0 is not None and float(np.max(np.abs(x0))) > _WARM_LIMIT:
         log.debug("shooting: warm start beyond %g (dimensionless) ignored", _WARM_LIMIT)
@@ -459,11 +472,32 @@ def _continue(
         except SolverError as err:  # integration failed at the warm start itself
             log.debug("shooting: warm start failed (%s); continuing from the unloaded state", err)
             its, ok, norm = 0, False, float("nan")
-        total_iter += its
+        state.iterations += its
         if ok:
-            x, t, steps, last_norm, warm_started = x_new, 1.0, 1, norm, True
+            state.x, state.t, state.steps, state.residual = x_new, 1.0, 1, norm
+            state.warm_started = True
         else:
             log.debug("shooting: warm start did not converge (residual %.3e); continuation", norm)
+    return state
+
+
+def _continuation(
+    prob: _Problem,
+    robot: Robot,
+    q: Configuration,
+    opts: ShootingOptions,
+    state: _State,
+    progress: dict[str, float],
+) -> None:
+    """Advance ``state`` to ``t = 1`` in place: loads scaled up and relative rotations turned
+    in, secant-predicted Newton steps, the step doubled after an easy solve (capped by
+    ``max_rotation_step``) and halved after a failed one; ``progress`` follows each step."""
+    max_rel = float(np.max(np.abs(prob.rel))) if prob.mt > 1 else 0.0
+    x_prev: np.ndarray | None = None
+    x, t = state.x, state.t
+    t_prev = 0.0
+    dt = 1.0 if max_rel == 0.0 else min(1.0, opts.max_rotation_step / max_rel)
+    total_iter, steps = state.iterations, state.steps
     while t < 1.0:
         t_new = min(1.0, t + dt)
         if x_prev is not None and t > t_prev:
@@ -472,7 +506,7 @@ def _continue(
             guess = x
         x_new, norm, its, ok = _newton(prob, guess, t_new, opts)
         total_iter += its
-        last_norm = norm
+        state.residual = norm
         progress.update(t=t, iterations=total_iter, steps=steps, residual=norm)
         if total_iter > opts.max_iterations:
             raise SolverError(
@@ -502,8 +536,12 @@ def _continue(
                 iterations=total_iter,
                 residual=norm,
             )
+    state.x, state.t, state.iterations, state.steps = x, t, total_iter, steps
 
-    # final pass with output
+
+def _final_pass(prob: _Problem, opts: ShootingOptions, state: _State, start: float) -> Shape:
+    """The converged unknowns integrated once more, sampled on the output grid: the Shape."""
+    x = state.x
     s_out = _output_grid(prob, opts.n_points)
     tip, samples = prob.integrate(x[:, None], 1.0, opts, s_out=s_out)
     res = float(np.max(np.abs(prob.residual(tip, 1.0))))
@@ -512,17 +550,17 @@ def _continue(
         method="shooting",
         converged=res < 10 * opts.tol,
         residual=res,
-        iterations=total_iter,
-        continuation_steps=steps,
+        iterations=state.iterations,
+        continuation_steps=state.steps,
         elapsed_s=time.perf_counter() - start,
-        extra={"newton_residual": last_norm, "warm_started": warm_started},
+        extra={"newton_residual": state.residual, "warm_started": state.warm_started},
         unknowns=x.copy(),
     )
     if not info.converged:
         raise SolverError(
             f"shooting residual {res:.3e} above tolerance after the final pass",
             status="final_residual",
-            iterations=total_iter,
+            iterations=state.iterations,
             residual=res,
         )
     return Shape(info=info, **shape)
