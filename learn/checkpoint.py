@@ -44,6 +44,7 @@ import os
 import platform
 import struct
 from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -204,6 +205,24 @@ def save_checkpoint(model: ForceModel, path: str | os.PathLike[str]) -> Path:
     target = Path(path)
     if target.suffix != ".safetensors":
         target = target.with_name(target.name + ".safetensors")
+    tensors = _tensors(model)
+    meta = _metadata(model)
+    bad = _non_finite(tensors)
+    if bad is not None:
+        raise ConfigurationError(
+            f"cannot save checkpoint {str(target)!r}: tensor {bad[0]!r} holds {bad[1]} non-finite "
+            f"value(s) of {bad[2]} (the file could not be loaded)"
+        )
+    try:
+        text = json.dumps(_json_safe(meta), allow_nan=False)
+    except (TypeError, ValueError) as err:
+        raise ConfigurationError(f"checkpoint metadata is not JSON-serialisable: {err}") from err
+    data = safetensors.torch.save(tensors, metadata={_META_KEY: _sealed_header(text, tensors)})
+    return atomic_write_bytes(target, data)
+
+
+def _tensors(model: ForceModel) -> dict[str, torch.Tensor]:
+    """Every tensor of a checkpoint of ``model``, by name (the module docstring's layout)."""
     tensors: dict[str, torch.Tensor] = {
         f"net.{k}": v.detach().cpu().contiguous() for k, v in model.net.state_dict().items()
     }
@@ -220,6 +239,17 @@ def save_checkpoint(model: ForceModel, path: str | os.PathLike[str]) -> Path:
     if head is not None:
         for k, v in head.state_dict().items():
             tensors[f"uncertainty.{k}"] = v.detach().cpu().contiguous()
+    table = getattr(model, "kinematics_table", None)
+    if table is not None:
+        tensors["kinematics.values"] = torch.from_numpy(
+            np.ascontiguousarray(table.values, dtype=np.float32)
+        )
+        tensors["kinematics.trusted"] = torch.from_numpy(table.trusted.astype(np.uint8))
+    return tensors
+
+
+def _metadata(model: ForceModel) -> dict[str, Any]:
+    """The header JSON of a checkpoint of ``model``, without its ``integrity`` record."""
     meta = {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
@@ -240,6 +270,7 @@ def save_checkpoint(model: ForceModel, path: str | os.PathLike[str]) -> Path:
         },
         "versions": _versions(),
     }
+    head = getattr(model, "uncertainty", None)
     if head is not None:
         meta["uncertainty"] = {
             "kind": "variance head (learn.uncertainty.UncertaintyHead)",
@@ -252,23 +283,8 @@ def save_checkpoint(model: ForceModel, path: str | os.PathLike[str]) -> Path:
         meta["domain"] = model.domain
     table = getattr(model, "kinematics_table", None)
     if table is not None:
-        tensors["kinematics.values"] = torch.from_numpy(
-            np.ascontiguousarray(table.values, dtype=np.float32)
-        )
-        tensors["kinematics.trusted"] = torch.from_numpy(table.trusted.astype(np.uint8))
         meta["kinematics_table"] = table.to_meta()
-    bad = _non_finite(tensors)
-    if bad is not None:
-        raise ConfigurationError(
-            f"cannot save checkpoint {str(target)!r}: tensor {bad[0]!r} holds {bad[1]} non-finite "
-            f"value(s) of {bad[2]} (the file could not be loaded)"
-        )
-    try:
-        text = json.dumps(_json_safe(meta), allow_nan=False)
-    except (TypeError, ValueError) as err:
-        raise ConfigurationError(f"checkpoint metadata is not JSON-serialisable: {err}") from err
-    data = safetensors.torch.save(tensors, metadata={_META_KEY: _sealed_header(text, tensors)})
-    return atomic_write_bytes(target, data)
+    return meta
 
 
 def seal_checkpoint(path: str | os.PathLike[str]) -> Path:
@@ -415,52 +431,12 @@ def _load(
     *,
     warn_unsealed: bool,
 ) -> ForceModel:
+    """:func:`load_checkpoint`; ``warn_unsealed``: log a warning for a file without digests."""
     data, meta = _read(path)
     where = f"checkpoint {str(path)!r}"
-    if meta.get("format") != FORMAT:
-        raise CheckpointMismatchError(f"{where}: format {meta.get('format')!r} is not {FORMAT!r}")
-    if meta.get("format_version") != FORMAT_VERSION:
-        raise CheckpointMismatchError(
-            f"{where}: format_version {meta.get('format_version')!r} is not supported "
-            f"(this ctcr-est reads {FORMAT_VERSION})"
-        )
-    try:
-        stored_robot = Robot.from_dict(meta["robot"]["config"], origin=f"{where} robot")
-        stored_hash = meta["robot"]["hash"]
-        arch = meta["architecture"]
-        layout = dict(meta["marker_layout"])
-        network = NetworkOptions.from_dict(meta["network"], origin=f"{where} network")
-        y_scale = float(meta["normalization"]["y_scale"])
-    except (KeyError, TypeError, ValueError) as err:
-        raise DataFileError(f"{where}: incomplete metadata ({err!r})") from err
-    if stored_robot.hash != stored_hash:
-        raise DataFileError(
-            f"{where}: stored robot parameters hash to {stored_robot.hash}, header says "
-            f"{stored_hash} (corrupt metadata)"
-        )
-    if robot is not None:
-        if not isinstance(robot, Robot):
-            raise ConfigurationError(f"robot must be a Robot, got {type(robot).__name__}")
-        if robot.hash != stored_hash:
-            raise CheckpointMismatchError(
-                f"{where} was trained for robot {stored_robot.name!r} (hash {stored_hash}), "
-                f"not for robot {robot.name!r} (hash {robot.hash})"
-            )
-    if marker_layout is not None:
-        try:
-            _check_layout(layout, marker_layout)
-        except CheckpointMismatchError as err:
-            raise CheckpointMismatchError(f"{where}: {err}") from err
-    integrity = meta.get(_INTEGRITY)
-    if integrity is not None and not (
-        isinstance(integrity, dict)
-        and integrity.get("algorithm") == _ALGORITHM
-        and all(isinstance(integrity.get(k), str) for k in ("tensors", "metadata"))
-    ):
-        raise DataFileError(
-            f"{where}: header field {_INTEGRITY!r} is {_short(integrity)}, expected "
-            f"{{'algorithm': {_ALGORITHM!r}, 'tensors': <hex digest>, 'metadata': <hex digest>}}"
-        )
+    header = _Header.parse(where, meta)
+    _check_request(where, header, robot, marker_layout)
+    integrity = _integrity_record(where, meta)
     try:
         tensors = safetensors.torch.load(data)
     except Exception as err:  # noqa: BLE001 - SafetensorError is not exported portably
@@ -471,10 +447,106 @@ def _load(
             f"{where}: tensor {bad[0]!r} holds {bad[1]} non-finite value(s) of {bad[2]} "
             "(NaN or inf)"
         )
+    arch = header.arch
     if not isinstance(arch, dict):
         raise DataFileError(
             f"{where}: header field 'architecture' is {_short(arch)}, not an object"
         )
+    model, used = _rebuild(where, header, arch, meta, tensors)
+    _check_consistency(where, model, arch, tensors, used)
+    _check_digests(where, meta, tensors, integrity, warn_unsealed)
+    return model
+
+
+@dataclass(frozen=True)
+class _Header:
+    """The header fields every checkpoint has: the stored robot and its recorded hash, the
+    architecture (an object, checked after the tensors are read), marker layout, network
+    options and the targets' scale."""
+
+    robot: Robot
+    robot_hash: str
+    arch: Any
+    layout: dict[str, Any]
+    network: NetworkOptions
+    y_scale: float
+
+    @classmethod
+    def parse(cls, where: str, meta: Mapping[str, Any]) -> _Header:
+        """Checked: our format and version, every field present, the robot's hash."""
+        if meta.get("format") != FORMAT:
+            raise CheckpointMismatchError(
+                f"{where}: format {meta.get('format')!r} is not {FORMAT!r}"
+            )
+        if meta.get("format_version") != FORMAT_VERSION:
+            raise CheckpointMismatchError(
+                f"{where}: format_version {meta.get('format_version')!r} is not supported "
+                f"(this ctcr-est reads {FORMAT_VERSION})"
+            )
+        try:
+            stored_robot = Robot.from_dict(meta["robot"]["config"], origin=f"{where} robot")
+            stored_hash = meta["robot"]["hash"]
+            arch = meta["architecture"]
+            layout = dict(meta["marker_layout"])
+            network = NetworkOptions.from_dict(meta["network"], origin=f"{where} network")
+            y_scale = float(meta["normalization"]["y_scale"])
+        except (KeyError, TypeError, ValueError) as err:
+            raise DataFileError(f"{where}: incomplete metadata ({err!r})") from err
+        if stored_robot.hash != stored_hash:
+            raise DataFileError(
+                f"{where}: stored robot parameters hash to {stored_robot.hash}, header says "
+                f"{stored_hash} (corrupt metadata)"
+            )
+        return cls(stored_robot, stored_hash, arch, layout, network, y_scale)
+
+
+def _check_request(
+    where: str,
+    header: _Header,
+    robot: Robot | None,
+    marker_layout: Mapping[str, Any] | int | None,
+) -> None:
+    """The caller's robot (by hash) and marker layout, when given, must be the checkpoint's."""
+    if robot is not None:
+        if not isinstance(robot, Robot):
+            raise ConfigurationError(f"robot must be a Robot, got {type(robot).__name__}")
+        if robot.hash != header.robot_hash:
+            raise CheckpointMismatchError(
+                f"{where} was trained for robot {header.robot.name!r} (hash "
+                f"{header.robot_hash}), not for robot {robot.name!r} (hash {robot.hash})"
+            )
+    if marker_layout is not None:
+        try:
+            _check_layout(header.layout, marker_layout)
+        except CheckpointMismatchError as err:
+            raise CheckpointMismatchError(f"{where}: {err}") from err
+
+
+def _integrity_record(where: str, meta: Mapping[str, Any]) -> dict[str, Any] | None:
+    """The header's ``integrity`` record (None in a file saved before digests), checked."""
+    integrity = meta.get(_INTEGRITY)
+    if integrity is not None and not (
+        isinstance(integrity, dict)
+        and integrity.get("algorithm") == _ALGORITHM
+        and all(isinstance(integrity.get(k), str) for k in ("tensors", "metadata"))
+    ):
+        raise DataFileError(
+            f"{where}: header field {_INTEGRITY!r} is {_short(integrity)}, expected "
+            f"{{'algorithm': {_ALGORITHM!r}, 'tensors': <hex digest>, 'metadata': <hex digest>}}"
+        )
+    return integrity
+
+
+def _rebuild(
+    where: str,
+    header: _Header,
+    arch: Mapping[str, Any],
+    meta: Mapping[str, Any],
+    tensors: Mapping[str, torch.Tensor],
+) -> tuple[ForceModel, set[str]]:
+    """The model from the header and the tensors, and the names of the tensors it used;
+    weights that do not fit the architecture are a :class:`DataFileError`."""
+    network = header.network
     try:
         net = _build(arch, network)
         state = {k[4:]: v for k, v in tensors.items() if k.startswith("net.")}
@@ -485,7 +557,7 @@ def _load(
             x_mean=tensors["norm.x_mean"].numpy().copy(),
             x_std=tensors["norm.x_std"].numpy().copy(),
             y_mean=tensors["norm.y_mean"].numpy().copy(),
-            y_scale=y_scale,
+            y_scale=header.y_scale,
         )
         residual_mean = tensors["residual.mean"].numpy().copy()
         residual_cov = tensors["residual.cov"].numpy().copy()
@@ -495,11 +567,11 @@ def _load(
             net=net,
             norm=norm,
             network=network,
-            robot=stored_robot,
+            robot=header.robot,
             n_markers=int(arch["n_markers"]),
             n_tubes=int(arch["n_tubes"]),
             n_s=int(arch["n_s"]),
-            marker_layout=layout,
+            marker_layout=header.layout,
             scenario=meta.get("scenario") or {},
             history=meta.get("history") or [],
             residual_mean=residual_mean,
@@ -508,49 +580,84 @@ def _load(
         )
         uinfo = meta.get("uncertainty")
         if uinfo is not None:
-            from .uncertainty import UncertaintyHead
-
-            P = int(arch["n_s"]) * (2 if network.target_frame == "body" else 3)
-            if int(uinfo["n_inputs"]) != net.n_inputs + P or int(uinfo["n_outputs"]) != P:
-                raise DataFileError(
-                    f"{where}: the uncertainty head takes {uinfo['n_inputs']} inputs and gives "
-                    f"{uinfo['n_outputs']} outputs; the network needs {net.n_inputs} + {P} and {P}"
-                )
-            head = UncertaintyHead(
-                int(uinfo["n_inputs"]), int(uinfo["n_outputs"]), int(uinfo["hidden"])
-            ).to(network.torch_dtype)
-            head_state = {k[12:]: v for k, v in tensors.items() if k.startswith("uncertainty.")}
-            _check_dtypes(where, "uncertainty.", head_state, head.state_dict())
-            head.load_state_dict(head_state, strict=True)
-            used |= {f"uncertainty.{k}" for k in head_state}
-            head.eval()
-            model.uncertainty = head
-            model.uncertainty_info = {
-                k: v for k, v in uinfo.items() if k not in ("kind", "n_inputs", "n_outputs")
-            }
+            used |= _attach_uncertainty(where, model, arch, uinfo, tensors)
         model.domain = dict(meta.get("domain") or {})
         tmeta = meta.get("kinematics_table")
         if tmeta is not None:
-            from ctcr_est.kinematics_table import KinematicsTable
-
-            trusted = tensors["kinematics.trusted"]
-            if trusted.dtype != torch.uint8 or bool((trusted > 1).any()):
-                raise DataFileError(
-                    f"{where}: tensor 'kinematics.trusted' must be uint8 0/1, got {trusted.dtype} "
-                    f"with maximum {int(trusted.max()) if trusted.numel() else 0}"
-                )
-            model.kinematics_table = KinematicsTable.from_meta(
-                stored_robot,
-                tmeta,
-                tensors["kinematics.values"].numpy().copy(),
-                trusted.numpy().astype(bool),
-            )
-            used |= {"kinematics.values", "kinematics.trusted"}
+            used |= _attach_table(where, model, tmeta, tensors)
     except (KeyError, RuntimeError, TypeError, ValueError) as err:
         if isinstance(err, CtcrError) and not isinstance(err, ConfigurationError):
             raise
         raise DataFileError(f"{where}: weights do not fit the stored architecture: {err}") from err
-    _check_consistency(where, model, arch, tensors, used)
+    return model, used
+
+
+def _attach_uncertainty(
+    where: str,
+    model: ForceModel,
+    arch: Mapping[str, Any],
+    uinfo: Mapping[str, Any],
+    tensors: Mapping[str, torch.Tensor],
+) -> set[str]:
+    """Give ``model`` its stored variance head (header ``uncertainty``, tensors
+    ``uncertainty.*``, their names returned); a head that does not fit the network raises."""
+    from .uncertainty import UncertaintyHead
+
+    net, network = model.net, model.network
+    P = int(arch["n_s"]) * (2 if network.target_frame == "body" else 3)
+    if int(uinfo["n_inputs"]) != net.n_inputs + P or int(uinfo["n_outputs"]) != P:
+        raise DataFileError(
+            f"{where}: the uncertainty head takes {uinfo['n_inputs']} inputs and gives "
+            f"{uinfo['n_outputs']} outputs; the network needs {net.n_inputs} + {P} and {P}"
+        )
+    head = UncertaintyHead(
+        int(uinfo["n_inputs"]), int(uinfo["n_outputs"]), int(uinfo["hidden"])
+    ).to(network.torch_dtype)
+    head_state = {k[12:]: v for k, v in tensors.items() if k.startswith("uncertainty.")}
+    _check_dtypes(where, "uncertainty.", head_state, head.state_dict())
+    head.load_state_dict(head_state, strict=True)
+    head.eval()
+    model.uncertainty = head
+    model.uncertainty_info = {
+        k: v for k, v in uinfo.items() if k not in ("kind", "n_inputs", "n_outputs")
+    }
+    return {f"uncertainty.{k}" for k in head_state}
+
+
+def _attach_table(
+    where: str,
+    model: ForceModel,
+    tmeta: dict[str, Any],
+    tensors: Mapping[str, torch.Tensor],
+) -> set[str]:
+    """Give ``model`` its stored kinematics table (header ``kinematics_table``, tensors
+    ``kinematics.values`` and ``kinematics.trusted``, their names returned)."""
+    from ctcr_est.kinematics_table import KinematicsTable
+
+    trusted = tensors["kinematics.trusted"]
+    if trusted.dtype != torch.uint8 or bool((trusted > 1).any()):
+        raise DataFileError(
+            f"{where}: tensor 'kinematics.trusted' must be uint8 0/1, got {trusted.dtype} "
+            f"with maximum {int(trusted.max()) if trusted.numel() else 0}"
+        )
+    model.kinematics_table = KinematicsTable.from_meta(
+        model.robot,
+        tmeta,
+        tensors["kinematics.values"].numpy().copy(),
+        trusted.numpy().astype(bool),
+    )
+    return {"kinematics.values", "kinematics.trusted"}
+
+
+def _check_digests(
+    where: str,
+    meta: Mapping[str, Any],
+    tensors: Mapping[str, torch.Tensor],
+    integrity: Mapping[str, Any] | None,
+    warn_unsealed: bool,
+) -> None:
+    """The tensors' and the header's digests must be those recorded (``integrity``); a file
+    without them is logged (``warn_unsealed``)."""
     if integrity is None:
         if warn_unsealed:
             log.warning(
@@ -559,18 +666,17 @@ def _load(
                 "learn.checkpoint.seal_checkpoint(path) records them",
                 where,
             )
-    else:
-        for part, got in (
-            ("tensors", _tensor_digest(tensors)),
-            ("metadata", _meta_digest(meta)),
-        ):
-            if got != integrity[part]:
-                raise DataFileError(
-                    f"{where}: the {part} hash to sha256 {got[:16]}..., the header records "
-                    f"{integrity[part][:16]}...: the file was modified or corrupted after it "
-                    "was saved"
-                )
-    return model
+        return
+    for part, got in (
+        ("tensors", _tensor_digest(tensors)),
+        ("metadata", _meta_digest(meta)),
+    ):
+        if got != integrity[part]:
+            raise DataFileError(
+                f"{where}: the {part} hash to sha256 {got[:16]}..., the header records "
+                f"{integrity[part][:16]}...: the file was modified or corrupted after it "
+                "was saved"
+            )
 
 
 def _short(value: Any, limit: int = 80) -> str:

@@ -283,93 +283,211 @@ def simulate_recording(
     SolverError
         The forward model failed at a key frame (its time is named).
     """
-    from ..forward import solve_shape
+    setup = _Setup.checked(
+        robot, q, duration_s, rate_hz, contact=contact, second_force=second_force,
+        rotation_sweep=rotation_sweep, marker_noise=marker_noise, dropout=dropout,
+        ghost_rate=ghost_rate, s_markers=s_markers, n_markers=n_markers, seed=seed,
+        solve_every=solve_every,
+    )  # fmt: skip
+    n, S = setup.n, setup.S
+    times = np.arange(n) / setup.rate_hz
 
-    if not isinstance(robot, Robot):
-        raise ConfigurationError(f"robot must be a Robot, got {type(robot).__name__}")
-    q0 = Configuration.coerce(q)
-    robot.check_configuration(q0)
-    duration_s = positive_float("duration_s", duration_s)
-    rate_hz = positive_float("rate_hz", rate_hz)
-    marker_noise = finite_float("marker_noise", marker_noise)
-    if marker_noise < 0:
-        raise ConfigurationError(f"marker_noise must be >= 0 m, got {marker_noise!r}")
-    for name, value in (("dropout", dropout), ("ghost_rate", ghost_rate)):
-        v = finite_float(name, value)
-        if not 0.0 <= v < 1.0:
-            raise ConfigurationError(f"{name} must be in [0, 1), got {value!r}")
-    solve_every = finite_float("solve_every", solve_every)
-    if solve_every < 0:
-        raise ConfigurationError(f"solve_every must be >= 0 s, got {solve_every!r}")
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        raise ConfigurationError(f"seed must be an integer >= 0, got {seed!r}")
-    contact = SlidingContact() if contact is None else contact
-    if not isinstance(contact, SlidingContact):
-        raise ConfigurationError(f"contact must be a SlidingContact, got {type(contact).__name__}")
-    if rotation_sweep is not None and not isinstance(rotation_sweep, RotationSweep):
-        raise ConfigurationError(
-            f"rotation_sweep must be a RotationSweep, got {type(rotation_sweep).__name__}"
-        )
-    S = robot.length(q0)
-    extra = GaussianLoads.coerce(second_force)
-    extra.check_support(S)
-    n = int(round(duration_s * rate_hz))
-    if n < 2:
-        raise ConfigurationError(
-            f"duration_s * rate_hz must give at least 2 frames, got {duration_s!r} s * "
-            f"{rate_hz!r} Hz = {duration_s * rate_hz:.3g}"
-        )
+    # per-frame truth, exact
+    q_all = np.hstack([setup.alphas(times), np.tile(np.asarray(setup.q0.beta), (n, 1))])
+    params = setup.load_parameters(times)
+    s_grid = np.linspace(0.0, S, N_SAMPLES)
+    f_body = _profiles(params, s_grid)
+
+    # forward model at key frames, cubic in between
+    key_times = setup.key_times(times)
+    t_solve = time.perf_counter()
+    key_markers = _key_markers(robot, setup, key_times, method)
+    t_solve = time.perf_counter() - t_solve
+    if key_times.size == times.size:
+        clean = key_markers
+    else:
+        from scipy.interpolate import CubicSpline
+
+        clean = CubicSpline(key_times, key_markers, axis=0)(times)
+
+    noisy = _NoisyMarkers.draw(clean, setup)
+    meta = _meta(robot, setup, method, int(key_times.size), t_solve)
+    truth = SimulationTruth(
+        times=times,
+        q=q_all,
+        loads=params,
+        s=np.tile(s_grid, (n, 1)),
+        f_body=f_body,
+        s_markers=setup.s_mk,
+        markers_clean=clean,
+        dropped=noisy.dropped,
+        ghost=noisy.ghost,
+        key_times=key_times,
+        meta=meta,
+    )
+    source = {
+        "format": "simulated",
+        "frame_rate": setup.rate_hz,
+        "robot": robot.name,
+        "seed": seed,
+        "marker_noise": setup.marker_noise,
+        "dropout": float(dropout),
+        "ghost_rate": float(ghost_rate),
+        "n_ghosts": int(noisy.ghost.sum()),
+        "n_dropped": int(noisy.dropped.sum()),
+    }
+    labels = [f"slot_{k + 1}" for k in range(setup.s_mk.size)]
+    return MarkerTrajectory(times, noisy.positions, labels, source), truth
+
+
+@dataclass(frozen=True)
+class _Setup:
+    """The checked parameters of :func:`simulate_recording` and what follows from them alone:
+    the robot length ``S`` (m), the number of frames ``n`` and the marker arc lengths
+    ``s_mk (K,)`` (m); ``extra`` is the static second force (no components when none)."""
+
+    q0: Configuration
+    duration_s: float
+    rate_hz: float
+    contact: SlidingContact
+    extra: GaussianLoads
+    rotation_sweep: RotationSweep | None
+    marker_noise: float
+    dropout: float
+    ghost_rate: float
+    seed: int
+    solve_every: float
+    S: float
+    n: int
+    s_mk: np.ndarray
+
+    @classmethod
+    def checked(
+        cls,
+        robot: Robot,
+        q: Configuration | Any,
+        duration_s: float,
+        rate_hz: float,
+        *,
+        contact: SlidingContact | None,
+        second_force: GaussianLoads | None,
+        rotation_sweep: RotationSweep | None,
+        marker_noise: float,
+        dropout: float,
+        ghost_rate: float,
+        s_markers: Any,
+        n_markers: int,
+        seed: int,
+        solve_every: float,
+    ) -> _Setup:
+        """The parameters of :func:`simulate_recording`, checked in the order of its
+        signature (a :class:`ConfigurationError` or :class:`LoadError` names the field)."""
+        if not isinstance(robot, Robot):
+            raise ConfigurationError(f"robot must be a Robot, got {type(robot).__name__}")
+        q0 = Configuration.coerce(q)
+        robot.check_configuration(q0)
+        duration_s = positive_float("duration_s", duration_s)
+        rate_hz = positive_float("rate_hz", rate_hz)
+        marker_noise = finite_float("marker_noise", marker_noise)
+        if marker_noise < 0:
+            raise ConfigurationError(f"marker_noise must be >= 0 m, got {marker_noise!r}")
+        for name, value in (("dropout", dropout), ("ghost_rate", ghost_rate)):
+            v = finite_float(name, value)
+            if not 0.0 <= v < 1.0:
+                raise ConfigurationError(f"{name} must be in [0, 1), got {value!r}")
+        solve_every = finite_float("solve_every", solve_every)
+        if solve_every < 0:
+            raise ConfigurationError(f"solve_every must be >= 0 s, got {solve_every!r}")
+        if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+            raise ConfigurationError(f"seed must be an integer >= 0, got {seed!r}")
+        contact = SlidingContact() if contact is None else contact
+        if not isinstance(contact, SlidingContact):
+            raise ConfigurationError(
+                f"contact must be a SlidingContact, got {type(contact).__name__}"
+            )
+        if rotation_sweep is not None and not isinstance(rotation_sweep, RotationSweep):
+            raise ConfigurationError(
+                f"rotation_sweep must be a RotationSweep, got {type(rotation_sweep).__name__}"
+            )
+        S = robot.length(q0)
+        extra = GaussianLoads.coerce(second_force)
+        extra.check_support(S)
+        n = int(round(duration_s * rate_hz))
+        if n < 2:
+            raise ConfigurationError(
+                f"duration_s * rate_hz must give at least 2 frames, got {duration_s!r} s * "
+                f"{rate_hz!r} Hz = {duration_s * rate_hz:.3g}"
+            )
+        s_mk = _marker_arc_lengths(s_markers, n_markers, S)
+        return cls(q0, duration_s, rate_hz, contact, extra, rotation_sweep, marker_noise,
+                   dropout, ghost_rate, seed, solve_every, S, n, s_mk)  # fmt: skip
+
+    def alphas(self, t: np.ndarray) -> np.ndarray:
+        """Tube rotations (rad) at times ``t (T,)``, shape (T, m): swept, or constant."""
+        alpha0 = np.asarray(self.q0.alpha)
+        if self.rotation_sweep is not None:
+            return self.rotation_sweep.alpha(t, alpha0, self.duration_s)
+        return np.tile(alpha0, (t.size, 1))
+
+    def load_parameters(self, t: np.ndarray) -> np.ndarray:
+        """GaussianLoads parameters ``(ax, ay, mu, c)`` at times ``t (T,)``, shape (T, N, 4):
+        the sliding contact first, then the static second force."""
+        contact, extra = self.contact, self.extra
+        mu = contact.mu(t, self.S, self.duration_s)
+        params = np.empty((t.size, 1 + extra.n, 4))
+        params[:, 0] = [contact.amplitude[0], contact.amplitude[1], 0.0, contact.c]
+        params[:, 0, 2] = mu
+        if extra.n:
+            params[:, 1:] = np.stack([extra.ax, extra.ay, extra.mu, extra.c], axis=1)
+        return params
+
+    def key_times(self, times: np.ndarray) -> np.ndarray:
+        """The times (s) at which the forward model is solved: every frame when
+        ``solve_every`` is at most a frame period, else evenly spaced at most ``solve_every``
+        apart (the first and last frame included)."""
+        if self.solve_every <= 1.0 / self.rate_hz:
+            return times.copy()
+        t_end = float(times[-1])
+        n_key = int(math.ceil(t_end / self.solve_every - 1e-9)) + 1
+        return np.linspace(0.0, t_end, max(n_key, 2))
+
+
+def _marker_arc_lengths(s_markers: Any, n_markers: int, S: float) -> np.ndarray:
+    """The marker arc lengths ``(K,)`` (m): ``s_markers`` checked to lie in (0, S], else
+    ``n_markers`` evenly spaced on (0, S]."""
     if s_markers is None:
         if isinstance(n_markers, bool) or not isinstance(n_markers, int) or n_markers < 1:
             raise ConfigurationError(f"n_markers must be an integer >= 1, got {n_markers!r}")
-        s_mk = S * np.arange(1, n_markers + 1) / n_markers
-    else:
-        s_mk = finite_vector("s_markers", s_markers)
-        bad = (s_mk <= 0) | (s_mk > S + 1e-12)
-        if bad.any():
-            k = int(np.flatnonzero(bad)[0])
-            raise ConfigurationError(f"s_markers[{k}] = {s_mk[k]!r} m must lie in (0, S = {S!r}]")
-    K = s_mk.size
-    times = np.arange(n) / rate_hz
-    t_end = float(times[-1])
+        return S * np.arange(1, n_markers + 1) / n_markers
+    s_mk = finite_vector("s_markers", s_markers)
+    bad = (s_mk <= 0) | (s_mk > S + 1e-12)
+    if bad.any():
+        k = int(np.flatnonzero(bad)[0])
+        raise ConfigurationError(f"s_markers[{k}] = {s_mk[k]!r} m must lie in (0, S = {S!r}]")
+    return s_mk
 
-    # per-frame truth, exact
-    alpha0 = np.asarray(q0.alpha)
-    alphas = (
-        rotation_sweep.alpha(times, alpha0, duration_s)
-        if rotation_sweep is not None
-        else np.tile(alpha0, (n, 1))
-    )
-    q_all = np.hstack([alphas, np.tile(np.asarray(q0.beta), (n, 1))])
-    mu = contact.mu(times, S, duration_s)
-    n_loads = 1 + extra.n
-    params = np.empty((n, n_loads, 4))
-    params[:, 0] = [contact.amplitude[0], contact.amplitude[1], 0.0, contact.c]
-    params[:, 0, 2] = mu
-    if extra.n:
-        params[:, 1:] = np.stack([extra.ax, extra.ay, extra.mu, extra.c], axis=1)
-    s_grid = np.linspace(0.0, S, N_SAMPLES)
+
+def _profiles(params: np.ndarray, s_grid: np.ndarray) -> np.ndarray:
+    """Body-frame profiles (T, len(s_grid), 2) N/m of the per-frame loads ``params (T, N, 4)``."""
     w = np.exp(-params[:, None, :, 3] * (s_grid[None, :, None] - params[:, None, :, 2]) ** 2)
-    f_body = np.stack(
+    return np.stack(
         [np.einsum("tsk,tk->ts", w, params[:, :, 0]), np.einsum("tsk,tk->ts", w, params[:, :, 1])],
         axis=-1,
     )
 
-    # forward model at key frames, cubic in between
-    if solve_every <= 1.0 / rate_hz:
-        key_times = times.copy()
-    else:
-        n_key = int(math.ceil(t_end / solve_every - 1e-9)) + 1
-        key_times = np.linspace(0.0, t_end, max(n_key, 2))
-    key_alpha = (
-        rotation_sweep.alpha(key_times, alpha0, duration_s)
-        if rotation_sweep is not None
-        else np.tile(alpha0, (key_times.size, 1))
-    )
-    key_mu = contact.mu(key_times, S, duration_s)
-    key_markers = np.empty((key_times.size, K, 3))
+
+def _key_markers(
+    robot: Robot, setup: _Setup, key_times: np.ndarray, method: str | None
+) -> np.ndarray:
+    """Clean marker positions (n_key, K, 3) m from a forward solve at every key time; a failed
+    solve is a :class:`SolverError` naming the time."""
+    from ..forward import solve_shape
+
+    contact, extra, q0 = setup.contact, setup.extra, setup.q0
+    key_alpha = setup.alphas(key_times)
+    key_mu = contact.mu(key_times, setup.S, setup.duration_s)
+    key_markers = np.empty((key_times.size, setup.s_mk.size, 3))
     kwargs: dict[str, Any] = {} if method is None else {"method": method}
-    t_solve = time.perf_counter()
     for j, tk in enumerate(key_times):
         qk = Configuration(alpha=tuple(key_alpha[j]), beta=q0.beta)
         loads = GaussianLoads(
@@ -387,33 +505,47 @@ def simulate_recording(
                 iterations=err.iterations,
                 residual=err.residual,
             ) from err
-        key_markers[j] = shape.position(s_mk)
-    t_solve = time.perf_counter() - t_solve
-    if key_times.size == times.size:
-        clean = key_markers
-    else:
-        from scipy.interpolate import CubicSpline
+        key_markers[j] = shape.position(setup.s_mk)
+    return key_markers
 
-        clean = CubicSpline(key_times, key_markers, axis=0)(times)
 
-    # noise, dropouts, ghosts
-    rng = np.random.default_rng(seed)
-    noisy = clean + rng.normal(0.0, 1.0, size=clean.shape) * marker_noise
-    dropped = rng.random((n, K)) < dropout
-    ghost = (rng.random((n, K)) < ghost_rate) & ~dropped
-    if ghost.any():
-        g = int(ghost.sum())
-        direction = rng.normal(size=(g, 3))
-        direction /= np.linalg.norm(direction, axis=1, keepdims=True)
-        dist = rng.uniform(*GHOST_DISTANCE, size=(g, 1))
-        noisy[ghost] = clean[ghost] + dist * direction
-    noisy[dropped] = np.nan
+@dataclass(frozen=True)
+class _NoisyMarkers:
+    """The measured markers: ``positions (T, K, 3)`` m (NaN rows dropped) and the masks
+    ``dropped``, ``ghost`` (T, K)."""
 
-    meta: dict[str, Any] = {
+    positions: np.ndarray
+    dropped: np.ndarray
+    ghost: np.ndarray
+
+    @classmethod
+    def draw(cls, clean: np.ndarray, setup: _Setup) -> _NoisyMarkers:
+        """Gaussian noise, dropouts and ghosts on ``clean (T, K, 3)``, from ``setup.seed``."""
+        n, K = clean.shape[0], clean.shape[1]
+        rng = np.random.default_rng(setup.seed)
+        noisy = clean + rng.normal(0.0, 1.0, size=clean.shape) * setup.marker_noise
+        dropped = rng.random((n, K)) < setup.dropout
+        ghost = (rng.random((n, K)) < setup.ghost_rate) & ~dropped
+        if ghost.any():
+            g = int(ghost.sum())
+            direction = rng.normal(size=(g, 3))
+            direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+            dist = rng.uniform(*GHOST_DISTANCE, size=(g, 1))
+            noisy[ghost] = clean[ghost] + dist * direction
+        noisy[dropped] = np.nan
+        return cls(noisy, dropped, ghost)
+
+
+def _meta(
+    robot: Robot, setup: _Setup, method: str | None, n_key: int, solve_s: float
+) -> dict[str, Any]:
+    """``SimulationTruth.meta``: the parameters, ``n_key`` forward solves taking ``solve_s``."""
+    contact, rotation_sweep, duration_s = setup.contact, setup.rotation_sweep, setup.duration_s
+    return {
         "robot": robot.name,
         "robot_hash": robot.hash,
         "duration_s": duration_s,
-        "rate_hz": rate_hz,
+        "rate_hz": setup.rate_hz,
         "contact": {
             "amplitude": list(contact.amplitude),
             "c": contact.c,
@@ -421,7 +553,7 @@ def simulate_recording(
             "period_s": contact.period_s if contact.period_s is not None else duration_s,
             "phase": contact.phase,
         },
-        "second_force": extra.to_dict() if extra.n else None,
+        "second_force": setup.extra.to_dict() if setup.extra.n else None,
         "rotation_sweep": None
         if rotation_sweep is None
         else {
@@ -431,42 +563,16 @@ def simulate_recording(
             else duration_s,
             "tubes": list(rotation_sweep.tubes or (robot.n_tubes,)),
         },
-        "marker_noise": marker_noise,
-        "dropout": float(dropout),
-        "ghost_rate": float(ghost_rate),
-        "seed": seed,
+        "marker_noise": setup.marker_noise,
+        "dropout": float(setup.dropout),
+        "ghost_rate": float(setup.ghost_rate),
+        "seed": setup.seed,
         "method": method,
-        "interpolation": "none" if key_times.size == n else "cubic",
-        "solve_every": solve_every,
-        "n_key_frames": int(key_times.size),
-        "solve_s": t_solve,
+        "interpolation": "none" if n_key == setup.n else "cubic",
+        "solve_every": setup.solve_every,
+        "n_key_frames": n_key,
+        "solve_s": solve_s,
     }
-    truth = SimulationTruth(
-        times=times,
-        q=q_all,
-        loads=params,
-        s=np.tile(s_grid, (n, 1)),
-        f_body=f_body,
-        s_markers=s_mk,
-        markers_clean=clean,
-        dropped=dropped,
-        ghost=ghost,
-        key_times=key_times,
-        meta=meta,
-    )
-    source = {
-        "format": "simulated",
-        "frame_rate": rate_hz,
-        "robot": robot.name,
-        "seed": seed,
-        "marker_noise": marker_noise,
-        "dropout": float(dropout),
-        "ghost_rate": float(ghost_rate),
-        "n_ghosts": int(ghost.sum()),
-        "n_dropped": int(dropped.sum()),
-    }
-    labels = [f"slot_{k + 1}" for k in range(K)]
-    return MarkerTrajectory(times, noisy, labels, source), truth
 
 
 class SimulatedSource(ClosingSource):
