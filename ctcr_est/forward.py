@@ -46,7 +46,9 @@ def solve_shape(
     **options
         Fields of the method's option class (``solvers.collocation.CollocationOptions`` or
         ``solvers.shooting.ShootingOptions``); unknown names raise :class:`ConfigurationError`.
-        Collocation also takes ``warm=`` (a previous Shape, raw solution or ``w`` vector).
+        Both take ``warm=``, the start of the solve: for collocation a previous Shape (any
+        method, interpolated; its unknowns exactly when it is of the same model), a raw solution
+        or a ``w`` vector; for shooting a previous shooting Shape or its ``info.unknowns``.
 
     Returns
     -------
@@ -71,16 +73,19 @@ def solve_shape(
     tm = (
         np.zeros(3) if tip_moment is None else finite_vector("tip_moment", tip_moment, 3, LoadError)
     )
+    warm = options.pop("warm", None)
     if method == "collocation":
         from solvers.collocation import CollocationOptions, solve_collocation
 
-        warm = options.pop("warm", None)
         opts = _make_options(CollocationOptions, options)
         return solve_collocation(robot, q, loads, tf, tm, opts, warm=warm)
     if method == "shooting":
         from solvers.shooting import ShootingOptions, solve_shooting
 
-        return solve_shooting(robot, q, loads, tf, tm, _make_options(ShootingOptions, options))
+        if isinstance(warm, Shape):  # a shooting solution's base unknowns; other shapes: none
+            warm = warm.info.unknowns if warm.info.method == "shooting" else None
+        opts = _make_options(ShootingOptions, options)
+        return solve_shooting(robot, q, loads, tf, tm, opts, warm=warm)
     raise ConfigurationError(f"method must be one of {METHODS}, got {method!r}")
 
 

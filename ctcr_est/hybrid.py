@@ -153,7 +153,7 @@ class HybridRefiner:
         k0 = o.prior_scale_for(fit.loads.n)
         k_max = max(o.prior_drop_scale, k0)
         k_lo = min(k0, o.prior_scale_min) if o.prior_scale_min is not None else k0
-        r, J = marker_linearisation(self.robot, q, fit.loads, y, s, warm_w=fit.w,
+        r, J = marker_linearisation(self.robot, q, fit.loads, y, s, warm=fit.w,
                                     options=self.inverse_options)  # fmt: skip
         used = np.repeat(~np.isnan(y[:, 0]), 3)
         r, J = r[used], J[used]
@@ -298,7 +298,7 @@ class HybridRefiner:
                     status="time_budget", iterations=attempts.tried,
                 )  # fmt: skip
             attempts.tried += 1
-            return estimate_loads(self.robot, q, y, n, s_markers=s, guess=guess, warm_w=w,
+            return estimate_loads(self.robot, q, y, n, s_markers=s, guess=guess, warm=w,
                                   prior=p, options=opts, multistart=False,
                                   _deadline=deadline)  # fmt: skip
 

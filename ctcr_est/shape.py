@@ -56,7 +56,7 @@ class SolveInfo:
         The solver's unknowns at the solution, its warm start for a nearby problem: the
         collocation unknowns ``w`` (``solve_shape(..., warm=shape)`` reuses them exactly when
         the model is the same) or the shooting base unknowns (``solve_shooting(...,
-        warm_start=info.unknowns)``).
+        warm=info.unknowns)``).
     model_key : tuple, optional
         The collocation model the solution belongs to (its cache key); None for shooting.
     extra : dict

@@ -18,11 +18,11 @@ evaluation), implemented as well as we can so that comparisons with the Ipopt in
   the physics (1 N/m for amplitudes, the Gaussian's ``sigma = 1/sqrt(2c)`` for ``mu``);
 * the Jacobian of the marker rows by forward differences with the step ``fd_step * x_scale``
   (stepping backwards at an upper bound), the Tikhonov rows exactly;
-* every shooting solve is warm-started (``warm_start=``) from the base unknowns of the current
+* every shooting solve is warm-started (``warm=``) from the base unknowns of the current
   iterate, so a residual or Jacobian-column evaluation is a few Newton steps instead of a
   continuation from the unloaded robot; continuation is the automatic fallback;
 * the cold start is :func:`solvers.inverse.linear_response_guess`, the same guess the Ipopt cold
-  start uses; ``guess=`` warm-starts the parameters (``warm_unknowns=`` also the shooting).
+  start uses; ``guess=`` warm-starts the parameters (``warm=`` also the shooting).
 
 Each residual evaluation costs one shooting solve and each Jacobian ``len(z)`` more, which is why
 the approach is slow (the paper's [6] reports 2.1 s per estimate). ``ForceEstimate.extra`` counts
@@ -246,7 +246,7 @@ class _Evaluator:
         self.n_solves += 1
         try:
             shape = solve_shooting(
-                self.robot, self.q, self.loads(z), options=self.opts.shooting, warm_start=warm
+                self.robot, self.q, self.loads(z), options=self.opts.shooting, warm=warm
             )
         except SolverError as err:
             self.n_failed += 1
@@ -333,7 +333,7 @@ def estimate_baseline(
     *,
     s_markers: Any = None,
     guess: GaussianLoads | None = None,
-    warm_unknowns: np.ndarray | None = None,
+    warm: np.ndarray | None = None,
     options: BaselineOptions | None = None,
 ) -> ForceEstimate:
     """Estimate a Gaussian-mixture load by least squares over single-shooting solves.
@@ -353,7 +353,7 @@ def estimate_baseline(
         Initial parameters (``N`` components; ``c`` is replaced by ``options.c``, values are
         clipped into the bounds). Default: :func:`solvers.inverse.linear_response_guess`, the
         Ipopt cold start.
-    warm_unknowns : array_like, shape (5 + m,), optional
+    warm : array_like, shape (5 + m,), optional
         Shooting base unknowns of a solve near the guess, e.g. ``info.unknowns`` of the
         previous frame's estimate; default: continuation from the unloaded robot at the start.
     options : BaselineOptions, optional
@@ -371,7 +371,7 @@ def estimate_baseline(
         ``nfev``, ``njev``, ``n_shooting`` (forward solves), ``n_continuation`` (of them, the
         ones that fell back to continuation), ``n_shooting_failed``, ``shooting_s``,
         ``guess_s``, ``guess`` (the initial loads), ``cost``, ``chi2``, ``n_free`` and
-        ``unknowns`` (the final shooting base unknowns, for ``warm_unknowns=``).
+        ``unknowns`` (the final shooting base unknowns, for ``warm=``).
 
     Raises
     ------
@@ -401,9 +401,9 @@ def estimate_baseline(
 
     ev = _Evaluator(
         robot, q, y[used], s[used], n_loads, opts, bounds.lb, bounds.ub, bounds.x_scale,
-        None if warm_unknowns is None else np.asarray(warm_unknowns, dtype=float),
+        None if warm is None else np.asarray(warm, dtype=float),
     )  # fmt: skip
-    _start_point(ev, z0, warm_unknowns is not None)
+    _start_point(ev, z0, warm is not None)
     res = least_squares(
         ev.residuals,
         z0,

@@ -367,7 +367,7 @@ def solve_shooting(
     tip_moment: np.ndarray | None = None,
     options: ShootingOptions | None = None,
     *,
-    warm_start: np.ndarray | None = None,
+    warm: np.ndarray | None = None,
 ) -> Shape:
     """Solve the forward kinostatics by shooting with continuation.
 
@@ -381,7 +381,7 @@ def solve_shooting(
     tip_force, tip_moment : array_like, shape (3,), optional
         World-frame tip force (N) and moment (N m).
     options : ShootingOptions, optional
-    warm_start : array_like, shape (5 + m,), optional
+    warm : array_like, shape (5 + m,), optional
         Dimensionless base unknowns of an earlier solution, ``shape.info.unknowns``
         (for the same robot and, normally, the same ``q`` with nearby loads). Newton is tried
         directly at the target from it (at most 6 iterations); when that fails the usual
@@ -401,7 +401,7 @@ def solve_shooting(
     SolverError
         When continuation cannot reach the target (status, iterations and residual attached).
     ConfigurationError
-        When ``warm_start`` has the wrong size or non-finite entries.
+        When ``warm`` has the wrong size or non-finite entries.
     """
     opts = options or ShootingOptions()
     loads = loads if loads is not None else GaussianLoads()
@@ -413,7 +413,7 @@ def solve_shooting(
     prob.deadline = start + opts.max_time_s
     progress = {"t": 0.0, "iterations": 0, "steps": 0, "residual": float("nan")}
     try:
-        return _continue(prob, robot, q, opts, warm_start, start, progress)
+        return _continue(prob, robot, q, opts, warm, start, progress)
     except _OverBudget:
         raise SolverError(
             f"shooting gave up after its {opts.max_time_s:g} s budget (ShootingOptions."
@@ -571,15 +571,15 @@ def _check_warm_start(warm_start: object, n_unknown: int) -> np.ndarray:
         x0 = np.array(warm_start, dtype=float).reshape(-1)
     except (TypeError, ValueError) as err:
         raise ConfigurationError(
-            f"warm_start must be an array of numbers, got {warm_start!r}"
+            f"warm must be an array of numbers, got {warm_start!r}"
         ) from err
     if x0.size != n_unknown:
         raise ConfigurationError(
-            f"warm_start must have {n_unknown} entries (shape.info.unknowns of a solve "
+            f"warm must have {n_unknown} entries (shape.info.unknowns of a solve "
             f"for this robot), got {x0.size}"
         )
     if not np.all(np.isfinite(x0)):
-        raise ConfigurationError(f"warm_start must be finite, got {x0.tolist()}")
+        raise ConfigurationError(f"warm must be finite, got {x0.tolist()}")
     return x0
 
 

@@ -118,7 +118,7 @@ def test_iteration_budget_exhausted_is_not_converged(case1: Case) -> None:
 def test_shooting_warm_start_matches_continuation(case1: Case) -> None:
     nearby = ce.GaussianLoads(ax=(0.66,), ay=(0.02,), mu=(0.115,), c=(1000.0,))
     cold = solve_shooting(case1.robot, Q, nearby)
-    warm = solve_shooting(case1.robot, Q, nearby, warm_start=case1.shape.info.unknowns)
+    warm = solve_shooting(case1.robot, Q, nearby, warm=case1.shape.info.unknowns)
     assert warm.info.extra["warm_started"] and not cold.info.extra["warm_started"]
     assert warm.info.continuation_steps == 1
     assert warm.info.iterations < cold.info.iterations
@@ -136,15 +136,15 @@ def test_shooting_warm_start_matches_continuation(case1: Case) -> None:
 def test_shooting_bad_warm_start_falls_back(case1: Case, value: float) -> None:
     cold = case1.shape
     wild = np.full(5 + case1.robot.n_tubes, value)
-    shape = solve_shooting(case1.robot, Q, case1.loads, warm_start=wild)
+    shape = solve_shooting(case1.robot, Q, case1.loads, warm=wild)
     assert not shape.info.extra["warm_started"]
     np.testing.assert_allclose(shape.p, cold.p, atol=1e-9)
 
 
 @pytest.mark.parametrize("bad", [np.zeros(3), [np.nan] * 7, "abc"])
 def test_shooting_warm_start_rejects_bad_input(case1: Case, bad: object) -> None:
-    with pytest.raises(ce.ConfigurationError, match="warm_start"):
-        solve_shooting(case1.robot, Q, case1.loads, warm_start=bad)  # type: ignore[arg-type]
+    with pytest.raises(ce.ConfigurationError, match="warm"):
+        solve_shooting(case1.robot, Q, case1.loads, warm=bad)  # type: ignore[arg-type]
 
 
 # ------------------------------------------------------------------ bad input

@@ -276,3 +276,17 @@ def test_cli_estimate_of_millimetre_markers_is_one_line_fast(
     assert time.perf_counter() - start < 10.0  # loading the checkpoint included
     assert code == 1
     assert "millimetres" in err and len(err.strip().splitlines()) == 1
+
+
+def test_both_methods_take_warm_from_a_previous_shape(paper_2tube: ce.Robot) -> None:
+    """One name for the warm start: ``solve_shape(..., warm=shape)`` for either method."""
+    near = ce.GaussianLoads(ax=[0.55], ay=[0.0], mu=[0.1], c=[1000.0])
+    for method in ("shooting", "collocation"):
+        first = ce.solve_shape(paper_2tube, Q, LOADS, method=method)
+        again = ce.solve_shape(paper_2tube, Q, near, method=method, warm=first)
+        cold = ce.solve_shape(paper_2tube, Q, near, method=method)
+        assert np.abs(again.tip - cold.tip).max() < 1e-8
+    assert again.info.extra["status"] == "warm"
+    shoot = ce.solve_shape(paper_2tube, Q, near, method="shooting",
+                           warm=ce.solve_shape(paper_2tube, Q, LOADS, method="shooting"))  # fmt: skip
+    assert shoot.info.extra["warm_started"]

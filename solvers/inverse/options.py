@@ -78,7 +78,7 @@ class InverseOptions:
         The mesh of the NLP (default :func:`inverse_mesh`: Radau degree 5, one interval per
         segment up to 8 cm: markers within a micrometre of the shooting reference with fewer
         points than the forward model's default mesh, so each Ipopt iteration is cheaper;
-        docs/benchmarks.md, "Design notes: solvers"). Warm starts (``warm_w``) must come from a
+        docs/benchmarks.md, "Design notes: solvers"). Warm starts (``warm``) must come from a
         model with the same mesh.
     """
 

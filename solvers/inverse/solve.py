@@ -40,7 +40,7 @@ def estimate_loads(
     *,
     s_markers: Any = None,
     guess: GaussianLoads | None = None,
-    warm_w: np.ndarray | None = None,
+    warm: np.ndarray | None = None,
     prior: tuple[np.ndarray, np.ndarray] | None = None,
     options: InverseOptions | None = None,
     max_loads: int = 3,
@@ -64,7 +64,7 @@ def estimate_loads(
     guess : GaussianLoads, optional
         Warm start (N components). Without it, the cold-start strategy (linear-response peaks,
         then a multi-start over a mu grid if that fails).
-    warm_w : ndarray, optional
+    warm : ndarray, optional
         Collocation unknowns of a forward solve at ``guess`` (skips that solve).
     prior : (mean, covariance), optional
         Gaussian prior on the SI load parameters ``(ax_1..N, [ay_1..N], mu_1..N, [c_1..N])``.
@@ -111,7 +111,7 @@ def estimate_loads(
     if guess is not None:
         if guess.n != n_loads:
             raise ConfigurationError(f"guess has {guess.n} components, n_loads = {n_loads}")
-        starts.append((_clip_guess(guess, S, opts), warm_w))
+        starts.append((_clip_guess(guess, S, opts), warm))
     else:
         g0, w_unloaded = linear_response_guess(robot, q, y, s, mask, n_loads, opts)
         starts.append((g0, None))

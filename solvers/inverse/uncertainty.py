@@ -127,7 +127,7 @@ def marker_linearisation(
     markers: Any,
     s_markers: Any = None,
     *,
-    warm_w: np.ndarray | None = None,
+    warm: np.ndarray | None = None,
     options: InverseOptions | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The markers' weighted residual at ``loads`` and its Jacobian: the linearised model.
@@ -142,7 +142,7 @@ def marker_linearisation(
         Measured markers (m); NaN rows are missing (their residual and Jacobian rows are 0).
     s_markers : array_like, shape (K,), optional
         Marker arc lengths (m); default K evenly spaced on (0, S].
-    warm_w : ndarray, optional
+    warm : ndarray, optional
         Collocation unknowns of a forward solve at ``loads`` on the inverse mesh (skips it).
     options : InverseOptions, optional
         Noise level ``sigma``, mesh and ``directions``.
@@ -160,7 +160,7 @@ def marker_linearisation(
     y, s = check_markers(markers, s_markers, S)
     mask = (~np.isnan(y).any(axis=1)).astype(float)
     prob, weights, params0 = get_problem(robot, q, loads.n, s, opts)
-    w = warm_w
+    w = warm
     if w is None or np.shape(w) != (prob.nw,):
         w = prob.model.solve(q, loads).w
     x = prob.initial_x(w, prob.model.pack_params(q, loads), prob.theta_from_loads(loads, S))
