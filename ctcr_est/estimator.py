@@ -120,6 +120,99 @@ class _AtQ:
         return s
 
 
+@dataclasses.dataclass(frozen=True)
+class _Batch:
+    """The configurations of a batch: the state of every frame (``states``), the distinct
+    ones (``table``, first seen first) and each frame's row in it (``index (n,)``)."""
+
+    states: list[_AtQ]
+    table: list[_AtQ]
+    index: np.ndarray
+
+    @classmethod
+    def of(cls, states: list[_AtQ]) -> _Batch:
+        """Group the frames' states (one object per distinct q, from ``Estimator._state``)."""
+        unique: dict[int, int] = {}
+        index = np.empty(len(states), dtype=int)
+        table: list[_AtQ] = []
+        for i, st in enumerate(states):
+            j = unique.setdefault(id(st), len(table))
+            if j == len(table):
+                table.append(st)
+            index[i] = j
+        return cls(states, table, index)
+
+
+def _checked_arguments(
+    robot: Robot, mode: str, n_loads: int | None, model: Any, options: EstimatorOptions | None
+) -> EstimatorOptions:
+    """The options of an :class:`Estimator` (``n_loads`` applied), its arguments checked: a
+    robot, a known mode, a learned model where the mode needs one, trained for this robot."""
+    if not isinstance(robot, Robot):
+        raise ConfigurationError(f"robot must be a Robot, got {type(robot).__name__}")
+    if mode not in MODES:
+        raise ConfigurationError(f"mode must be one of {MODES}, got {mode!r}")
+    opts = options or EstimatorOptions()
+    if n_loads is not None:
+        opts = dataclasses.replace(opts, n_loads=n_loads)
+    if mode in ("ddca", "hybrid") and model is None:
+        raise ConfigurationError(
+            f"mode {mode!r} needs a learned model: use Estimator.load(checkpoint) or "
+            "Estimator.pretrained(name)"
+        )
+    if model is not None and model.robot.hash != robot.hash:
+        raise CheckpointMismatchError(
+            f"the checkpoint was trained for robot {model.robot.name!r} "
+            f"(hash {model.robot.hash}) but the estimator's robot {robot.name!r} has hash "
+            f"{robot.hash}"
+        )
+    return opts
+
+
+def _default_inverse_options(opts: EstimatorOptions, mode: str) -> Any:
+    """The estimator's :class:`solvers.inverse.InverseOptions` when the caller gives none."""
+    from solvers.inverse import InverseOptions
+
+    # noisy data: tol 1e-6 is far below the noise; the hybrid's refinement is bounded
+    return InverseOptions(
+        marker_noise=opts.marker_noise,
+        c=opts.c,
+        ipopt_tol=1e-6,
+        max_iter=50 if mode == "hybrid" else 200,
+        max_time_s=opts.max_time_s,
+    )
+
+
+def _domain_limits(model: Any) -> tuple[np.ndarray | None, int | None]:
+    """From a model's training domain: the squared deflection allowance per marker (mm^2)
+    and the most missing markers it was trained with (each None when not recorded)."""
+    allow2: np.ndarray | None = None
+    max_missing: int | None = None
+    if model is not None and model.domain:
+        from learn.domain import deflection_allowance
+
+        allow = deflection_allowance(model.domain)
+        if allow is not None:
+            allow2 = allow**2
+        mm = model.domain.get("max_missing")
+        max_missing = None if mm is None else int(mm)
+    return allow2, max_missing
+
+
+def _profile_statistics(model: Any, k: int) -> tuple[Any, Any]:
+    """The validation residuals' second moment of cascade ``k``, regularised, ``(100, 100)``
+    (N/m)^2, and its per-point spread ``(50, 2)`` N/m (read-only); both None without a model."""
+    if model is None:
+        return None, None
+    cov = np.asarray(model.residual_cov[k], dtype=float)
+    mean = np.asarray(model.residual_mean[k], dtype=float)
+    second = cov + np.outer(mean, mean)
+    profile_cov = second + 1e-6 * np.trace(second) / second.shape[0] * np.eye(second.shape[0])
+    profile_std = np.sqrt(np.clip(np.diag(profile_cov), 0, None)).reshape(N_PROFILE, 2)
+    profile_std.flags.writeable = False  # shared by every DDCA estimate
+    return profile_cov, profile_std
+
+
 class Estimator:
     """Force profiles from markers: ``mode`` = ``"ddca"``, ``"hybrid"`` or ``"ipopt"``.
 
@@ -146,39 +239,13 @@ class Estimator:
         options: EstimatorOptions | None = None,
         inverse_options: Any = None,
     ) -> None:
-        if not isinstance(robot, Robot):
-            raise ConfigurationError(f"robot must be a Robot, got {type(robot).__name__}")
-        if mode not in MODES:
-            raise ConfigurationError(f"mode must be one of {MODES}, got {mode!r}")
-        opts = options or EstimatorOptions()
-        if n_loads is not None:
-            opts = dataclasses.replace(opts, n_loads=n_loads)
-        if mode in ("ddca", "hybrid") and model is None:
-            raise ConfigurationError(
-                f"mode {mode!r} needs a learned model: use Estimator.load(checkpoint) or "
-                "Estimator.pretrained(name)"
-            )
-        if model is not None and model.robot.hash != robot.hash:
-            raise CheckpointMismatchError(
-                f"the checkpoint was trained for robot {model.robot.name!r} "
-                f"(hash {model.robot.hash}) but the estimator's robot {robot.name!r} has hash "
-                f"{robot.hash}"
-            )
-        from solvers.inverse import InverseOptions
-
+        opts = _checked_arguments(robot, mode, n_loads, model, options)
         self.robot = robot
         self.mode = mode
         self.options = opts
         self.model = model
         self._custom_inverse = inverse_options is not None
-        # noisy data: tol 1e-6 is far below the noise; the hybrid's refinement is bounded
-        self.inverse_options = inverse_options or InverseOptions(
-            marker_noise=opts.marker_noise,
-            c=opts.c,
-            ipopt_tol=1e-6,
-            max_iter=50 if mode == "hybrid" else 200,
-            max_time_s=opts.max_time_s,
-        )
+        self.inverse_options = inverse_options or _default_inverse_options(opts, mode)
         # the DDCA mixture's forward solve uses the inverse problem's mesh, so its states are
         # the hybrid refinement's warm start as they are (no second forward solve)
         self._mesh = dataclasses.asdict(self.inverse_options.collocation)
@@ -190,34 +257,12 @@ class Estimator:
         self._unloaded_cache: dict[tuple[float, ...], Any] = {}
         self._at_q: dict[tuple[float, ...], _AtQ] = {}
         self._warned: set[str] = set()
-        self._allow2: np.ndarray | None = None  # squared deflection bounds (mm^2), per marker
-        self._max_missing: int | None = None
         self._ranges: dict[str, Any] | None = None  # the training ranges, read once
         self._n_outputs = model.n_outputs if model is not None else 1
         self._k = self._cascade_index()
-        if model is not None and model.domain:
-            from learn.domain import deflection_allowance
-
-            allow = deflection_allowance(model.domain)
-            if allow is not None:
-                self._allow2 = allow**2
-            mm = model.domain.get("max_missing")
-            self._max_missing = None if mm is None else int(mm)
-        if model is not None:
-            k = self._k
-            cov = np.asarray(model.residual_cov[k], dtype=float)
-            mean = np.asarray(model.residual_mean[k], dtype=float)
-            second = cov + np.outer(mean, mean)
-            self._profile_cov = second + 1e-6 * np.trace(second) / second.shape[0] * np.eye(
-                second.shape[0]
-            )
-            self._profile_std = np.sqrt(np.clip(np.diag(self._profile_cov), 0, None)).reshape(
-                N_PROFILE, 2
-            )
-            self._profile_std.flags.writeable = False  # shared by every DDCA estimate
-        else:
-            self._profile_cov = None
-            self._profile_std = None
+        # squared deflection bounds (mm^2) per marker, and the most missing markers trained
+        self._allow2, self._max_missing = _domain_limits(model)
+        self._profile_cov, self._profile_std = _profile_statistics(model, self._k)
         self._refiner: Any = None  # the hybrid refinement (mode "hybrid")
         if mode == "hybrid":
             from .hybrid import HybridRefiner
@@ -693,8 +738,6 @@ class Estimator:
 
     def _ddca_batch(self, mk: np.ndarray, qs: list[Any]) -> list[ForceEstimate]:
         """The vectorised ``"ddca"`` path of :meth:`estimate_batch`."""
-        from learn.features import UnloadedReference
-
         start = time.perf_counter()
         model, predictor = self._learned()
         n, K = mk.shape[0], mk.shape[1]
@@ -702,18 +745,39 @@ class Estimator:
             raise MeasurementError(
                 f"markers has {K} rows but the checkpoint was trained with K = {model.n_markers}"
             )
-        states = [self._state(qi) for qi in qs] if n else []
-        unique: dict[int, int] = {}
-        index = np.empty(n, dtype=int)
-        table: list[_AtQ] = []
-        for i, st in enumerate(states):
-            j = unique.setdefault(id(st), len(table))
-            if j == len(table):
-                table.append(st)
-            index[i] = j
-        for j, st in enumerate(table):  # before any work: markers in mm, no registration
-            check_marker_reach(mk[index == j], st.S, name=f"markers (q = {list(st.vector)})",
+        batch = _Batch.of([self._state(qi) for qi in qs] if n else [])
+        for j, st in enumerate(batch.table):  # before any work: markers in mm, no registration
+            check_marker_reach(mk[batch.index == j], st.S, name=f"markers (q = {list(st.vector)})",
                                s_markers=st.default_arc_lengths(K))  # fmt: skip
+        filled, n_missing = self._batch_filled(mk, batch.states)
+        qv = np.stack([st.vector for st in batch.table])[batch.index]
+        ref = self._batch_reference(batch, K)
+        f_std = None
+        if predictor.has_uncertainty:
+            f_body, f_std = predictor.batch(filled, qv, ref, with_std=True)
+            f_body, f_std = f_body.astype(float), f_std.astype(float)
+        else:
+            f_body = predictor.batch(filled, qv, ref).astype(float)  # (n, 50, 2)
+        f_world = np.empty(f_body.shape[:2] + (3,))
+        for j, st in enumerate(batch.table):
+            R = self._frames(st)  # (50, 3, 3)
+            rows = slice(None) if len(batch.table) == 1 else batch.index == j
+            fb = f_body[rows]
+            f_world[rows] = body_to_world(R, fb)
+        k = self._cascade_index()
+        elapsed = (time.perf_counter() - start) / max(n, 1)
+        out = []
+        for i in range(n):
+            p0_i = None if ref is None else ref.p0[0 if ref.p0.shape[0] == 1 else i]
+            std_i = None if f_std is None else f_std[i]
+            out.append(self._batch_estimate(mk[i], batch.states[i], p0_i, int(n_missing[i]), k,
+                                            f_body[i], f_world[i], std_i, elapsed))  # fmt: skip
+        return out
+
+    def _batch_filled(self, mk: np.ndarray, states: list[_AtQ]) -> tuple[np.ndarray, np.ndarray]:
+        """The network's input of a batch ``(n, K, 3)`` (missing markers kept for a masked
+        model, else filled; frame by frame) and the missing markers per frame ``(n,)``; a
+        non-finite coordinate raises naming the entry."""
         filled = mk
         n_missing = np.isnan(mk[:, :, 0]).sum(axis=1)
         if n_missing.any():
@@ -725,62 +789,55 @@ class Estimator:
         elif not np.isfinite(mk).all():
             bad = np.argwhere(~np.isfinite(mk))[0]
             check_markers(mk[bad[0]], None, states[bad[0]].S)  # raises naming the entry
-        qv = np.stack([st.vector for st in table])[index]
-        ref = None
+        return filled, n_missing
+
+    def _batch_reference(self, batch: _Batch, K: int) -> Any:
+        """The unloaded reference of every frame (``learn.features.UnloadedReference``; a single
+        row broadcast over the batch for one configuration), or None for an encoding that needs
+        none."""
+        from learn.features import UnloadedReference
+
+        table, index = batch.table, batch.index
         refs = [self._reference(st, st.default_arc_lengths(K), True) for st in table]
-        if refs and refs[0] is not None:
-            # one configuration: a single reference row broadcasts over the batch
-            sel = np.zeros(1, dtype=int) if len(table) == 1 else index
-            p0 = np.stack([r[0] for r in refs])[sel]
-            R0 = np.stack([r[1] for r in refs])[sel]
-            M = np.stack([r[2] for r in refs])[sel] if refs[0][2] is not None else None
-            ref = UnloadedReference(p0, R0, M)
-        f_std = None
-        if predictor.has_uncertainty:
-            f_body, f_std = predictor.batch(filled, qv, ref, with_std=True)
-            f_body, f_std = f_body.astype(float), f_std.astype(float)
-        else:
-            f_body = predictor.batch(filled, qv, ref).astype(float)  # (n, 50, 2)
-        f_world = np.empty(f_body.shape[:2] + (3,))
-        for j, st in enumerate(table):
-            R = self._frames(st)  # (50, 3, 3)
-            rows = slice(None) if len(table) == 1 else index == j
-            fb = f_body[rows]
-            f_world[rows] = body_to_world(R, fb)
-        k = self._cascade_index()
-        elapsed = (time.perf_counter() - start) / max(n, 1)
-        out = []
-        for i in range(n):
-            st = states[i]
-            extra: dict[str, Any] = {"n_missing": int(n_missing[i]), "cascade": k,
-                                     "frames": "unloaded shape"}  # fmt: skip
-            if st.extrapolation:
-                extra["extrapolation"] = list(st.extrapolation)
-            p0_i = None if ref is None else ref.p0[0 if ref.p0.shape[0] == 1 else i]
-            outside = self._frame_domain(mk[i], p0_i, int(n_missing[i]))
-            if outside or st.extrapolation:
-                extra["outside_domain"] = list(st.extrapolation) + outside
-            if f_std is not None:
-                extra["uncertainty"] = "network"
-            out.append(
-                ForceEstimate(
-                    s=st.s_grid,
-                    f_body=f_body[i],
-                    f_world=f_world[i],
-                    loads=None,
-                    mode="ddca",
-                    converged=True,
-                    residual=float("nan"),
-                    elapsed_s=elapsed,
-                    status="learned",
-                    iterations=0,
-                    f_body_std=self._profile_std if f_std is None else f_std[i],
-                    extra=extra,
-                    outside_domain=tuple(extra.get("outside_domain", ())),
-                    uncertainty=_uncertainty_kind(extra, self._profile_std),
-                )  # fmt: skip
-            )
-        return out
+        if not refs or refs[0] is None:
+            return None
+        # one configuration: a single reference row broadcasts over the batch
+        sel = np.zeros(1, dtype=int) if len(table) == 1 else index
+        p0 = np.stack([r[0] for r in refs])[sel]
+        R0 = np.stack([r[1] for r in refs])[sel]
+        M = np.stack([r[2] for r in refs])[sel] if refs[0][2] is not None else None
+        return UnloadedReference(p0, R0, M)
+
+    def _batch_estimate(self, y: np.ndarray, st: _AtQ, p0: np.ndarray | None, n_missing: int,
+                        k: int, f_body: np.ndarray, f_world: np.ndarray, f_std: np.ndarray | None,
+                        elapsed: float) -> ForceEstimate:  # fmt: skip
+        """The :class:`ForceEstimate` of one frame ``y (K, 3)`` of a vectorised batch; ``f_std``
+        the uncertainty head's band (None: the validation spread)."""
+        extra: dict[str, Any] = {"n_missing": n_missing, "cascade": k,
+                                 "frames": "unloaded shape"}  # fmt: skip
+        if st.extrapolation:
+            extra["extrapolation"] = list(st.extrapolation)
+        outside = self._frame_domain(y, p0, n_missing)
+        if outside or st.extrapolation:
+            extra["outside_domain"] = list(st.extrapolation) + outside
+        if f_std is not None:
+            extra["uncertainty"] = "network"
+        return ForceEstimate(
+            s=st.s_grid,
+            f_body=f_body,
+            f_world=f_world,
+            loads=None,
+            mode="ddca",
+            converged=True,
+            residual=float("nan"),
+            elapsed_s=elapsed,
+            status="learned",
+            iterations=0,
+            f_body_std=self._profile_std if f_std is None else f_std,
+            extra=extra,
+            outside_domain=tuple(extra.get("outside_domain", ())),
+            uncertainty=_uncertainty_kind(extra, self._profile_std),
+        )  # fmt: skip
 
     def _forward_fit(self, f_body: np.ndarray, q: Configuration, s_grid: np.ndarray,
                      y: np.ndarray, s: np.ndarray) -> MixtureFit | None:  # fmt: skip
