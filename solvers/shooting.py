@@ -570,9 +570,7 @@ def _check_warm_start(warm_start: object, n_unknown: int) -> np.ndarray:
     try:
         x0 = np.array(warm_start, dtype=float).reshape(-1)
     except (TypeError, ValueError) as err:
-        raise ConfigurationError(
-            f"warm must be an array of numbers, got {warm_start!r}"
-        ) from err
+        raise ConfigurationError(f"warm must be an array of numbers, got {warm_start!r}") from err
     if x0.size != n_unknown:
         raise ConfigurationError(
             f"warm must have {n_unknown} entries (shape.info.unknowns of a solve "
