@@ -62,13 +62,22 @@ import numpy as np
 from ._checks import check_marker_reach, check_markers, real_array
 from .configuration import Configuration
 from .errors import (
-    CheckpointMismatchError,
     ConfigurationError,
     CtcrError,
     MeasurementError,
 )
 from .estimate import N_PROFILE, ForceEstimate
 from .estimator_options import EstimatorOptions
+from .estimator_state import (
+    MODES,
+    BatchStates,
+    ConfigurationState,
+    checked_arguments,
+    default_inverse_options,
+    domain_limits,
+    profile_statistics,
+    uncertainty_kind,
+)
 from .mixture import MixtureFit, fit_mixture
 from .robot import Robot
 from .shape import body_to_world
@@ -80,137 +89,7 @@ __all__ = ["Estimator", "EstimatorOptions", "fit_mixture", "MODES", "PRETRAINED"
 
 log = logging.getLogger(__name__)
 
-MODES = ("ddca", "hybrid", "ipopt")
 PRETRAINED = {"paper_2tube": "paper_2tube_ddca.safetensors"}
-
-
-def _uncertainty_kind(extra: dict[str, Any], f_std: Any) -> str:
-    """``ForceEstimate.uncertainty`` of a learned estimate."""
-    if extra.get("uncertainty") == "network":
-        return "network"
-    return "validation" if f_std is not None else ""
-
-
-class _AtQ:
-    """What the estimator needs at one configuration, computed once per q.
-
-    ``q`` checked for the robot and as ``vector (2m,)``, ``S`` (m), ``s_grid (50,)`` (m), the
-    extrapolation messages, and lazily: the unloaded frames on the grid ``(50, 3, 3)`` and the
-    unloaded markers, frames and response operator ``(p0 (K, 3), R0 (K, 3, 3), M or None)`` at
-    the default marker layout.
-    """
-
-    __slots__ = ("q", "S", "s_grid", "extrapolation", "vector", "frames", "reference", "_s")
-
-    def __init__(
-        self, q: Configuration, S: float, s_grid: np.ndarray, extrapolation: tuple[str, ...]
-    ) -> None:
-        s_grid.flags.writeable = False  # shared by every estimate at this q
-        self.q, self.S, self.s_grid, self.extrapolation = q, S, s_grid, extrapolation
-        self.vector = q.as_vector()
-        self.frames: np.ndarray | None = None
-        self.reference: tuple[Any, ...] | None = None
-        self._s: dict[int, np.ndarray] = {}
-
-    def default_arc_lengths(self, K: int) -> np.ndarray:
-        """K marker arc lengths evenly spaced on (0, S] (m)."""
-        s = self._s.get(K)
-        if s is None:
-            s = self._s[K] = self.S * np.arange(1, K + 1) / K
-        return s
-
-
-@dataclasses.dataclass(frozen=True)
-class _Batch:
-    """The configurations of a batch: the state of every frame (``states``), the distinct
-    ones (``table``, first seen first) and each frame's row in it (``index (n,)``)."""
-
-    states: list[_AtQ]
-    table: list[_AtQ]
-    index: np.ndarray
-
-    @classmethod
-    def of(cls, states: list[_AtQ]) -> _Batch:
-        """Group the frames' states (one object per distinct q, from ``Estimator._state``)."""
-        unique: dict[int, int] = {}
-        index = np.empty(len(states), dtype=int)
-        table: list[_AtQ] = []
-        for i, st in enumerate(states):
-            j = unique.setdefault(id(st), len(table))
-            if j == len(table):
-                table.append(st)
-            index[i] = j
-        return cls(states, table, index)
-
-
-def _checked_arguments(
-    robot: Robot, mode: str, n_loads: int | None, model: Any, options: EstimatorOptions | None
-) -> EstimatorOptions:
-    """The options of an :class:`Estimator` (``n_loads`` applied), its arguments checked: a
-    robot, a known mode, a learned model where the mode needs one, trained for this robot."""
-    if not isinstance(robot, Robot):
-        raise ConfigurationError(f"robot must be a Robot, got {type(robot).__name__}")
-    if mode not in MODES:
-        raise ConfigurationError(f"mode must be one of {MODES}, got {mode!r}")
-    opts = options or EstimatorOptions()
-    if n_loads is not None:
-        opts = dataclasses.replace(opts, n_loads=n_loads)
-    if mode in ("ddca", "hybrid") and model is None:
-        raise ConfigurationError(
-            f"mode {mode!r} needs a learned model: use Estimator.load(checkpoint) or "
-            "Estimator.pretrained(name)"
-        )
-    if model is not None and model.robot.hash != robot.hash:
-        raise CheckpointMismatchError(
-            f"the checkpoint was trained for robot {model.robot.name!r} "
-            f"(hash {model.robot.hash}) but the estimator's robot {robot.name!r} has hash "
-            f"{robot.hash}"
-        )
-    return opts
-
-
-def _default_inverse_options(opts: EstimatorOptions, mode: str) -> Any:
-    """The estimator's :class:`solvers.inverse.InverseOptions` when the caller gives none."""
-    from solvers.inverse import InverseOptions
-
-    # noisy data: tol 1e-6 is far below the noise; the hybrid's refinement is bounded
-    return InverseOptions(
-        marker_noise=opts.marker_noise,
-        c=opts.c,
-        ipopt_tol=1e-6,
-        max_iter=50 if mode == "hybrid" else 200,
-        max_time_s=opts.max_time_s,
-    )
-
-
-def _domain_limits(model: Any) -> tuple[np.ndarray | None, int | None]:
-    """From a model's training domain: the squared deflection allowance per marker (mm^2)
-    and the most missing markers it was trained with (each None when not recorded)."""
-    allow2: np.ndarray | None = None
-    max_missing: int | None = None
-    if model is not None and model.domain:
-        from learn.domain import deflection_allowance
-
-        allow = deflection_allowance(model.domain)
-        if allow is not None:
-            allow2 = allow**2
-        mm = model.domain.get("max_missing")
-        max_missing = None if mm is None else int(mm)
-    return allow2, max_missing
-
-
-def _profile_statistics(model: Any, k: int) -> tuple[Any, Any]:
-    """The validation residuals' second moment of cascade ``k``, regularised, ``(100, 100)``
-    (N/m)^2, and its per-point spread ``(50, 2)`` N/m (read-only); both None without a model."""
-    if model is None:
-        return None, None
-    cov = np.asarray(model.residual_cov[k], dtype=float)
-    mean = np.asarray(model.residual_mean[k], dtype=float)
-    second = cov + np.outer(mean, mean)
-    profile_cov = second + 1e-6 * np.trace(second) / second.shape[0] * np.eye(second.shape[0])
-    profile_std = np.sqrt(np.clip(np.diag(profile_cov), 0, None)).reshape(N_PROFILE, 2)
-    profile_std.flags.writeable = False  # shared by every DDCA estimate
-    return profile_cov, profile_std
 
 
 class Estimator:
@@ -239,13 +118,13 @@ class Estimator:
         options: EstimatorOptions | None = None,
         inverse_options: Any = None,
     ) -> None:
-        opts = _checked_arguments(robot, mode, n_loads, model, options)
+        opts = checked_arguments(robot, mode, n_loads, model, options)
         self.robot = robot
         self.mode = mode
         self.options = opts
         self.model = model
         self._custom_inverse = inverse_options is not None
-        self.inverse_options = inverse_options or _default_inverse_options(opts, mode)
+        self.inverse_options = inverse_options or default_inverse_options(opts, mode)
         # the DDCA mixture's forward solve uses the inverse problem's mesh, so its states are
         # the hybrid refinement's warm start as they are (no second forward solve)
         self._mesh = dataclasses.asdict(self.inverse_options.collocation)
@@ -255,14 +134,14 @@ class Estimator:
         # a model trained with marker dropout takes missing markers as input (no filling)
         self._masked = model is not None and model.network.encoding in ALLOWS_MISSING
         self._unloaded_cache: dict[tuple[float, ...], Any] = {}
-        self._at_q: dict[tuple[float, ...], _AtQ] = {}
+        self._at_q: dict[tuple[float, ...], ConfigurationState] = {}
         self._warned: set[str] = set()
         self._ranges: dict[str, Any] | None = None  # the training ranges, read once
         self._n_outputs = model.n_outputs if model is not None else 1
         self._k = self._cascade_index()
         # squared deflection bounds (mm^2) per marker, and the most missing markers trained
-        self._allow2, self._max_missing = _domain_limits(model)
-        self._profile_cov, self._profile_std = _profile_statistics(model, self._k)
+        self._allow2, self._max_missing = domain_limits(model)
+        self._profile_cov, self._profile_std = profile_statistics(model, self._k)
         self._refiner: Any = None  # the hybrid refinement (mode "hybrid")
         if mode == "hybrid":
             from .hybrid import HybridRefiner
@@ -359,7 +238,7 @@ class Estimator:
         return st.s_grid, self._frames(st)
 
     # ------------------------------------------------------------------ checks
-    def _state(self, q: Any) -> _AtQ:
+    def _state(self, q: Any) -> ConfigurationState:
         """The checked configuration and what depends on it alone (cached per q)."""
         if isinstance(q, Configuration):
             key = q.alpha + q.beta
@@ -380,7 +259,7 @@ class Estimator:
             self.robot.check_configuration(qc)
             S = self.robot.length(qc)
             extrapolation = tuple(self._range_messages(qc)) if self.model is not None else ()
-            st = _AtQ(qc, S, np.linspace(0.0, S, N_PROFILE), extrapolation)
+            st = ConfigurationState(qc, S, np.linspace(0.0, S, N_PROFILE), extrapolation)
             if len(self._at_q) >= 1024:
                 self._at_q.clear()
             self._at_q[key] = st
@@ -398,7 +277,9 @@ class Estimator:
                 "lists it in %s)", what, msg, where,
             )  # fmt: skip
 
-    def _check(self, markers: Any, q: Any, s_markers: Any) -> tuple[np.ndarray, np.ndarray, _AtQ]:
+    def _check(
+        self, markers: Any, q: Any, s_markers: Any
+    ) -> tuple[np.ndarray, np.ndarray, ConfigurationState]:
         st = self._state(q)
         y = None
         if (
@@ -613,13 +494,13 @@ class Estimator:
             self._unloaded_cache[key] = shape
         return shape
 
-    def _frames(self, st: _AtQ) -> np.ndarray:
+    def _frames(self, st: ConfigurationState) -> np.ndarray:
         """Unloaded frames at the profile grid, (50, 3, 3), cached in the q state."""
         if st.frames is None:
             st.frames = self._unloaded(st.q).frames(st.s_grid)
         return st.frames
 
-    def _reference(self, st: _AtQ, s: np.ndarray, default_layout: bool) -> Any:
+    def _reference(self, st: ConfigurationState, s: np.ndarray, default_layout: bool) -> Any:
         """Unloaded markers, frames and response operator at the markers, ``(p0 (K, 3),
         R0 (K, 3, 3), M or None)``, or None for an encoding that needs none; cached in the q
         state for the default layout."""
@@ -657,7 +538,7 @@ class Estimator:
         estimates never take the learned paths)."""
         return cast("ForceModel", self.model), cast("Predictor", self._predictor)
 
-    def _ddca(self, y: np.ndarray, st: _AtQ, s: np.ndarray, start: float, need_fit: bool,
+    def _ddca(self, y: np.ndarray, st: ConfigurationState, s: np.ndarray, start: float, need_fit: bool,
               default_layout: bool = True) -> tuple[ForceEstimate, MixtureFit | None]:  # fmt: skip
         """The learned estimate and, when computed, the forward solve of its mixture fit."""
         model, predictor = self._learned()
@@ -720,7 +601,7 @@ class Estimator:
             extra=extra,
             outside_domain=tuple(extra.get("outside_domain", ())),
             ddca_residual=residual,
-            uncertainty=_uncertainty_kind(extra, f_std),
+            uncertainty=uncertainty_kind(extra, f_std),
         )
         return est, fit
 
@@ -745,7 +626,7 @@ class Estimator:
             raise MeasurementError(
                 f"markers has {K} rows but the checkpoint was trained with K = {model.n_markers}"
             )
-        batch = _Batch.of([self._state(qi) for qi in qs] if n else [])
+        batch = BatchStates.of([self._state(qi) for qi in qs] if n else [])
         for j, st in enumerate(batch.table):  # before any work: markers in mm, no registration
             check_marker_reach(mk[batch.index == j], st.S, name=f"markers (q = {list(st.vector)})",
                                s_markers=st.default_arc_lengths(K))  # fmt: skip
@@ -774,7 +655,9 @@ class Estimator:
                                             f_body[i], f_world[i], std_i, elapsed))  # fmt: skip
         return out
 
-    def _batch_filled(self, mk: np.ndarray, states: list[_AtQ]) -> tuple[np.ndarray, np.ndarray]:
+    def _batch_filled(
+        self, mk: np.ndarray, states: list[ConfigurationState]
+    ) -> tuple[np.ndarray, np.ndarray]:
         """The network's input of a batch ``(n, K, 3)`` (missing markers kept for a masked
         model, else filled; frame by frame) and the missing markers per frame ``(n,)``; a
         non-finite coordinate raises naming the entry."""
@@ -791,7 +674,7 @@ class Estimator:
             check_markers(mk[bad[0]], None, states[bad[0]].S)  # raises naming the entry
         return filled, n_missing
 
-    def _batch_reference(self, batch: _Batch, K: int) -> Any:
+    def _batch_reference(self, batch: BatchStates, K: int) -> Any:
         """The unloaded reference of every frame (``learn.features.UnloadedReference``; a single
         row broadcast over the batch for one configuration), or None for an encoding that needs
         none."""
@@ -808,7 +691,7 @@ class Estimator:
         M = np.stack([r[2] for r in refs])[sel] if refs[0][2] is not None else None
         return UnloadedReference(p0, R0, M)
 
-    def _batch_estimate(self, y: np.ndarray, st: _AtQ, p0: np.ndarray | None, n_missing: int,
+    def _batch_estimate(self, y: np.ndarray, st: ConfigurationState, p0: np.ndarray | None, n_missing: int,
                         k: int, f_body: np.ndarray, f_world: np.ndarray, f_std: np.ndarray | None,
                         elapsed: float) -> ForceEstimate:  # fmt: skip
         """The :class:`ForceEstimate` of one frame ``y (K, 3)`` of a vectorised batch; ``f_std``
@@ -836,7 +719,7 @@ class Estimator:
             f_body_std=self._profile_std if f_std is None else f_std,
             extra=extra,
             outside_domain=tuple(extra.get("outside_domain", ())),
-            uncertainty=_uncertainty_kind(extra, self._profile_std),
+            uncertainty=uncertainty_kind(extra, self._profile_std),
         )  # fmt: skip
 
     def _forward_fit(self, f_body: np.ndarray, q: Configuration, s_grid: np.ndarray,
