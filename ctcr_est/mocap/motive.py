@@ -38,6 +38,7 @@ import math
 import operator
 import os
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -183,6 +184,45 @@ def _count_newlines(path: Path) -> int:
     return n
 
 
+@dataclass(frozen=True)
+class _HeaderInfo:
+    """Line 1 of the export: its ``key,value`` pairs, the format version and the length unit."""
+
+    meta: dict[str, str]
+    version: str
+    units: str
+    scale: float
+
+
+@dataclass(frozen=True)
+class _ColumnHeader:
+    """The labelled header rows above the data: where the column header is and what it holds."""
+
+    hdr_index: int  # 0-based row of the column header ("Frame,Time (Seconds),...")
+    hdr: list[str]  # its cells, stripped
+    n_lead: int  # the Frame/Time/TimeCode columns
+    ncols: int  # the columns a data row has (a trailing comma on the header not counted)
+    has_timecode: bool
+    kind_row: list[str]  # the data-kind row (Position/Rotation/...) just above
+    labelled: dict[str, list[str]]  # the Type, Name, ID and Parent rows by lower-case label
+
+
+#: One marker column group: label, type, first column, ID, parent.
+_Group = tuple[str, str, int, str, str]
+
+
+@dataclass(frozen=True)
+class _DataRows:
+    """The data rows streamed into preallocated arrays (the first ``n`` rows are filled)."""
+
+    values: np.ndarray  # (>= n, 3 K) in the file's units
+    times: np.ndarray  # (>= n,) s
+    frames: np.ndarray  # (>= n,) int64
+    n: int
+    dropped_partial: int
+    blank_rows: int
+
+
 def _read_open(
     p: Path,
     fh: Any,
@@ -202,7 +242,19 @@ def _read_open(
     first_row = next(reader, None)
     if first_row is not None:
         rows.append(first_row)
-    # ---- line 1: the header information --------------------------------------------------
+    info = _header_information(p, rows, length_units)
+    cols = _column_header(p, reader, rows)
+    candidates, skipped = _marker_columns(p, cols)
+    chosen = _chosen_markers(
+        p, candidates, marker_sets, unlabeled, rigid_body_markers, label_prefix, prefixes
+    )
+    data = _data_rows(p, reader, cols, chosen, partial_last_row)
+    return _trajectory(p, info, cols, chosen, skipped, data)
+
+
+def _header_information(p: Path, rows: list[list[str]], length_units: str | None) -> _HeaderInfo:
+    """Line 1 (``rows[0]``, when there is one): the header information, its format version and
+    length unit (checked against ``length_units``)."""
     if not rows or not rows[0] or rows[0][0].strip() != "Format Version":
         first = rows[0][:4] if rows else []
         raise DataFileError(
@@ -246,9 +298,12 @@ def _read_open(
         raise ConfigurationError(
             f"length_units={length_units!r} disagrees with the file's Length Units {file_units!r}"
         )
-    scale = LENGTH_UNITS[units.lower()]
+    return _HeaderInfo(meta, version, units, LENGTH_UNITS[units.lower()])
 
-    # ---- the column header row ("Frame,Time (Seconds),...") and the labelled rows ---------
+
+def _column_header(p: Path, reader: Any, rows: list[list[str]]) -> _ColumnHeader:
+    """Read rows into ``rows`` up to the column header row (``Frame,Time (Seconds),...``) and
+    check it and the labelled rows above it."""
     hdr_index = None
     for i in range(1, _MAX_HEADER_ROWS):
         row = next(reader, None)
@@ -293,13 +348,18 @@ def _read_open(
     ncols = len(hdr)
     while ncols > n_lead and hdr[ncols - 1] == "" and _cell(kind_row, ncols - 1) == "":
         ncols -= 1  # a trailing comma on the header row
+    return _ColumnHeader(hdr_index, hdr, n_lead, ncols, has_timecode, kind_row, labelled)
 
-    # ---- columns -> markers ---------------------------------------------------------------
-    types, names = labelled["type"], labelled["name"]
-    ids, parents = labelled.get("id", []), labelled.get("parent", [])
-    candidates: list[tuple[str, str, int, str, str]] = []  # label, type, column, id, parent
+
+def _marker_columns(p: Path, cols: _ColumnHeader) -> tuple[list[_Group], dict[str, int]]:
+    """The marker column groups (``Position`` X, Y, Z of a ``Marker`` or ``Rigid Body Marker``)
+    and the count of the other columns skipped, by type and kind."""
+    hdr, ncols, kind_row = cols.hdr, cols.ncols, cols.kind_row
+    types, names = cols.labelled["type"], cols.labelled["name"]
+    ids, parents = cols.labelled.get("id", []), cols.labelled.get("parent", [])
+    candidates: list[_Group] = []
     skipped: dict[str, int] = {}
-    j = n_lead
+    j = cols.n_lead
     while j < ncols:
         kind = _cell(kind_row, j)
         typ = _cell(types, j)
@@ -313,7 +373,7 @@ def _read_open(
             )
             if not ok:
                 raise DataFileError(
-                    f"{p}: line {hdr_index + 1}: Position column {j + 1} ({name!r}) is not "
+                    f"{p}: line {cols.hdr_index + 1}: Position column {j + 1} ({name!r}) is not "
                     "followed by its Y and Z columns"
                 )
             if typ in ("Marker", "Rigid Body Marker"):
@@ -325,7 +385,20 @@ def _read_open(
         key = f"{typ} {kind}".strip() or "unnamed"
         skipped[key] = skipped.get(key, 0) + 1
         j += 1
+    return candidates, skipped
 
+
+def _chosen_markers(
+    p: Path,
+    candidates: list[_Group],
+    marker_sets: Sequence[str] | None,
+    unlabeled: bool,
+    rigid_body_markers: bool,
+    label_prefix: str | Sequence[str] | None,
+    prefixes: tuple[str, ...] | None,
+) -> list[_Group]:
+    """The column groups the selection options keep, labelled (rigid-body markers get
+    :data:`_RIGID_BODY_MARKER_SUFFIX`); an error when none is kept or a label repeats."""
     available_sets = sorted({c[0].split(":", 1)[0] for c in candidates if ":" in c[0]})
     if marker_sets is not None:
         unknown = [s for s in marker_sets if s not in available_sets]
@@ -333,7 +406,7 @@ def _read_open(
             raise ConfigurationError(
                 f"marker_sets {unknown!r} not found in {p}; marker sets there: {available_sets}"
             )
-    chosen: list[tuple[str, str, int, str, str]] = []
+    chosen: list[_Group] = []
     for name, typ, col, mid, parent in candidates:
         is_unlabeled = name.startswith("Unlabeled")
         if typ == "Rigid Body Marker":
@@ -360,12 +433,19 @@ def _read_open(
     if len(set(labels)) != len(labels):
         dup = next(lab for lab in labels if labels.count(lab) > 1)
         raise DataFileError(f"{p}: marker {dup!r} appears in more than one column group")
+    return chosen
 
-    # ---- data rows, streamed into preallocated arrays ------------------------------------
+
+def _data_rows(
+    p: Path, reader: Any, cols: _ColumnHeader, chosen: list[_Group], partial_last_row: str
+) -> _DataRows:
+    """Stream the data rows into preallocated arrays, checking each row (cell count, frame and
+    time, marker cells); a short last row is dropped or raises (``partial_last_row``)."""
     # Sized by the newlines left (rows end in \n or \r\n; a file of bare \r grows the arrays)
     # and at most the file size over ncols (a kept row has ncols cells, so ncols bytes).
+    ncols = cols.ncols
     k = len(chosen)
-    size = max(_count_newlines(p) - hdr_index, 1)
+    size = max(_count_newlines(p) - cols.hdr_index, 1)
     size = min(size, os.path.getsize(p) // max(ncols, 1) + 1)
     values = np.empty((size, 3 * k))
     times = np.empty(size)
@@ -377,7 +457,7 @@ def _read_open(
     pending_blank = 0  # blank rows not yet known to lie before another data row
     short: tuple[int, int] | None = None  # (line, cells) of a short row, fine only if last
     nan, inf = math.nan, math.inf
-    line = hdr_index + 1
+    line = cols.hdr_index + 1
     for row in reader:
         line += 1
         if not (row and (row[0].strip() or any(c.strip() for c in row))):
@@ -434,11 +514,24 @@ def _read_open(
             short[1],
             ncols,
         )
+    return _DataRows(values, times, frames, n, dropped_partial, blank_rows)
 
-    positions = values[:n].reshape(n, k, 3)
-    positions *= scale
-    times = times[:n]
-    frame_arr = frames[:n]
+
+def _trajectory(
+    p: Path,
+    info: _HeaderInfo,
+    cols: _ColumnHeader,
+    chosen: list[_Group],
+    skipped: dict[str, int],
+    data: _DataRows,
+) -> MarkerTrajectory:
+    """The trajectory of the streamed rows in metres (partial X, Y, Z triplets made missing)
+    and its ``source`` record."""
+    n, k, meta = data.n, len(chosen), info.meta
+    positions = data.values[:n].reshape(n, k, 3)
+    positions *= info.scale
+    times = data.times[:n]
+    frame_arr = data.frames[:n]
     nan_mask = np.isnan(positions)
     partial = nan_mask.any(axis=2) & ~nan_mask.all(axis=2)
     n_partial = int(partial.sum())
@@ -449,7 +542,7 @@ def _read_open(
     source: dict[str, Any] = {
         "file": str(p),
         "format": "motive-csv",
-        "format_version": version,
+        "format_version": info.version,
         "take_name": meta.get("Take Name", ""),
         "capture_frame_rate": _float_meta(meta, "Capture Frame Rate", p),
         "export_frame_rate": _float_meta(meta, "Export Frame Rate", p),
@@ -458,9 +551,9 @@ def _read_open(
         "total_exported_frames": _int_meta(meta, "Total Exported Frames", p),
         "rotation_type": meta.get("Rotation Type", ""),
         "coordinate_space": meta.get("Coordinate Space", ""),
-        "original_units": units,
-        "length_scale_to_m": scale,
-        "has_timecode": has_timecode,
+        "original_units": info.units,
+        "length_scale_to_m": info.scale,
+        "has_timecode": cols.has_timecode,
         "first_frame": int(frame_arr[0]) if n else None,
         "last_frame": int(frame_arr[-1]) if n else None,
         "frame_gaps": int((np.diff(frame_arr) > 1).sum()) if n > 1 else 0,
@@ -469,15 +562,16 @@ def _read_open(
         "missing_cells": int(missing.sum()),
         "empty_frames": int(missing.all(axis=1).sum()) if k else 0,
         "partial_triplets": n_partial,
-        "dropped_partial_rows": dropped_partial,
-        "blank_rows": blank_rows,
+        "dropped_partial_rows": data.dropped_partial,
+        "blank_rows": data.blank_rows,
         "skipped_columns": skipped,
     }
-    if parents:
+    if cols.labelled.get("parent", []):
         source["parents"] = {c[0]: c[4] for c in chosen}
     declared = source["total_exported_frames"]
     if declared is not None and declared != n:
         log.warning("%s: header declares %d exported frames but %d were read", p, declared, n)
+    labels = [c[0] for c in chosen]
     return MarkerTrajectory(times, positions, labels, source)
 
 
@@ -488,9 +582,7 @@ def _short_row_error(p: Path, short: tuple[int, int], ncols: int) -> None:
     )
 
 
-def _parse_cells(
-    p: Path, line: int, cells: tuple[str, ...], chosen: list[tuple[str, str, int, str, str]]
-) -> list[float]:
+def _parse_cells(p: Path, line: int, cells: tuple[str, ...], chosen: list[_Group]) -> list[float]:
     """The marker cells of one row, cell by cell (the slow path: blank cells with spaces, or a
     cell that is not a finite number, named by line, column and marker)."""
     vals: list[float] = []
