@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -18,7 +19,7 @@ __all__ = ["add_bench", "add_demo", "add_track"]
 
 # ---------------------------------------------------------------------------- track
 def add_track(sub: Any) -> None:
-    """Register ``ctcr-est track``."""
+    """Register ``ctcr-est track``. It only declares the options (hence its length)."""
     p = sub.add_parser(
         "track",
         help="track the force profile over a marker recording (Kalman filter)",
@@ -253,6 +254,28 @@ def _plot(path: str, tracked: Any, est: Any) -> Any:
     )  # fmt: skip
 
 
+@dataclass(frozen=True)
+class _LiveSetup:
+    """What a live run tracks with: the robot at ``q``, the optional fixed registration, the
+    backbone selection (``K`` markers of the model, ``--labels``) and the tracker."""
+
+    robot: Any
+    q: Any
+    transform: Any
+    K: int | None
+    wanted: list[str] | None
+    tracker: Any
+
+
+@dataclass(frozen=True)
+class _LiveRun:
+    """A finished live stream: per-frame latency and arrival times (s) and why it stopped."""
+
+    latency: list[float]
+    arrivals: list[float]
+    stopped: str
+
+
 def _run_live(args: argparse.Namespace) -> int:
     """``ctcr-est track --natnet``: track a live stream until ``--frames``, ``--duration``,
     the end of the stream or Ctrl-C, then save what was tracked."""
@@ -260,6 +283,26 @@ def _run_live(args: argparse.Namespace) -> int:
 
     from . import viz
 
+    host, command_port = _live_address(args)
+    live = _live_setup(args)
+    rec = viz.open_recording(args.rerun, spawn=args.spawn) if (args.rerun or args.spawn) else None
+    shape = ce.solve_shape(live.robot, live.q) if rec is not None else None
+    source = ce.mocap.NatNetSource(
+        host, args.local, multicast_address=None if args.multicast == "none" else args.multicast,
+        command_port=command_port, data_port=args.data_port, timeout_s=args.stream_timeout,
+    )  # fmt: skip
+    run = _live_stream(args, source, live, rec, shape)
+    if not run.latency:
+        raise ce.MeasurementError("the stream delivered no frame")
+    tracked = live.tracker.history()
+    written = tracked.save(args.out)
+    print(format_table(_live_rows(args, host, command_port, run, tracked, written, live.robot)))
+    return 0
+
+
+def _live_address(args: argparse.Namespace) -> tuple[str, int]:
+    """The options a live stream refuses, then ``--natnet HOST[:PORT]`` as (host, command port;
+    default 1510)."""
     if args.q_log or args.register == "model":
         raise ConfigurationError(
             "a live stream takes --alpha/--beta and --register FILE.toml (not --q-log or "
@@ -270,6 +313,14 @@ def _run_live(args: argparse.Namespace) -> int:
         command_port = int(port) if port else 1510
     except ValueError as err:
         raise ConfigurationError(f"--natnet: bad port in {args.natnet!r}") from err
+    return host, command_port
+
+
+def _live_setup(args: argparse.Namespace) -> _LiveSetup:
+    """The estimator's robot at the checked ``--alpha``/``--beta``, ``--register``, the backbone
+    selection and a tracker keeping its history."""
+    import ctcr_est as ce
+
     est = _estimator(args)
     robot = est.robot
     q = _configuration(args, robot.n_tubes)
@@ -281,12 +332,19 @@ def _run_live(args: argparse.Namespace) -> int:
         est, keep_history=True,
         **_live_noise(args.process_noise),
     )  # fmt: skip
-    rec = viz.open_recording(args.rerun, spawn=args.spawn) if (args.rerun or args.spawn) else None
-    shape = ce.solve_shape(robot, q) if rec is not None else None
-    source = ce.mocap.NatNetSource(
-        host, args.local, multicast_address=None if args.multicast == "none" else args.multicast,
-        command_port=command_port, data_port=args.data_port, timeout_s=args.stream_timeout,
-    )  # fmt: skip
+    return _LiveSetup(robot, q, transform, K, wanted, tracker)
+
+
+def _live_stream(
+    args: argparse.Namespace, source: Any, live: _LiveSetup, rec: Any, shape: Any
+) -> _LiveRun:
+    """Track the frames of ``source`` (logged to ``rec`` when given, closed at the end) until
+    ``--frames``, ``--duration``, the end of the stream, Ctrl-C or a stream timeout after the
+    first frame."""
+    import ctcr_est as ce
+
+    from . import viz
+
     latency: list[float] = []
     arrivals: list[float] = []
     columns: tuple[tuple[str, ...], list[int]] | None = None
@@ -298,14 +356,16 @@ def _run_live(args: argparse.Namespace) -> int:
                 received = time.perf_counter()
                 arrivals.append(received)
                 if columns is None or columns[0] != frame.labels:
-                    columns = (frame.labels, _live_columns(frame.labels, wanted, K))
+                    columns = (frame.labels, _live_columns(frame.labels, live.wanted, live.K))
                 pts = frame.positions[columns[1]]
-                if transform is not None:
-                    pts = transform.apply(pts)
-                step = tracker.step(frame.time_s, pts, q)
+                if live.transform is not None:
+                    pts = live.transform.apply(pts)
+                step = live.tracker.step(frame.time_s, pts, live.q)
                 latency.append(time.perf_counter() - received)
                 if rec is not None and shape is not None:
-                    viz.log_frame(rec, i, frame.time_s, robot, q, shape, pts, tracked=step.mean)
+                    viz.log_frame(
+                        rec, i, frame.time_s, live.robot, live.q, shape, pts, tracked=step.mean
+                    )
                 if args.frames is not None and i + 1 >= args.frames:
                     stopped = f"{args.frames} frames"
                     break
@@ -324,15 +384,24 @@ def _run_live(args: argparse.Namespace) -> int:
     finally:
         if rec is not None:
             viz.close_recording(rec)
-    if not latency:
-        raise ce.MeasurementError("the stream delivered no frame")
-    tracked = tracker.history()
-    written = tracked.save(args.out)
-    lat = np.asarray(latency)
-    span = arrivals[-1] - arrivals[0]
-    rate = (len(arrivals) - 1) / span if span > 0 else float("nan")
-    print(format_table([
-        ("stream", f"NatNet {host}:{command_port} ({len(lat)} frames, stopped: {stopped})"),
+    return _LiveRun(latency, arrivals, stopped)
+
+
+def _live_rows(
+    args: argparse.Namespace,
+    host: str,
+    command_port: int,
+    run: _LiveRun,
+    tracked: Any,
+    written: Any,
+    robot: Any,
+) -> list[tuple[str, str]]:
+    """Console summary of a live run: the stream, frames, latency and rate, what was written."""
+    lat = np.asarray(run.latency)
+    span = run.arrivals[-1] - run.arrivals[0]
+    rate = (len(run.arrivals) - 1) / span if span > 0 else float("nan")
+    return [
+        ("stream", f"NatNet {host}:{command_port} ({len(lat)} frames, stopped: {run.stopped})"),
         ("estimator", f"{args.mode} ({robot.name})"),
         ("frames", f"{len(tracked)}, missing {int(tracked.missing.sum())}, "
                    f"gated {int(tracked.gated.sum())}"),
@@ -340,8 +409,7 @@ def _run_live(args: argparse.Namespace) -> int:
                          " (packet received -> tracked estimate)"),
         ("frames/s", f"{rate:.0f} received and tracked (first to last frame)"),
         ("written", str(written) + (f", {args.rerun}" if args.rerun else "")),
-    ]))  # fmt: skip
-    return 0
+    ]  # fmt: skip
 
 
 def _live_noise(text: str | None) -> dict[str, float]:
@@ -391,20 +459,62 @@ def _force_rows(tracked: Any) -> list[tuple[str, str]]:
     ]
 
 
+@dataclass(frozen=True)
+class _TrackInput:
+    """A recording ready to track: the backbone markers in the robot base frame, the
+    estimator, the configurations (``q`` constant or one per frame, ``q0`` the first) and the
+    summary lines of how they were chosen."""
+
+    traj: Any
+    est: Any
+    q: Any
+    q0: Any
+    used: str  # which markers are the backbone
+    q_text: str  # where the configuration came from
+    registered: str | None  # how the markers were registered (None: not registered)
+
+
 def run_track(args: argparse.Namespace) -> int:
     """Run ``ctcr-est track``."""
     import ctcr_est as ce
 
-    from . import viz
+    _check_track_arguments(args)
+    if args.natnet is not None:
+        return _run_live(args)
+    inp = _track_input(args)
+    traj, q = inp.traj, inp.q
+    opts: dict[str, Any] = {}
+    auto = args.process_noise == "auto"
+    if args.process_noise is not None and not auto:
+        opts["process_noise"] = parse_floats(args.process_noise, "--process-noise")[0]
+    tracker = ce.ForceTracker.from_estimator(inp.est, **opts)
+    t0 = time.perf_counter()
+    estimates = _parallel_estimates(args, tracker, traj, q)
+    tracked = tracker.run(traj, q, smooth=args.smooth, progress=args.progress,
+                          process_noise="auto" if auto else None, estimates=estimates)  # fmt: skip
+    wall = time.perf_counter() - t0
+    written = tracked.save(args.out)
+    rrd = _write_rerun(args, inp, tracked) if args.rerun or args.spawn else None
+    plotted = _plot(args.plot, tracked, inp.est) if args.plot else None
+    print(format_table(_track_rows(args, inp, tracked, wall, (written, rrd, plotted))))
+    return 0
 
+
+def _check_track_arguments(args: argparse.Namespace) -> None:
+    """One source (a recording or ``--natnet``), ``--workers`` >= 1, ``--gate`` > 0."""
     if (args.recording is None) == (args.natnet is None):
         raise ConfigurationError("give a recording file or --natnet HOST[:PORT] (one of them)")
     if not isinstance(args.workers, int) or args.workers < 1:
         raise ConfigurationError(f"--workers must be >= 1, got {args.workers!r}")
     if not (np.isfinite(args.gate) and args.gate > 0):
         raise ConfigurationError(f"--gate must be a distance > 0 (m), got {args.gate!r}")
-    if args.natnet is not None:
-        return _run_live(args)
+
+
+def _track_input(args: argparse.Namespace) -> _TrackInput:
+    """Read the recording and the estimator, pick the backbone markers and the configurations,
+    register (``--register``) and assign the markers of an unordered take to the backbone."""
+    import ctcr_est as ce
+
     traj = ce.read_markers(args.recording)
     est = _estimator(args)
     robot = est.robot
@@ -433,65 +543,78 @@ def run_track(args: argparse.Namespace) -> int:
         traj, registered = _register(traj, args.register, est, q0)
     if unordered and K is not None:
         traj, used = _assign(traj, K, est, q0, args.gate)
-    opts: dict[str, Any] = {}
-    auto = args.process_noise == "auto"
-    if args.process_noise is not None and not auto:
-        opts["process_noise"] = parse_floats(args.process_noise, "--process-noise")[0]
-    tracker = ce.ForceTracker.from_estimator(est, **opts)
-    t0 = time.perf_counter()
-    estimates = None
-    if args.workers > 1 or args.scheduler:
-        tracker.check_recording(traj, q)  # before any work: marker count, units, q
-        from .frames import EstimatorSpec, estimate_frames
+    return _TrackInput(traj, est, q, q0, used, q_text, registered)
 
-        spec = EstimatorSpec(args.checkpoint, args.pretrained, args.mode)
-        q_rows = (
-            np.asarray(q)
-            if not isinstance(q, ce.Configuration)
-            else np.tile(q.as_vector(), (len(traj), 1))
-        )
-        folder = args.frames_dir or str(Path(args.out).with_suffix(".frames"))
-        estimates = estimate_frames(spec, traj.positions, q_rows, workers=args.workers,
-                                    scheduler=args.scheduler, folder=folder,
-                                    progress=args.progress)  # fmt: skip
-    tracked = tracker.run(traj, q, smooth=args.smooth, progress=args.progress,
-                          process_noise="auto" if auto else None, estimates=estimates)  # fmt: skip
-    wall = time.perf_counter() - t0
-    written = tracked.save(args.out)
-    rrd = None
-    if args.rerun or args.spawn:
-        rec = viz.open_recording(args.rerun, spawn=args.spawn)
-        every = max(1, int(round(traj.frame_rate / 10.0)))  # the drawn shape at about 10 Hz
-        shape = None
-        for i in range(len(tracked)):
-            if shape is None or i % every == 0:
-                shape = _tracked_shape(robot, tracked, i, shape)
-            q = ce.Configuration.from_vector(tracked.q[i]) if tracked.q is not None else q0
-            raw = tracked.raw[i]
-            viz.log_frame(
-                rec, i, float(tracked.times[i]), robot, q, shape, traj.positions[i],
-                estimate=None if np.isnan(raw).any() else raw, tracked=tracked.mean[i],
-            )  # fmt: skip
-        viz.close_recording(rec)
-        rrd = args.rerun
-    plotted = _plot(args.plot, tracked, est) if args.plot else None
+
+def _parallel_estimates(args: argparse.Namespace, tracker: Any, traj: Any, q: Any) -> Any:
+    """The per-frame estimates of a parallel run (``--workers`` > 1 or ``--scheduler``), kept
+    in the frames folder; None for a serial run (the tracker estimates the frames itself)."""
+    import ctcr_est as ce
+
+    if not (args.workers > 1 or args.scheduler):
+        return None
+    tracker.check_recording(traj, q)  # before any work: marker count, units, q
+    from .frames import EstimatorSpec, estimate_frames
+
+    spec = EstimatorSpec(args.checkpoint, args.pretrained, args.mode)
+    q_rows = (
+        np.asarray(q)
+        if not isinstance(q, ce.Configuration)
+        else np.tile(q.as_vector(), (len(traj), 1))
+    )
+    folder = args.frames_dir or str(Path(args.out).with_suffix(".frames"))
+    return estimate_frames(spec, traj.positions, q_rows, workers=args.workers,
+                           scheduler=args.scheduler, folder=folder,
+                           progress=args.progress)  # fmt: skip
+
+
+def _write_rerun(args: argparse.Namespace, inp: _TrackInput, tracked: Any) -> str | None:
+    """``--rerun`` / ``--spawn``: log every tracked frame (the drawn shape at about 10 Hz);
+    returns the ``.rrd`` path (None when only spawned)."""
+    import ctcr_est as ce
+
+    from . import viz
+
+    robot, traj = inp.est.robot, inp.traj
+    rec = viz.open_recording(args.rerun, spawn=args.spawn)
+    every = max(1, int(round(traj.frame_rate / 10.0)))  # the drawn shape at about 10 Hz
+    shape = None
+    for i in range(len(tracked)):
+        if shape is None or i % every == 0:
+            shape = _tracked_shape(robot, tracked, i, shape)
+        q = ce.Configuration.from_vector(tracked.q[i]) if tracked.q is not None else inp.q0
+        raw = tracked.raw[i]
+        viz.log_frame(
+            rec, i, float(tracked.times[i]), robot, q, shape, traj.positions[i],
+            estimate=None if np.isnan(raw).any() else raw, tracked=tracked.mean[i],
+        )  # fmt: skip
+    viz.close_recording(rec)
+    return args.rerun
+
+
+def _track_rows(
+    args: argparse.Namespace, inp: _TrackInput, tracked: Any, wall: float, written: tuple
+) -> list[tuple[str, str]]:
+    """Console summary of a tracked recording: inputs, estimator, process noise, frames,
+    force, latency and rate (``wall`` s), and the files ``written`` (None where not written)."""
+    traj = inp.traj
     T = len(tracked)
     lat = tracked.latency_s[np.isfinite(tracked.latency_s)]
     dropped = int(np.isnan(traj.positions).any(axis=2).sum())
     reasons = tracked.metadata.get("missing_reasons") or {}
     rows = [
         ("recording", f"{args.recording} ({T} frames, {traj.frame_rate:.1f} Hz)"),
-        ("markers", used),
-        ("configuration", q_text),
+        ("markers", inp.used),
+        ("configuration", inp.q_text),
     ]
-    if registered:
-        rows.append(("registration", registered))
+    if inp.registered:
+        rows.append(("registration", inp.registered))
     rows += [
-        ("estimator", f"{args.mode} ({robot.name})"),
+        ("estimator", f"{args.mode} ({inp.est.robot.name})"),
         (
             "process noise",
             f"{tracked.metadata['process_noise']:.3g} (N/m)^2/s"
-            + (" (auto: most likely of the candidates)" if auto else ""),
+            + (" (auto: most likely of the candidates)" if args.process_noise == "auto" else ""),
         ),
         ("frames", f"{T}, missing {int(tracked.missing.sum())}, gated {int(tracked.gated.sum())}"),
     ]
@@ -503,10 +626,9 @@ def run_track(args: argparse.Namespace) -> int:
         ("dropped markers", str(dropped)),
         ("mean latency (ms)", f"{1e3 * float(lat.mean()):.3f}" if lat.size else "n/a"),
         ("frames/s", f"{T / wall:.0f} (estimate + filter{' + smoother' if args.smooth else ''})"),
-        ("written", ", ".join(str(x) for x in (written, rrd, plotted) if x)),
+        ("written", ", ".join(str(x) for x in written if x)),
     ]
-    print(format_table(rows))
-    return 0
+    return rows
 
 
 # ---------------------------------------------------------------------------- demo
