@@ -12,6 +12,7 @@ import argparse
 import dataclasses
 import sys
 from pathlib import Path
+from typing import Any
 
 from .cli_common import format_table
 from .errors import ConfigurationError
@@ -114,48 +115,70 @@ def _train_interrupted(args: argparse.Namespace) -> str:
 
 
 def _run_train(args: argparse.Namespace) -> int:
-    from learn import NetworkOptions, TrainingOptions
-
-    from .experiments import load_train_config, train_from_config, train_model
+    """Run ``ctcr-est train``: from a training TOML (``--config``, options override it) or on
+    ``--dataset`` folders, then print a summary of the trained model."""
+    from .experiments import load_train_config, train_from_config
 
     progress = _progress(args)
     if args.config is not None:
         cfg = load_train_config(args.config)
-        overrides: dict[str, object] = {}
-        for key in ("out", "mode", "model", "encoding", "device"):
-            value = getattr(args, key)
-            if value is not None:
-                overrides[key] = value
-        if args.linear_cascade:
-            overrides["linear_cascade"] = True
-        if args.cumulative:
-            overrides["cumulative"] = True
-        if args.transfer and args.mode is None and cfg.model == "ddca":
-            overrides["mode"] = "transfer"
+        overrides = _train_overrides(args, cfg)
         if args.dataset:
             raise ConfigurationError(
                 "--dataset and --config: the config names its datasets; give one or the other"
             )
         res = train_from_config(cfg, overrides=overrides, progress=progress)
     else:
-        if not args.dataset:
-            raise ConfigurationError("--dataset: give at least one dataset folder (or --config)")
-        if args.out is None:
-            raise ConfigurationError("--out: a checkpoint path is required without --config")
-        network = NetworkOptions(
-            encoding=args.encoding or "raw", linear_cascade=bool(args.linear_cascade)
-        )
-        training = TrainingOptions(device=args.device or "cpu", progress=progress)
-        res = train_model(
-            args.dataset,
-            model=args.model or "ddca",
-            mode=args.mode,
-            transfer=args.transfer,
-            network=network,
-            training=training,
-            out=args.out,
-            cumulative=bool(args.cumulative),
-        )
+        res = _train_on_datasets(args, progress)
+    print(format_table(_train_rows(res)))
+    return EXIT_OK
+
+
+def _train_overrides(args: argparse.Namespace, cfg: Any) -> dict[str, object]:
+    """The options given on the command line that override the training TOML ``cfg``."""
+    overrides: dict[str, object] = {}
+    for key in ("out", "mode", "model", "encoding", "device"):
+        value = getattr(args, key)
+        if value is not None:
+            overrides[key] = value
+    if args.linear_cascade:
+        overrides["linear_cascade"] = True
+    if args.cumulative:
+        overrides["cumulative"] = True
+    if args.transfer and args.mode is None and cfg.model == "ddca":
+        overrides["mode"] = "transfer"
+    return overrides
+
+
+def _train_on_datasets(args: argparse.Namespace, progress: bool) -> Any:
+    """Train on the ``--dataset`` folders (in order) and save to ``--out``."""
+    from learn import NetworkOptions, TrainingOptions
+
+    from .experiments import train_model
+
+    if not args.dataset:
+        raise ConfigurationError("--dataset: give at least one dataset folder (or --config)")
+    if args.out is None:
+        raise ConfigurationError("--out: a checkpoint path is required without --config")
+    network = NetworkOptions(
+        encoding=args.encoding or "raw", linear_cascade=bool(args.linear_cascade)
+    )
+    training = TrainingOptions(device=args.device or "cpu", progress=progress)
+    return train_model(
+        args.dataset,
+        model=args.model or "ddca",
+        mode=args.mode,
+        transfer=args.transfer,
+        network=network,
+        training=training,
+        out=args.out,
+        cumulative=bool(args.cumulative),
+    )
+
+
+def _train_rows(res: Any) -> list[tuple[str, str]]:
+    """Console summary of a training result: the model, its kept validation and test errors,
+    the uncertainty head and kinematics table when it has them, time and files."""
     m = res.model
     rows = [
         (
@@ -196,8 +219,7 @@ def _run_train(args: argparse.Namespace) -> int:
         ("checkpoint", str(res.checkpoint)),
         ("configuration", str(res.config_file)),
     ]
-    print(format_table(rows))
-    return EXIT_OK
+    return rows
 
 
 # ---------------------------------------------------------------------------------- evaluate
