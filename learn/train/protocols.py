@@ -121,22 +121,8 @@ def train_ddca(
     _check_scenario(scenario)
     items = with_references(items, robot, network)
     t = _fit_ddca(items, mode, network, training, cumulative, m, n_s)
-    return ForceModel(
-        kind="ddca",
-        net=t.net,
-        norm=t.norm,
-        network=network,
-        robot=robot,
-        n_markers=K,
-        n_tubes=m,
-        n_s=n_s,
-        marker_layout=layout,
-        scenario=scenario,
-        history=t.history,
-        residual_mean=t.residual_mean,
-        residual_cov=t.residual_cov,
-        training={**_meta_training(training, mode, items), "cumulative": bool(cumulative)},
-    )
+    meta = {**_meta_training(training, mode, items), "cumulative": bool(cumulative)}
+    return _force_model("ddca", t, network, robot, (K, m, n_s), layout, scenario, meta)
 
 
 def extend_ddca(
@@ -255,8 +241,24 @@ def train_mlp(
     _check_scenario(scenario)
     items = with_references(items, robot, network)
     t = _fit_mlp(items, depth, network, training, n_s)
+    meta = _meta_training(training, "union", items)
+    return _force_model("mlp", t, network, robot, (K, m, n_s), layout, scenario, meta)
+
+
+def _force_model(
+    kind: Literal["ddca", "mlp"],
+    t: Any,
+    network: NetworkOptions,
+    robot: Robot,
+    shape: tuple[int, int, int],
+    layout: dict[str, Any],
+    scenario: Any,
+    meta: dict[str, Any],
+) -> ForceModel:
+    """The trained model of ``kind`` from what its fit ``t`` made (``shape``: K, m, n_s)."""
+    K, m, n_s = shape
     return ForceModel(
-        kind="mlp",
+        kind=kind,
         net=t.net,
         norm=t.norm,
         network=network,
@@ -269,7 +271,7 @@ def train_mlp(
         history=t.history,
         residual_mean=t.residual_mean,
         residual_cov=t.residual_cov,
-        training=_meta_training(training, "union", items),
+        training=meta,
     )
 
 
