@@ -43,7 +43,7 @@ from scipy.optimize import least_squares
 
 from ctcr_est._checks import check_markers
 from ctcr_est.configuration import Configuration
-from ctcr_est.errors import ConfigurationError, MeasurementError, SolverError
+from ctcr_est.errors import ConfigurationError, SolverError
 from ctcr_est.estimate import ForceEstimate
 from ctcr_est.loads import GaussianLoads
 from ctcr_est.robot import Robot
@@ -51,6 +51,7 @@ from ctcr_est.shape import Shape, body_to_world
 
 from .inverse import (
     InverseOptions,
+    check_markers_suffice,
     linear_response_guess,
     profile_band,
     profile_grid,
@@ -496,24 +497,10 @@ def _estimate(
 def _usable_markers(
     y: np.ndarray, s: np.ndarray, n_loads: int, opts: BaselineOptions
 ) -> np.ndarray:
-    """The measured (non-NaN) markers ``(K,)`` bool, checked: enough of them for ``n_loads``
-    Gaussians, and none farther from the base than its arc length allows."""
+    """The measured (non-NaN) markers ``(K,)`` bool, checked as the Ipopt problem checks them
+    (:func:`solvers.inverse.check_markers_suffice`)."""
     used = ~np.isnan(y).any(axis=1)
-    n_used = int(used.sum())
-    per_load = 3 if opts.directions == "d1d2" else 2
-    if 3 * n_used < per_load * n_loads + 1 or n_used < 2:
-        raise MeasurementError(
-            f"only {n_used} usable markers (of {len(y)}): {n_loads} Gaussian load(s) need at least "
-            f"{max(2, (per_load * n_loads + 1 + 2) // 3)}"
-        )
-    reach = np.linalg.norm(np.nan_to_num(y), axis=1)
-    far = used & (reach > s + 5 * opts.marker_noise + 1e-3)
-    if far.any():
-        k = int(np.flatnonzero(far)[0])
-        raise MeasurementError(
-            f"markers[{k}] = {y[k].tolist()} m is {reach[k]:.4f} m from the base but sits at arc "
-            f"length {s[k]:.4f} m: no shape of the robot reaches it (check units and registration)"
-        )
+    check_markers_suffice(y, s, used, n_loads, opts.directions, opts.marker_noise)
     return used
 
 

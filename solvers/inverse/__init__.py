@@ -48,7 +48,7 @@ from .response import (
     linear_response_guess,
     unloaded_response,
 )
-from .solve import estimate_loads
+from .solve import check_markers_suffice, estimate_loads
 from .uncertainty import (
     laplace_covariance,
     marker_information,
@@ -66,6 +66,7 @@ __all__ = [
     "RESPONSE_CACHE",
     "RESPONSE_CACHE_SIZE",
     "SIGMA_REF",
+    "check_markers_suffice",
     "estimate_loads",
     "fit_tol_of",
     "get_problem",

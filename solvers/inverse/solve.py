@@ -27,7 +27,7 @@ from .options import InverseOptions, fit_tol_of, profile_grid
 from .response import linear_response_guess
 from .uncertainty import laplace_covariance, profile_band, resultant_covariance
 
-__all__ = ["estimate_loads"]
+__all__ = ["check_markers_suffice", "estimate_loads"]
 
 log = logging.getLogger(__name__)
 
@@ -100,7 +100,7 @@ def estimate_loads(
                                 start)  # fmt: skip
     if not isinstance(n_loads, int) or isinstance(n_loads, bool) or n_loads < 1:
         raise ConfigurationError(f"n_loads must be an integer >= 1, got {n_loads!r}")
-    _check_markers_suffice(y, s, mask, n_loads, opts)
+    check_markers_suffice(y, s, mask, n_loads, opts.directions, opts.marker_noise)
     prob, weights, params0 = get_problem(robot, q, n_loads, s, opts)
     prior_p = _prior_precision(prior, prob)
     p = prob.pack(params0, y, mask, weights, prior_p, opts.c, opts.tikhonov, opts.marker_noise)
@@ -148,20 +148,35 @@ def _estimate_best_n(robot: Robot, q: Configuration, markers: Any, s_markers: An
     return _replace_elapsed(best, time.perf_counter() - start)
 
 
-def _check_markers_suffice(y: np.ndarray, s: np.ndarray, mask: np.ndarray, n_loads: int,
-                           opts: InverseOptions) -> None:  # fmt: skip
+def check_markers_suffice(y: np.ndarray, s: np.ndarray, used: np.ndarray, n_loads: int,
+                          directions: str, marker_noise: float) -> None:  # fmt: skip
     """Raise :class:`MeasurementError` when the usable markers are too few for ``n_loads``
-    Gaussians, or one lies farther from the base than its arc length (no shape reaches it)."""
-    n_used = int(mask.sum())
-    per_load = 3 if opts.directions == "d1d2" else 2
+    Gaussians, or one lies farther from the base than its arc length (no shape reaches it).
+
+    Parameters
+    ----------
+    y : ndarray, shape (K, 3)
+        Markers (m), NaN rows missing.
+    s : ndarray, shape (K,)
+        Their arc lengths (m).
+    used : ndarray, shape (K,)
+        Which markers are measured (bool, or 0/1).
+    n_loads : int
+    directions : {"d1d2", "d1"}
+        Load parameters per Gaussian: 3 or 2.
+    marker_noise : float
+        Marker noise sigma (m), part of the reach slack ``5 sigma + 1 mm``.
+    """
+    used = np.asarray(used) > 0
+    n_used = int(used.sum())
+    per_load = 3 if directions == "d1d2" else 2
     if 3 * n_used < per_load * n_loads + 1 or n_used < 2:
         raise MeasurementError(
             f"only {n_used} usable markers (of {len(y)}): {n_loads} Gaussian load(s) need at least "
             f"{max(2, (per_load * n_loads + 1 + 2) // 3)}"
         )
     reach = np.linalg.norm(np.nan_to_num(y), axis=1)
-    slack = 5 * opts.marker_noise + 1e-3
-    far = (mask > 0) & (reach > s + slack)
+    far = used & (reach > s + 5 * marker_noise + 1e-3)
     if far.any():
         k = int(np.flatnonzero(far)[0])
         raise MeasurementError(
