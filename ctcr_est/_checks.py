@@ -154,6 +154,17 @@ def check_marker_reach(
     MeasurementError
     """
     pts = np.asarray(markers, dtype=float)
+    limit = 1.2 * S + 0.01
+    # fast path (every frame of a stream): squared distances, NaN rows ignored by fmax; an
+    # overflow to inf or anything beyond a limit takes the exact path below for the message
+    with np.errstate(over="ignore", invalid="ignore"):
+        r2 = np.einsum("...i,...i->...", pts, pts)
+        if r2.size and float(np.fmax.reduce(r2, axis=None)) <= limit * limit:
+            if s_markers is None:
+                return
+            reach = np.asarray(s_markers, dtype=float) + 0.2 * S + 0.01
+            if not (r2 > reach * reach).any():
+                return
     pts = pts[np.isfinite(pts).all(axis=-1)]
     if not pts.size:
         return
@@ -161,7 +172,6 @@ def check_marker_reach(
         far = float(np.linalg.norm(pts, axis=-1).max())
     if not np.isfinite(far):
         far = float(np.abs(pts).max())
-    limit = 1.2 * S + 0.01
     for unit, factor in (("millimetres", 1e-3), ("centimetres", 1e-2)):
         if far > limit and far * factor <= limit:
             raise MeasurementError(
