@@ -9,6 +9,7 @@ figures into the output folder. It returns a :class:`DemoResult` (the CLI prints
 
 from __future__ import annotations
 
+import importlib.util
 import logging
 import os
 import time
@@ -322,11 +323,11 @@ def _write_figures(
     """``demo_profile.png`` (the middle hybrid frame) and ``demo_tracking.png`` (resultant and
     centroid over time); none without matplotlib (logged)."""
     files: dict[str, Path] = {}
-    try:
-        from . import figures as fig
-    except ImportError as err:  # pragma: no cover - matplotlib is the 'plot' extra
-        log.warning("demo: figures skipped (%s)", err)
+    if importlib.util.find_spec("matplotlib") is None:  # figures imports it only when plotting
+        log.warning("demo: figures skipped (matplotlib, the 'plot' extra, is not installed)")
         return files
+    from . import figures as fig
+
     idx, hybrid_est, world = hyb.idx, hyb.estimates, ref.to_world
     mid = int(idx[len(idx) // 2])
     estimates = {"DDCA": tracked.raw[mid], "DDCA + Kalman": tracked.mean[mid]}

@@ -33,6 +33,20 @@ def test_demo_writes_table_rrd_and_figures(tmp_path, capsys):
     assert any(p.startswith("/robot/forces/truth") for p in paths)
 
 
+def test_demo_without_matplotlib_skips_the_figures_and_keeps_the_rest(tmp_path, monkeypatch,
+                                                                      caplog):  # fmt: skip
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec",
+                        lambda name, *a: None if name == "matplotlib" else real(name, *a))  # fmt: skip
+    result = ce.demo.run_demo(tmp_path / "demo", duration_s=0.5, rate_hz=40.0, hybrid_every=20,
+                              rerun=False)  # fmt: skip
+    assert "figures skipped" in caplog.text
+    assert not list((tmp_path / "demo").glob("*.png"))
+    assert result.rows  # the table was still made
+
+
 def test_track_a_recording_file(tmp_path, capsys):
     robot = ce.load_robot("paper_2tube")
     q = ce.Configuration(alpha=(0.3, 0.9), beta=(0.0, 0.0))

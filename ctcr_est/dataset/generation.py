@@ -233,15 +233,14 @@ def generate_dataset(
     t0 = time.perf_counter()
     results = _solve(todo, robot, sc, method, workers, scheduler, folder, done, progress)
     elapsed = time.perf_counter() - t0
-    for rng in ranges:
-        if rng not in results:
-            if folder is None:  # pragma: no cover - only with a folder can shards pre-exist
-                raise DataFileError(f"shard {rng} missing")
-            entry = done[rng]
-            results[rng], _ = read_shard(
-                folder / entry["file"], layout, *rng, sha256=entry["sha256"]
-            )
-            results[rng]["start"], results[rng]["stop"] = rng
+    if folder is not None:  # the shards an earlier run finished (only a folder holds any)
+        for rng in ranges:
+            if rng in done:
+                entry = done[rng]
+                results[rng], _ = read_shard(
+                    folder / entry["file"], layout, *rng, sha256=entry["sha256"]
+                )
+                results[rng]["start"], results[rng]["stop"] = rng
     parts = [results[r] for r in ranges]
     failures = [f for p in parts for f in p["failures"]]
     manifest.update(
