@@ -59,7 +59,10 @@ def main() -> None:
         for N in (1, 2, 3):
             spec = ex.DatasetSpec(sc, N, args.n, args.noise, seed0 + N)
             tr, te = ex.dataset_for(spec, robot, args.data).split(0.6, seed=0)
-            splits[N] = (ex._td(tr, f"{sc} N={N}"), ex._td(te, f"{sc} N={N} test"))
+            splits[N] = (
+                ex.training_data(tr, f"{sc} N={N}"),
+                ex.training_data(te, f"{sc} N={N} test"),
+            )
         paper = ex.PAPER["table3"][sc]["DDCA-transfer-opt"]
         for name, (enc, linear, cumulative) in RECIPES.items():
             t0 = time.perf_counter()

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import ctcr_est as ce
-from ctcr_est.dataset import _FIELDS, generate_dataset, load_dataset
+from ctcr_est.dataset import FIELDS, generate_dataset, load_dataset
 from ctcr_est.errors import ConfigurationError, DataFileError, SolverError
 from ctcr_est.scenario import MarkerLayout, Scenario, load_scenario
 
@@ -16,7 +16,7 @@ METHOD = "collocation"
 
 
 def _same(a: ce.Dataset, b: ce.Dataset) -> None:
-    for name in _FIELDS:
+    for name in FIELDS:
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
 
 

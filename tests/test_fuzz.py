@@ -588,6 +588,22 @@ def _in_tmp(data: bytes, suffix: str) -> Path:
     return Path(name)
 
 
+def reader_check(suffix: str) -> Callable[[bytes], None]:
+    """The property of a marker reader: the bytes as a ``suffix`` file through ``read_markers``
+    give a well-formed trajectory or a CtcrError."""
+
+    def check(data: bytes) -> None:
+        path = _in_tmp(data, suffix)
+        try:
+            traj = outcome(lambda: ce.read_markers(path))
+            if traj is not None:
+                check_trajectory(traj)
+        finally:
+            path.unlink()
+
+    return check
+
+
 def check_trajectory(traj: ce.MarkerTrajectory) -> None:
     assert traj.positions.ndim == 3 and traj.positions.shape[2] == 3
     finite(traj.times)
@@ -600,16 +616,7 @@ def check_trajectory(traj: ce.MarkerTrajectory) -> None:
 def test_fuzz_read_motive_csv(profile: str) -> None:
     base = _motive_text().encode()
 
-    def check(data: bytes) -> None:
-        path = _in_tmp(data, ".csv")
-        try:
-            traj = outcome(lambda: ce.read_markers(path))
-            if traj is not None:
-                check_trajectory(traj)
-        finally:
-            path.unlink()
-
-    fuzz(profile, "read_motive_csv", 30, 600, mutated_bytes(base), check)
+    fuzz(profile, "read_motive_csv", 30, 600, mutated_bytes(base), reader_check(".csv"))
 
 
 @pytest.mark.parametrize("profile", PROFILES)
@@ -636,33 +643,15 @@ def test_fuzz_read_markers_npz(profile: str) -> None:
         raw = buf.getvalue()
         return draw(mutated_bytes(raw)) if draw(st.floats(0, 1)) < 0.3 else raw
 
-    def check(data: bytes) -> None:
-        path = _in_tmp(data, ".npz")
-        try:
-            traj = outcome(lambda: ce.read_markers(path))
-            if traj is not None:
-                check_trajectory(traj)
-        finally:
-            path.unlink()
-
-    fuzz(profile, "read_markers_npz", 20, 300, npz_files(), check)
+    fuzz(profile, "read_markers_npz", 20, 300, npz_files(), reader_check(".npz"))
 
 
 @pytest.mark.parametrize("profile", PROFILES)
 def test_fuzz_read_c3d(profile: str) -> None:
     """Random bytes as a .c3d: a CtcrError (a missing extra, a malformed file), never a crash."""
 
-    def check(data: bytes) -> None:
-        path = _in_tmp(data, ".c3d")
-        try:
-            traj = outcome(lambda: ce.read_markers(path))
-            if traj is not None:
-                check_trajectory(traj)
-        finally:
-            path.unlink()
-
     strategy = st.one_of(st.binary(max_size=600), mutated_bytes(b"\x02\x50" + b"\x00" * 510))
-    fuzz(profile, "read_c3d", 10, 200, strategy, check)
+    fuzz(profile, "read_c3d", 10, 200, strategy, reader_check(".c3d"))
 
 
 # ------------------------------------------------------------------------------ checkpoints

@@ -27,12 +27,11 @@ import torch
 
 import ctcr_est as ce
 import learn
-from ctcr_est.dataset import _FIELDS, generate_dataset, load_dataset, seal_dataset
+from ctcr_est.dataset import FIELDS, generate_dataset, load_dataset, seal_dataset
 from ctcr_est.errors import ConfigurationError, DataFileError
 from learn.checkpoint import _sealed_header, seal_checkpoint  # noqa: E402
 
 SHIPPED = Path(ce.__file__).resolve().parent / "data" / "paper_2tube_ddca.safetensors"
-needs_shipped = pytest.mark.skipif(not SHIPPED.is_file(), reason="shipped checkpoint not built")
 
 
 # ---------------------------------------------------------------------------- checkpoints
@@ -73,14 +72,11 @@ def _set(name: str, index: tuple[int, ...], value: float) -> Callable[[dict], No
 @pytest.fixture(scope="module")
 def ckpt(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A copy of the shipped model (DDCA, uncertainty head, kinematics table) in tmp."""
-    if not SHIPPED.is_file():
-        pytest.skip("shipped checkpoint not built")
     out = tmp_path_factory.mktemp("ckpt") / "model.safetensors"
     shutil.copyfile(SHIPPED, out)
     return out
 
 
-@needs_shipped
 def test_shipped_checkpoint_is_sealed_and_loads_without_warning(
     caplog: pytest.LogCaptureFixture,
 ) -> None:
@@ -424,7 +420,7 @@ def test_dataset_without_hashes_loads_with_a_warning(
         old = load_dataset(ds)
     assert "2 of 2 shard(s) have no recorded sha256" in caplog.text
     new = load_dataset(dataset)
-    for name in _FIELDS:
+    for name in FIELDS:
         np.testing.assert_array_equal(getattr(old, name), getattr(new, name))
     # old datasets get the same content checks
     _edit_shard(ds, lambda a: a["f_world"].__setitem__((0, 0, 0), np.inf), reseal=False)

@@ -16,8 +16,6 @@ CONFIG = (
     Path(__file__).resolve().parent.parent / "configs" / "training" / "paper_2tube_default.toml"
 )
 
-pytestmark = pytest.mark.skipif(not SHIPPED.is_file(), reason="shipped checkpoint not built")
-
 
 def test_shipped_checkpoint_loads_for_the_paper_robot() -> None:
     robot = ce.load_robot("paper_2tube")

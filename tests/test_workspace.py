@@ -453,9 +453,9 @@ def test_unloaded_shapes_in_parallel_and_cached_in_the_dataset(
 
     ds = ce.generate_dataset(robot, "workspace", n=24, seed=8, out=tmp_path / "d", progress=False)
     ds = ce.load_dataset(tmp_path / "d")
-    item = ex._td(ds, "d", True)
+    item = ex.training_data(ds, "d", True)
     kin = UnloadedKinematics(robot)
-    first = ex._with_cached_reference(item, ds, robot, kin, False, False, 2)
+    first = ex.with_cached_reference(item, ds, robot, kin, False, False, 2)
     serial = unloaded_reference(robot, item.q, 12)
     np.testing.assert_allclose(first.unloaded.p0, serial.p0, atol=1e-12)
     assert (tmp_path / "d" / "unloaded.npz").is_file()
@@ -464,11 +464,11 @@ def test_unloaded_shapes_in_parallel_and_cached_in_the_dataset(
         raise AssertionError("solved again although the shapes are cached")
 
     monkeypatch.setattr("ctcr_est.kinematics.UnloadedKinematics.shape", no_solve)
-    again = ex._with_cached_reference(item, ds, robot, kin, False, False, 1)
+    again = ex.with_cached_reference(item, ds, robot, kin, False, False, 1)
     np.testing.assert_array_equal(again.unloaded.p0, first.unloaded.p0)
     other = dataclasses.replace(item, q=item.q + 1e-3, unloaded=None)
     with pytest.raises(AssertionError, match="solved again"):  # another q: not from the cache
-        ex._with_cached_reference(other, ds, robot, kin, False, False, 1)
+        ex.with_cached_reference(other, ds, robot, kin, False, False, 1)
 
 
 def test_a_cut_unloaded_cache_is_recomputed(robot, tmp_path) -> None:
@@ -476,10 +476,10 @@ def test_a_cut_unloaded_cache_is_recomputed(robot, tmp_path) -> None:
 
     ce.generate_dataset(robot, "workspace", n=8, seed=9, out=tmp_path / "d", progress=False)
     ds = ce.load_dataset(tmp_path / "d")
-    item = ex._td(ds, "d", True)
+    item = ex.training_data(ds, "d", True)
     kin = UnloadedKinematics(robot)
-    full = ex._with_cached_reference(item, ds, robot, kin, False, False, 1)
+    full = ex.with_cached_reference(item, ds, robot, kin, False, False, 1)
     cache = tmp_path / "d" / "unloaded.npz"
     cache.write_bytes(cache.read_bytes()[:500])  # an interrupted write
-    again = ex._with_cached_reference(item, ds, robot, kin, False, False, 1)
+    again = ex.with_cached_reference(item, ds, robot, kin, False, False, 1)
     np.testing.assert_array_equal(again.unloaded.p0, full.unloaded.p0)

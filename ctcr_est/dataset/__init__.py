@@ -39,7 +39,3 @@ __all__ = [
     "FORMAT_VERSION",
     "FIELDS",
 ]
-
-# the spelling of the single-module dataset.py, kept for the tests that import it
-# (tests/test_dataset.py, tests/test_integrity.py)
-_FIELDS = FIELDS

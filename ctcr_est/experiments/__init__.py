@@ -135,8 +135,3 @@ __all__ = [
     "adapt_checkpoint",
     "reality_gap_experiment",
 ]
-
-# the spellings of the single-module experiments.py, kept for scripts that use them
-# (benchmarks/recipe_validation.py: ``ex._td``)
-_td = training_data
-_with_cached_reference = with_cached_reference
