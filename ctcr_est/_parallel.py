@@ -22,6 +22,25 @@ def progress_bar(enabled: bool, total: int, *, unit: str, desc: str, initial: in
     return tqdm(total=total, initial=initial, unit=unit, desc=desc, leave=False, file=sys.stderr)
 
 
+def child_processes() -> set[int]:
+    """The pids of this process's multiprocessing children (none when it is not loaded)."""
+    mp = sys.modules.get("multiprocessing")
+    return {c.pid for c in mp.active_children() if c.pid is not None} if mp is not None else set()
+
+
+def stop_child_processes(before: set[int]) -> None:
+    """Terminate the multiprocessing children whose pids are not in ``before`` and wait for
+    them (at most 5 s each)."""
+    mp = sys.modules.get("multiprocessing")
+    if mp is None:
+        return
+    started = [c for c in mp.active_children() if c.pid not in before]
+    for child in started:
+        child.terminate()
+    for child in started:
+        child.join(timeout=5.0)
+
+
 def _quiet_worker(initializer: Callable[..., None] | None, *initargs: Any) -> None:
     """Worker start: Ctrl-C is the parent's to handle (no traceback per worker), then the job's
     own initializer."""
@@ -37,20 +56,14 @@ def process_pool(
     """A process pool of ``workers`` processes that ignore SIGINT. Left normally, it waits for
     its tasks; left by an exception (Ctrl-C, an error, a consumer that stopped), it cancels the
     queued tasks and ends its workers instead of running every task first."""
-    import multiprocessing as mp
-
-    before = {c.pid for c in mp.active_children()}
+    before = child_processes()
     pool = ProcessPoolExecutor(
         max_workers=workers, initializer=_quiet_worker, initargs=(initializer, *initargs)
     )
     try:
         yield pool
     except BaseException:
-        started = [c for c in mp.active_children() if c.pid not in before]
-        for child in started:  # the running tasks' results would be dropped anyway
-            child.terminate()
-        for child in started:
-            child.join(timeout=5.0)
+        stop_child_processes(before)  # the running tasks' results would be dropped anyway
         # quick now (the pool is broken): its manager thread ends before the interpreter exits
         pool.shutdown(wait=True, cancel_futures=True)
         raise

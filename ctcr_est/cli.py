@@ -25,6 +25,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+from ._parallel import child_processes, stop_child_processes
 from .cli_common import format_table, parse_floats
 from .cli_estimate import add_estimate
 from .cli_learn import add_adapt, add_evaluate, add_train
@@ -68,7 +69,7 @@ class _InterruptGuard:
         self._acknowledged = threading.Event()
         self._thread: threading.Thread | None = None
         self._installed = False
-        self._children = _children()
+        self._children = child_processes()
         self._unraisable = sys.unraisablehook
 
     def __enter__(self) -> _InterruptGuard:
@@ -95,7 +96,7 @@ class _InterruptGuard:
 
     def stop_children(self) -> None:
         """End the worker processes started since the guard was made."""
-        _stop_children(self._children)
+        stop_child_processes(self._children)
 
     def _handler(self, signum: int, frame: object) -> None:
         if self._acknowledged.is_set() or os.getpid() != self._pid:
@@ -113,24 +114,6 @@ class _InterruptGuard:
     def _quiet_unraisable(self, unraisable: Any) -> None:
         if not isinstance(unraisable.exc_value, KeyboardInterrupt):
             self._unraisable(unraisable)
-
-
-def _children() -> set[int]:
-    """The pids of this process's multiprocessing children (none when it is not loaded)."""
-    mp = sys.modules.get("multiprocessing")
-    return {c.pid for c in mp.active_children() if c.pid is not None} if mp is not None else set()
-
-
-def _stop_children(before: set[int]) -> None:
-    """Terminate the multiprocessing children that are not in ``before`` and wait for them."""
-    mp = sys.modules.get("multiprocessing")
-    if mp is None:
-        return
-    started = [c for c in mp.active_children() if c.pid not in before]
-    for child in started:
-        child.terminate()
-    for child in started:
-        child.join(timeout=5.0)
 
 
 _GUARD: _InterruptGuard | None = None
