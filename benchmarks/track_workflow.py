@@ -135,7 +135,7 @@ def main(argv: list[str] | None = None) -> int:
 
     est = ce.Estimator.pretrained("paper_2tube", mode="ddca")
     t0 = time.perf_counter()
-    ref = ce.ForceTracker.from_estimator(est).run(traj, q)
+    ref = ce.ForceTracker.from_estimator(est).run(traj, q, process_noise="auto")  # as the CLI
     t_ref = time.perf_counter() - t0
     e_ref = tracked_error(ref.mean, f_body)
 

@@ -6,7 +6,8 @@ error (``ctcr_est.metrics.profile_error``, N/m) of the per-frame estimates, the 
 and the RTS-smoothed profiles with their ratios to the per-frame error, the throughput (frames/s)
 of estimator + filter, and the memory at the start and the end. Figures, never pass/fail.
 
-Run: ``python benchmarks/tracking.py [--duration 60] [--rate 240] [--estimator oracle]``.
+Run: ``python benchmarks/tracking.py [--duration 60] [--rate 240] [--estimator oracle]
+[--turn 90]`` (``--turn``: the contact's direction turns from d1 towards d2 over the recording).
 BLAS is limited to one thread (the goal is frames/s on one core).
 
 Estimators: ``oracle`` (default) is a stand-in, *not* an estimator: the true profile of the frame
@@ -37,7 +38,7 @@ import numpy as np  # noqa: E402
 import ctcr_est as ce  # noqa: E402
 from ctcr_est.metrics import profile_error  # noqa: E402
 from ctcr_est.mocap import TrajectorySource  # noqa: E402
-from ctcr_est.mocap.simulate import SimulationTruth, simulate_recording  # noqa: E402
+from ctcr_est.mocap.simulate import SimulationTruth, SlidingContact, simulate_recording  # noqa: E402
 from ctcr_est.tracker import PROFILE_DIM, ForceTracker, TrackerOptions  # noqa: E402
 
 
@@ -222,6 +223,10 @@ def main() -> None:
         help="values ((N/m)^2/s) or 'auto' (chosen from the recording by innovation likelihood)",
     )  # fmt: skip
     parser.add_argument("--process-length", type=float, default=0.0)
+    parser.add_argument(
+        "--turn", type=float, default=0.0,
+        help="degrees by which the contact's direction turns from d1 towards d2 over the recording",
+    )  # fmt: skip
     args = parser.parse_args()
 
     robot = ce.load_robot("paper_2tube")
@@ -233,6 +238,7 @@ def main() -> None:
         q,
         args.duration,
         args.rate,
+        contact=SlidingContact(turn=float(np.radians(args.turn))),
         marker_noise=args.noise,
         dropout=args.dropout,
         ghost_rate=args.ghost_rate,
@@ -245,7 +251,8 @@ def main() -> None:
     print(f"# tracking benchmark: {args.duration:g} s at {args.rate:g} Hz = {len(traj)} frames")
     print(f"# estimator: {label}")
     print(
-        f"# recording: paper_2tube, sliding contact 0.5 N/m, noise {args.noise * 1e3:g} mm, "
+        f"# recording: paper_2tube, sliding contact 0.5 N/m turning {args.turn:g} deg from d1 "
+        f"towards d2, noise {args.noise * 1e3:g} mm, "
         f"dropout {args.dropout:g}, ghosts {args.ghost_rate:g}; {truth.meta['n_key_frames']} "
         f"forward solves in {sim_s:.1f} s"
     )

@@ -70,11 +70,28 @@ def process_pool(
     pool.shutdown(wait=True)
 
 
+LOCAL_CLUSTER_CONFIG: dict[str, Any] = {
+    # Dask's default environment for worker processes also sets MALLOC_TRIM_THRESHOLD_=65536,
+    # which makes glibc hand freed memory back to the system at once: the solvers' many small
+    # allocations then cost about 15 % more CPU time per frame. The BLAS limits are kept.
+    "distributed.nanny.pre-spawn-environ": {
+        "OMP_NUM_THREADS": 1,
+        "MKL_NUM_THREADS": 1,
+        "OPENBLAS_NUM_THREADS": 1,
+    },
+    # the statistical profiler samples every worker thread every 10 ms (for a dashboard the
+    # local cluster does not serve)
+    "distributed.worker.profile.enabled": False,
+}
+"""Dask settings of the ``LocalCluster`` that :func:`dask_client` starts (one BLAS thread per
+worker, glibc's own trimming, no statistical profiler)."""
+
+
 @contextmanager
 def dask_client(workers: int, scheduler: str) -> Iterator[Any]:
     """A Dask client: a ``LocalCluster`` of ``workers`` single-threaded processes for
-    ``scheduler="local"``, else the scheduler at that address; closed (with the cluster) on
-    exit.
+    ``scheduler="local"`` (settings :data:`LOCAL_CLUSTER_CONFIG`), else the scheduler at that
+    address (its workers' settings are the cluster's); closed (with the cluster) on exit.
 
     Raises
     ------
@@ -89,7 +106,12 @@ def dask_client(workers: int, scheduler: str) -> Iterator[Any]:
         ) from err
     cluster = None
     if scheduler == "local":
-        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True)
+        import dask
+
+        with dask.config.set(LOCAL_CLUSTER_CONFIG):
+            cluster = LocalCluster(
+                n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None
+            )
         client = Client(cluster)
     else:
         client = Client(scheduler)

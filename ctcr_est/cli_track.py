@@ -93,8 +93,9 @@ def add_track(sub: Any) -> None:
     p.add_argument(
         "--process-noise",
         default=None,
-        help="(N/m)^2/s (random walk; default 0.01), or 'auto': chosen from the recording by "
-        "the innovations' likelihood (offline only)",
+        help="(N/m)^2/s (random walk), or 'auto' (the default for a recording): chosen from the "
+        "recording so that the filter's innovations are white; a live stream takes a number "
+        "(default 0.01)",
     )
     p.add_argument("--rerun", metavar="OUT.rrd", help="write a rerun recording")
     p.add_argument(
@@ -196,18 +197,27 @@ def _register(traj: Any, how: str, est: Any, q0: Any) -> tuple[Any, str]:
     import ctcr_est as ce
 
     if how == "model":
-        K = traj.positions.shape[1]
-        S = est.robot.length(q0)
-        model = ce.solve_shape(est.robot, q0).position(S * np.arange(1, K + 1) / K)
-        reg = ce.mocap.register_to_shape(traj, model)
-        left = [lab for lab, r in zip(reg.labels, reg.residuals) if not np.isfinite(r)]
-        note = f"; left out {', '.join(left)}" if left else ""
-        return reg.transform.apply(traj), (
-            f"fit of the first frames to the unloaded robot: RMS {1e3 * reg.rms:.3f} mm over "
-            f"{int(np.isfinite(reg.residuals).sum())} markers{note}"
-        )
+        transform, text = _register_to_model(traj, est.robot, q0)
+        return transform.apply(traj), text
     transform = ce.RigidTransform.from_toml(how)
     return transform.apply(traj), f"fixed transform from {how}"
+
+
+def _register_to_model(traj: Any, robot: Any, q0: Any) -> tuple[Any, str]:
+    """``--register model``: the rigid transform fitting the first frames of ``traj`` to the
+    unloaded robot's markers at ``q0`` (K evenly spaced on (0, S]) and a line with its RMS."""
+    import ctcr_est as ce
+
+    K = traj.positions.shape[1]
+    S = robot.length(q0)
+    model = ce.solve_shape(robot, q0).position(S * np.arange(1, K + 1) / K)
+    reg = ce.mocap.register_to_shape(traj, model)
+    left = [lab for lab, r in zip(reg.labels, reg.residuals) if not np.isfinite(r)]
+    note = f"; left out {', '.join(left)}" if left else ""
+    return reg.transform, (
+        f"fit of the first {min(len(traj), 30)} frames to the unloaded robot: RMS "
+        f"{1e3 * reg.rms:.3f} mm over {int(np.isfinite(reg.residuals).sum())} markers{note}"
+    )
 
 
 def _tracked_shape(robot: Any, tracked: Any, i: int, previous: Any) -> Any:
@@ -260,20 +270,30 @@ class _LiveSetup:
     backbone selection (``K`` markers of the model, ``--labels``) and the tracker."""
 
     robot: Any
-    q: Any
+    q: Any  # the constant configuration (None with a q log)
     transform: Any
     K: int | None
     wanted: list[str] | None
     tracker: Any
+    q_log: Any = None  # ce.mocap.FollowedQLog for --q-log
+    register_model: bool = False  # --register model: buffer REGISTER_FRAMES frames first
+
+
+REGISTER_FRAMES = 30
+"""Frames of a live stream buffered for ``--register model`` (as offline: the first 30)."""
 
 
 @dataclass(frozen=True)
 class _LiveRun:
-    """A finished live stream: per-frame latency and arrival times (s) and why it stopped."""
+    """A finished live stream: per-frame latency and arrival times (s), why it stopped, how
+    it was registered (``--register model``), frames without a configuration (``--q-log``
+    behind the stream)."""
 
     latency: list[float]
     arrivals: list[float]
     stopped: str
+    registered: str | None = None
+    no_q: int = 0
 
 
 def _run_live(args: argparse.Namespace) -> int:
@@ -286,28 +306,27 @@ def _run_live(args: argparse.Namespace) -> int:
     host, command_port = _live_address(args)
     live = _live_setup(args)
     rec = viz.open_recording(args.rerun, spawn=args.spawn) if (args.rerun or args.spawn) else None
-    shape = ce.solve_shape(live.robot, live.q) if rec is not None else None
     source = ce.mocap.NatNetSource(
         host, args.local, multicast_address=None if args.multicast == "none" else args.multicast,
         command_port=command_port, data_port=args.data_port, timeout_s=args.stream_timeout,
     )  # fmt: skip
-    run = _live_stream(args, source, live, rec, shape)
-    if not run.latency:
+    run = _live_stream(args, source, live, rec)
+    if not run.arrivals:
         raise ce.MeasurementError("the stream delivered no frame")
     tracked = live.tracker.history()
+    if len(tracked) == 0:
+        raise ce.MeasurementError(
+            f"none of the {len(run.arrivals)} frames had a configuration: the q log "
+            f"{args.q_log!r} does not cover the stream's times (its times must be the frames' "
+            "clock)"
+        )
     written = tracked.save(args.out)
     print(format_table(_live_rows(args, host, command_port, run, tracked, written, live.robot)))
     return 0
 
 
 def _live_address(args: argparse.Namespace) -> tuple[str, int]:
-    """The options a live stream refuses, then ``--natnet HOST[:PORT]`` as (host, command port;
-    default 1510)."""
-    if args.q_log or args.register == "model":
-        raise ConfigurationError(
-            "a live stream takes --alpha/--beta and --register FILE.toml (not --q-log or "
-            "--register model, which need the whole recording)"
-        )
+    """``--natnet HOST[:PORT]`` as (host, command port; default 1510)."""
     host, _, port = args.natnet.partition(":")
     try:
         command_port = int(port) if port else 1510
@@ -317,55 +336,48 @@ def _live_address(args: argparse.Namespace) -> tuple[str, int]:
 
 
 def _live_setup(args: argparse.Namespace) -> _LiveSetup:
-    """The estimator's robot at the checked ``--alpha``/``--beta``, ``--register``, the backbone
-    selection and a tracker keeping its history."""
+    """The estimator's robot at the checked ``--alpha``/``--beta`` (or the followed
+    ``--q-log``), ``--register``, the backbone selection and a tracker keeping its history."""
     import ctcr_est as ce
 
     est = _estimator(args)
     robot = est.robot
-    q = _configuration(args, robot.n_tubes)
-    robot.check_configuration(q)
-    transform = ce.RigidTransform.from_toml(args.register) if args.register else None
+    q_log, q = None, None
+    if args.q_log:
+        if args.alpha or args.beta:
+            raise ConfigurationError("give either --q-log or --alpha/--beta, not both")
+        q_log = ce.mocap.FollowedQLog(args.q_log, robot.n_tubes)
+    else:
+        q = _configuration(args, robot.n_tubes)
+        robot.check_configuration(q)
+    model = args.register == "model"
+    transform = ce.RigidTransform.from_toml(args.register) if args.register and not model else None
     K = est.model.n_markers if est.model is not None else None
     wanted = [v.strip() for v in args.labels.split(",") if v.strip()] if args.labels else None
     tracker = ce.ForceTracker.from_estimator(
         est, keep_history=True,
         **_live_noise(args.process_noise),
     )  # fmt: skip
-    return _LiveSetup(robot, q, transform, K, wanted, tracker)
+    return _LiveSetup(robot, q, transform, K, wanted, tracker, q_log, model)
 
 
-def _live_stream(
-    args: argparse.Namespace, source: Any, live: _LiveSetup, rec: Any, shape: Any
-) -> _LiveRun:
+def _live_stream(args: argparse.Namespace, source: Any, live: _LiveSetup, rec: Any) -> _LiveRun:
     """Track the frames of ``source`` (logged to ``rec`` when given, closed at the end) until
     ``--frames``, ``--duration``, the end of the stream, Ctrl-C or a stream timeout after the
-    first frame."""
+    first frame. With ``--register model`` the first :data:`REGISTER_FRAMES` frames are
+    buffered, registered and then tracked (their latency, which includes the wait, is not
+    counted); with ``--q-log`` each frame takes the log's configuration at its time."""
     import ctcr_est as ce
 
-    from . import viz
-
-    latency: list[float] = []
-    arrivals: list[float] = []
-    columns: tuple[tuple[str, ...], list[int]] | None = None
+    state = _LiveState(live, rec)
     stopped = "end of stream"
     t_start = time.perf_counter()
     try:
         with source:
             for i, frame in enumerate(source):
                 received = time.perf_counter()
-                arrivals.append(received)
-                if columns is None or columns[0] != frame.labels:
-                    columns = (frame.labels, _live_columns(frame.labels, live.wanted, live.K))
-                pts = frame.positions[columns[1]]
-                if live.transform is not None:
-                    pts = live.transform.apply(pts)
-                step = live.tracker.step(frame.time_s, pts, live.q)
-                latency.append(time.perf_counter() - received)
-                if rec is not None and shape is not None:
-                    viz.log_frame(
-                        rec, i, frame.time_s, live.robot, live.q, shape, pts, tracked=step.mean
-                    )
+                state.arrivals.append(received)
+                state.frame(i, frame, received)
                 if args.frames is not None and i + 1 >= args.frames:
                     stopped = f"{args.frames} frames"
                     break
@@ -378,13 +390,82 @@ def _live_stream(
         acknowledge_interrupt()  # taken: save what was tracked
         stopped = "Ctrl-C"
     except ce.mocap.StreamTimeoutError as err:
-        if not latency:
+        if not state.arrivals:
             raise
         stopped = f"stream stopped ({err})"
     finally:
-        if rec is not None:
-            viz.close_recording(rec)
-    return _LiveRun(latency, arrivals, stopped)
+        try:
+            state.flush()  # a stream shorter than the registration buffer
+        finally:
+            if rec is not None:
+                from . import viz
+
+                viz.close_recording(rec)
+    return _LiveRun(state.latency, state.arrivals, stopped, state.registered, state.no_q)
+
+
+class _LiveState:
+    """The per-frame work of a live run: backbone columns, configuration, registration,
+    tracking and the rerun log."""
+
+    def __init__(self, live: _LiveSetup, rec: Any) -> None:
+        self.live, self.rec = live, rec
+        self.transform = live.transform
+        self.latency: list[float] = []
+        self.arrivals: list[float] = []
+        self.columns: tuple[tuple[str, ...], list[int]] | None = None
+        self.pending: list[tuple[int, float, np.ndarray, Any]] = []
+        self.labels: list[str] = []
+        self.registered: str | None = None
+        self.no_q = 0
+        self.shape: Any = None
+
+    def frame(self, i: int, frame: Any, received: float) -> None:
+        """One received frame: tracked at once, or buffered for the registration."""
+        live = self.live
+        if self.columns is None or self.columns[0] != frame.labels:
+            self.columns = (frame.labels, _live_columns(frame.labels, live.wanted, live.K))
+            self.labels = [frame.labels[k] for k in self.columns[1]]
+        q = live.q if live.q_log is None else live.q_log.configuration(frame.time_s)
+        if q is None:
+            self.no_q += 1  # the q log is behind the stream (or starts later)
+            return
+        pts = frame.positions[self.columns[1]]
+        if live.register_model and self.transform is None:
+            self.pending.append((i, frame.time_s, pts, q))
+            if len(self.pending) >= REGISTER_FRAMES:
+                self.flush()
+            return
+        self._track(i, frame.time_s, pts, q)
+        self.latency.append(time.perf_counter() - received)
+
+    def flush(self) -> None:
+        """Register to the buffered frames (``--register model``), then track them."""
+        if not self.pending:
+            return
+        import ctcr_est as ce
+
+        pending, self.pending = self.pending, []
+        head = ce.MarkerTrajectory(
+            np.array([p[1] for p in pending]), np.stack([p[2] for p in pending]), self.labels
+        )
+        self.transform, self.registered = _register_to_model(head, self.live.robot, pending[0][3])
+        for i, t, pts, q in pending:
+            self._track(i, t, pts, q)
+
+    def _track(self, i: int, time_s: float, pts: np.ndarray, q: Any) -> None:
+        import ctcr_est as ce
+
+        from . import viz
+
+        if self.transform is not None:
+            pts = self.transform.apply(pts)
+        step = self.live.tracker.step(time_s, pts, q)
+        if self.rec is not None:
+            if self.shape is None:
+                self.shape = ce.solve_shape(self.live.robot, q)  # unloaded, at the first q
+            viz.log_frame(self.rec, i, time_s, self.live.robot, q, self.shape, pts,
+                          tracked=step.mean)  # fmt: skip
 
 
 def _live_rows(
@@ -401,13 +482,19 @@ def _live_rows(
     span = run.arrivals[-1] - run.arrivals[0]
     rate = (len(run.arrivals) - 1) / span if span > 0 else float("nan")
     return [
-        ("stream", f"NatNet {host}:{command_port} ({len(lat)} frames, stopped: {run.stopped})"),
+        ("stream", f"NatNet {host}:{command_port} ({len(run.arrivals)} frames, stopped: {run.stopped})"),
         ("estimator", f"{args.mode} ({robot.name})"),
         ("frames", f"{len(tracked)}, missing {int(tracked.missing.sum())}, "
                    f"gated {int(tracked.gated.sum())}"),
         ("latency (ms)", f"median {1e3 * np.median(lat):.2f}, p95 {1e3 * np.percentile(lat, 95):.2f}"
-                         " (packet received -> tracked estimate)"),
+                         " (packet received -> tracked estimate)" if lat.size else
+                         "none measured (every frame was buffered for the registration)"),
         ("frames/s", f"{rate:.0f} received and tracked (first to last frame)"),
+        *([("registration", f"{run.registered} ({REGISTER_FRAMES} frames buffered, tracked "
+                             "after it, not in the latency)")] if run.registered else []),
+        *([("configuration", f"{args.q_log} followed"
+                              + (f"; {run.no_q} frames without one (log behind the stream), "
+                                 "not tracked" if run.no_q else ""))] if args.q_log else []),
         ("written", str(written) + (f", {args.rerun}" if args.rerun else "")),
     ]  # fmt: skip
 
@@ -484,8 +571,8 @@ def run_track(args: argparse.Namespace) -> int:
     inp = _track_input(args)
     traj, q = inp.traj, inp.q
     opts: dict[str, Any] = {}
-    auto = args.process_noise == "auto"
-    if args.process_noise is not None and not auto:
+    auto = args.process_noise in (None, "auto")
+    if not auto:
         opts["process_noise"] = parse_floats(args.process_noise, "--process-noise")[0]
     tracker = ce.ForceTracker.from_estimator(inp.est, **opts)
     t0 = time.perf_counter()
@@ -614,7 +701,7 @@ def _track_rows(
         (
             "process noise",
             f"{tracked.metadata['process_noise']:.3g} (N/m)^2/s"
-            + (" (auto: most likely of the candidates)" if args.process_noise == "auto" else ""),
+            + (" (auto: the innovations white)" if args.process_noise in (None, "auto") else ""),
         ),
         ("frames", f"{T}, missing {int(tracked.missing.sum())}, gated {int(tracked.gated.sum())}"),
     ]

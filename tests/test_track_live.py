@@ -9,6 +9,7 @@ import struct
 import threading
 
 import numpy as np
+import pytest
 from test_mocap_natnet import frame_packet, server_info_packet
 
 import ctcr_est as ce
@@ -124,3 +125,115 @@ def test_ctrl_c_saves_what_was_tracked(tmp_path, capsys, monkeypatch):
     text = capsys.readouterr().out
     assert code == 0 and "stopped: Ctrl-C" in text
     assert len(ce.TrackedProfile.load(out)) == 7
+
+
+class FakeStream:
+    """A NatNetSource stand-in delivering the frames of a trajectory (then the end)."""
+
+    traj: ce.MarkerTrajectory
+
+    def __init__(self, *args, **kwargs):
+        pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+    def __iter__(self):
+        for i in range(len(self.traj)):
+            yield ce.mocap.MarkerFrame(
+                float(self.traj.times[i]), self.traj.positions[i], self.traj.labels
+            )
+
+
+def stream_of(monkeypatch, traj):
+    stream = type("Stream", (FakeStream,), {"traj": traj})
+    monkeypatch.setattr(ce.mocap, "NatNetSource", stream)
+
+
+def unloaded_then_loaded(rate=30.0):
+    """1 s unloaded (the registration's frames), then 0.5 s of a sliding contact."""
+    from ctcr_est.mocap.simulate import SlidingContact
+
+    still, _ = simulate_recording(ROBOT, Q, 1.0, rate, contact=SlidingContact(amplitude=(0, 0)),
+                                  solve_every=0.5, seed=7, ghost_rate=0.0)  # fmt: skip
+    moving, _ = simulate_recording(ROBOT, Q, 0.5, rate, solve_every=0.1, seed=8, ghost_rate=0.0)
+    return ce.MarkerTrajectory(
+        np.concatenate([still.times, moving.times + 1.0]),
+        np.concatenate([still.positions, moving.positions]),
+        still.labels,
+    )
+
+
+def test_live_register_model_buffers_then_matches_registered_markers(tmp_path, capsys,
+                                                                     monkeypatch):  # fmt: skip
+    traj = unloaded_then_loaded()
+    angle = np.radians(20.0)
+    R = np.array([[np.cos(angle), -np.sin(angle), 0], [np.sin(angle), np.cos(angle), 0],
+                  [0, 0, 1.0]])  # fmt: skip
+    moved = ce.MarkerTrajectory(traj.times, traj.positions @ R.T + [0.3, -0.1, 0.2], traj.labels)
+    args = ["--quiet", "track", "--natnet", "127.0.0.1", "--alpha", "0.3,0.9", "--beta",
+            "-0.01,0"]  # fmt: skip
+    stream_of(monkeypatch, moved)
+    assert main([*args, "--register", "model", "--out", str(tmp_path / "reg.npz")]) == 0
+    text = capsys.readouterr().out
+    assert "registration" in text and "30 frames buffered" in text and "RMS" in text
+    stream_of(monkeypatch, traj)
+    assert main([*args, "--out", str(tmp_path / "base.npz")]) == 0
+    registered = ce.TrackedProfile.load(tmp_path / "reg.npz")
+    base = ce.TrackedProfile.load(tmp_path / "base.npz")
+    assert len(registered) == len(base) == len(traj)  # the buffered frames are tracked too
+    loaded = registered.times >= 1.2
+    assert np.abs(base.mean[loaded]).max() > 0.2  # a real load to compare
+    np.testing.assert_allclose(registered.mean, base.mean, atol=0.02)
+
+
+def test_live_q_log_is_followed_per_frame(tmp_path, capsys, monkeypatch):
+    from ctcr_est.mocap.simulate import RotationSweep
+
+    traj, truth = simulate_recording(ROBOT, Q, 1.0, 30.0, solve_every=0.1, seed=4, ghost_rate=0.0,
+                                     rotation_sweep=RotationSweep(amplitude=0.3, tubes=(2,)))  # fmt: skip
+    log = tmp_path / "q.csv"
+    t = np.arange(0.0, 0.4, 0.01)  # the log ends 0.6 s before the stream does
+    rows = np.column_stack([t] + [np.interp(t, traj.times, truth.q[:, j]) for j in range(4)])
+    np.savetxt(log, rows, delimiter=",", header="time,alpha_1,alpha_2,beta_1,beta_2",
+               comments="")  # fmt: skip
+    stream_of(monkeypatch, traj)
+    out = tmp_path / "live.npz"
+    assert main(["--quiet", "track", "--natnet", "127.0.0.1", "--q-log", str(log),
+                 "--out", str(out)]) == 0  # fmt: skip
+    text = capsys.readouterr().out
+    tracked = ce.TrackedProfile.load(out)
+    # frames up to 0.5 s past the log's end hold its last row; the last ones have no q
+    covered = traj.times <= t[-1] + 0.5 + 1e-9
+    assert len(tracked) == int(covered.sum()) < len(traj)
+    assert f"{len(traj) - len(tracked)} frames without one" in text
+    q_rows = ce.mocap.read_q_log(log, 2).at(np.minimum(traj.times[covered], t[-1]))
+    np.testing.assert_allclose(tracked.q, q_rows, atol=1e-12)
+    sub = ce.MarkerTrajectory(traj.times[covered], traj.positions[covered], traj.labels)
+    offline = ce.ForceTracker.from_estimator(ce.Estimator.pretrained("paper_2tube")).run(
+        sub, q_rows
+    )
+    np.testing.assert_allclose(tracked.mean, offline.mean, atol=1e-4)
+
+
+def test_followed_q_log_reads_appended_rows(tmp_path):
+    path = tmp_path / "q.csv"
+    path.write_text(
+        "time,alpha_1,alpha_2,beta_1,beta_2\n0.0,0.1,0.2,-0.01,0\n0.1,0.2,0.2,-0.01,0\n"
+    )
+    log = ce.mocap.FollowedQLog(path, 2)
+    assert log.configuration(0.05).alpha[0] == pytest.approx(0.15)
+    assert log.configuration(0.7) is None  # 0.6 s past the last row: the log is behind
+    with path.open("a") as fh:
+        fh.write("0.5,0.6,0.2,-0.01,0\n0.6,0.7")  # a partial last line waits
+    assert log.configuration(0.55).alpha[0] == pytest.approx(0.6)  # held: 0.05 s past 0.5
+    assert log.rows == 3
+    with path.open("a") as fh:
+        fh.write(",0.2,-0.01,0\n0.55,0,0,0,0\n")
+    with pytest.raises(ce.DataFileError, match="line 6: times must be strictly increasing"):
+        log.configuration(2.0)
+    with pytest.raises(ce.DataFileError, match="2 tube"):
+        ce.mocap.FollowedQLog(path, 3)

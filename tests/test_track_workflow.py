@@ -94,7 +94,11 @@ def test_unordered_columns_with_ghosts_are_assigned_to_the_backbone(recording, t
     code = main(["track", rec, "--alpha", "0.3,0.9", "--beta", "-0.01,0", "--out", str(out)])
     text = capsys.readouterr().out
     assert code == 0 and "12 slots assigned from 14 columns" in text
-    ref = ce.ForceTracker.from_estimator(ce.Estimator.pretrained("paper_2tube")).run(recording, Q)
+    ref = ce.ForceTracker.from_estimator(ce.Estimator.pretrained("paper_2tube")).run(
+        recording,
+        Q,
+        process_noise="auto",  # the CLI's default
+    )
     np.testing.assert_allclose(ce.TrackedProfile.load(out).mean, ref.mean, atol=1e-6)
     # --register model needs the backbone first
     code = main(["track", rec, "--alpha", "0.3,0.9", "--register", "model", "--out", str(out)])
@@ -246,24 +250,64 @@ def test_a_robot_or_scenario_not_found_is_a_usage_error(tmp_path, capsys):
         ce.load_scenario("nope")
 
 
-def test_process_noise_auto_picks_the_most_likely_candidate(recording, tmp_path, capsys):
+def test_process_noise_auto_whitens_the_innovations(recording, tmp_path, capsys):
     from ctcr_est.tracker import PROCESS_NOISE_GRID
 
     est = ce.Estimator.pretrained("paper_2tube", mode="ddca")
     tracker = ce.ForceTracker.from_estimator(est)
     auto = tracker.run(recording, Q, process_noise="auto")
-    cands = auto.metadata["process_noise_candidates"]
+    cands = {float(k): v for k, v in auto.metadata["process_noise_candidates"].items()}
     assert len(cands) == len(PROCESS_NOISE_GRID)
-    best = max(cands, key=cands.get)
-    assert auto.metadata["process_noise"] == pytest.approx(float(best))
-    # the same value given explicitly reproduces the run and its likelihood
-    fixed = ce.ForceTracker.from_estimator(est).run(recording, Q, process_noise=float(best))
+    chosen = auto.metadata["process_noise"]
+    qs = sorted(cands)
+    below = [q for q in qs if q <= chosen * (1 + 1e-9)]
+    above = [q for q in qs if q >= chosen * (1 - 1e-9)]
+    # the chosen value lies where the lag-1 autocorrelation falls through zero
+    assert cands[below[-1]] >= 0.0 >= cands[above[0]] or chosen in (qs[0], qs[-1])
+    # the same value given explicitly reproduces the run
+    fixed = ce.ForceTracker.from_estimator(est).run(recording, Q, process_noise=chosen)
     np.testing.assert_allclose(fixed.mean, auto.mean, atol=1e-12)
-    assert fixed.metadata["log_likelihood"] == pytest.approx(cands[best], rel=1e-9)
     rec = _write(tmp_path / "take.npz", recording.times, recording.positions)
-    code = main(["track", rec, "--alpha", "0.3,0.9", "--beta", "-0.01,0", "--process-noise",
-                 "auto", "--out", str(tmp_path / "t.npz")])  # fmt: skip
-    assert code == 0 and "(auto: most likely" in capsys.readouterr().out
+    code = main(["track", rec, "--alpha", "0.3,0.9", "--beta", "-0.01,0", "--out",
+                 str(tmp_path / "t.npz")])  # fmt: skip
+    assert code == 0 and "(auto: the innovations white" in capsys.readouterr().out  # the default
+
+
+def test_auto_process_noise_follows_a_sliding_contact_better_than_the_fixed_default():
+    """A contact sliding 0.2 S -> 0.9 S and back in 4 s at 30 Hz: the fixed default lags, the
+    innovations' likelihood would pick a filter that barely moves (1.7x the per-frame error on
+    such recordings); the whitened choice tracks below the per-frame error."""
+    from ctcr_est.metrics import profile_error
+
+    robot = ce.load_robot("paper_2tube")
+    q = robot.default_configuration()
+    traj, truth = simulate_recording(robot, q, 4.0, 30.0, seed=10, ghost_rate=0.0, solve_every=0.1)
+    est = ce.Estimator.pretrained("paper_2tube", mode="ddca")
+    keep = traj.times >= 1.0
+    auto = ce.ForceTracker.from_estimator(est).run(traj, q, process_noise="auto")
+    fixed = ce.ForceTracker.from_estimator(est).run(traj, q)
+    has = keep & ~auto.missing
+    e_raw = profile_error(auto.raw[has], truth.f_body[has]).mean()
+    e_auto = profile_error(auto.mean[keep], truth.f_body[keep]).mean()
+    e_fixed = profile_error(fixed.mean[keep], truth.f_body[keep]).mean()
+    assert e_auto < 0.9 * e_raw and e_auto < e_fixed
+
+
+def test_innovation_whiteness_and_its_zero_crossing():
+    from ctcr_est.tracker.force_tracker import _zero_crossing, innovation_whiteness
+
+    rng = np.random.default_rng(0)
+    t = np.arange(400) / 30.0
+    white = rng.normal(size=(400, 100))
+    lagging = np.cumsum(rng.normal(size=(400, 100)), axis=0)  # keeps its sign: a lagging filter
+    jittery = np.diff(rng.normal(size=(401, 100)), axis=0)  # follows the noise
+    assert abs(innovation_whiteness(list(zip(t, white)))) < 0.05
+    assert innovation_whiteness(list(zip(t, lagging))) > 0.8
+    assert innovation_whiteness(list(zip(t, jittery))) < -0.4
+    assert np.isnan(innovation_whiteness([]))
+    assert _zero_crossing([0.1, 1.0, 10.0], [0.4, 0.2, -0.2]) == pytest.approx(10**0.5)
+    assert _zero_crossing([0.1, 1.0], [0.5, 0.1]) == 1.0  # still lagging: the largest
+    assert _zero_crossing([0.1, 1.0], [-0.1, -0.3]) == 0.1
 
 
 def test_frames_estimated_on_workers_are_identical_and_resume(recording, tmp_path):

@@ -22,7 +22,7 @@ from .geometry import (
 )
 from .motive import read_motive_csv
 from .natnet import NatNetFrame, NatNetSource, StreamTimeoutError, parse_frame_packet
-from .qlog import QLog, read_q_log
+from .qlog import FollowedQLog, QLog, read_q_log
 from .readers import MARKER_SUFFIXES, read_markers
 from .simulate import (
     RotationSweep,
@@ -46,6 +46,7 @@ __all__ = [
     "NatNetSource",
     "order_along_backbone",
     "parse_frame_packet",
+    "FollowedQLog",
     "QLog",
     "read_c3d",
     "read_markers",

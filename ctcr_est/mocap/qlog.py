@@ -15,9 +15,10 @@ from pathlib import Path
 
 import numpy as np
 
+from ..configuration import Configuration
 from ..errors import DataFileError, MeasurementError
 
-__all__ = ["QLog", "read_q_log"]
+__all__ = ["FollowedQLog", "QLog", "read_q_log"]
 
 
 @dataclass(frozen=True)
@@ -119,3 +120,110 @@ def read_q_log(path: str | os.PathLike[str], n_tubes: int | None = None) -> QLog
         i = int(np.flatnonzero(np.diff(t) <= 0)[0]) + 3
         raise DataFileError(f"{p}: line {i}: times must be strictly increasing")
     return QLog(t, data[:, 1:], source=str(p))
+
+
+class FollowedQLog:
+    """A q log that another program is still writing (a live stream): :meth:`configuration`
+    reads the rows appended since the last call when a frame is newer than the last row.
+
+    The log's times must be on the stream's clock (the frames' ``time_s``). A frame up to
+    ``max_extrapolation_s`` past the last row gets the last row's configuration; one farther
+    past it (the log is behind) or before the first row gets None.
+
+    Raises
+    ------
+    DataFileError
+        At construction: the file is missing, its header is malformed or has another number
+        of tubes; later: an appended row is malformed or goes back in time.
+    """
+
+    def __init__(self, path: str | os.PathLike[str], n_tubes: int | None = None,
+                 max_extrapolation_s: float = 0.5) -> None:  # fmt: skip
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise DataFileError(f"q log {str(self.path)!r} does not exist")
+        self.max_extrapolation_s = float(max_extrapolation_s)
+        self._n_tubes = n_tubes
+        self._offset = 0
+        self._line = 0
+        self._ncol: int | None = None
+        self._times: list[float] = []
+        self._rows: list[list[float]] = []
+        self._array: tuple[np.ndarray, np.ndarray] | None = None
+        self._read_new()
+        if self._ncol is None:
+            raise DataFileError(f"{self.path}: empty q log (no header yet)")
+
+    @property
+    def rows(self) -> int:
+        """Rows read so far."""
+        return len(self._times)
+
+    def _read_new(self) -> None:
+        """Parse the complete lines appended since the last read (a partial last line waits)."""
+        with self.path.open("rb") as fh:
+            fh.seek(self._offset)
+            chunk = fh.read()
+        end = chunk.rfind(b"\n")
+        if end < 0:
+            return
+        self._offset += end + 1
+        for raw in chunk[: end + 1].decode("utf-8", errors="replace").splitlines():
+            self._line += 1
+            row = [c.strip() for c in raw.split(",")]
+            if not any(row):
+                continue
+            if self._ncol is None:
+                self._header(row)
+                continue
+            self._append(row)
+
+    def _header(self, row: list[str]) -> None:
+        ncol = len(row)
+        if ncol < 3 or ncol % 2 == 0 or row[0].lower() not in ("time", "t", "time_s", "time (s)"):
+            raise DataFileError(
+                f"{self.path}: line {self._line}: expected the header 'time, alpha_1..alpha_m, "
+                f"beta_1..beta_m', got {row}"
+            )
+        m = (ncol - 1) // 2
+        if self._n_tubes is not None and m != self._n_tubes:
+            raise DataFileError(
+                f"{self.path}: the q log has {m} tube(s) ({ncol} columns) but the robot has "
+                f"{self._n_tubes}"
+            )
+        self._ncol = ncol
+
+    def _append(self, row: list[str]) -> None:
+        where = f"{self.path}: line {self._line}"
+        if len(row) != self._ncol:
+            raise DataFileError(f"{where}: {len(row)} values, the header has {self._ncol}")
+        try:
+            values = [float(v) for v in row]
+        except ValueError as err:
+            raise DataFileError(f"{where}: not a number ({err})") from err
+        if not np.isfinite(values).all():
+            raise DataFileError(f"{where}: values must be finite")
+        if self._times and values[0] <= self._times[-1]:
+            raise DataFileError(f"{where}: times must be strictly increasing")
+        self._times.append(values[0])
+        self._rows.append(values[1:])
+
+    def configuration(self, time_s: float) -> Configuration | None:
+        """The configuration at ``time_s`` (s): interpolated as :meth:`QLog.at`, the last row
+        up to ``max_extrapolation_s`` past it, None when the log is behind or the frame is
+        before it."""
+        if not self._times or time_s > self._times[-1]:
+            self._read_new()
+        if not self._times:
+            return None
+        t0, t1 = self._times[0], self._times[-1]
+        if time_s < t0 - self.max_extrapolation_s or time_s > t1 + self.max_extrapolation_s:
+            return None
+        if self._array is None or self._array[0].size != len(self._times):
+            self._array = (np.asarray(self._times), np.asarray(self._rows))
+        times, rows = self._array
+        k = int(np.searchsorted(times, time_s))
+        lo, hi = max(k - 2, 0), min(k + 2, times.size)
+        log = QLog(times[lo:hi], rows[lo:hi], str(self.path))
+        vec = log.at(np.array([min(max(time_s, t0), t1)]))[0]
+        return Configuration.from_vector(vec)

@@ -70,6 +70,10 @@ class SlidingContact:
         Time of one there-and-back (s); None: the recording's duration.
     phase : float
         Phase offset in periods.
+    turn : float
+        Angle (rad) by which the load's direction turns in the body cross-section over the
+        recording, at a constant rate from ``amplitude`` (at ``t = 0``): ``pi / 2`` turns a d1
+        load towards d2; 0 (default) keeps it fixed.
     """
 
     amplitude: tuple[float, float] = (0.5, 0.0)
@@ -77,6 +81,7 @@ class SlidingContact:
     mu_range: tuple[float, float] = (0.2, 0.9)
     period_s: float | None = None
     phase: float = 0.0
+    turn: float = 0.0
 
     def __post_init__(self) -> None:
         amp = finite_vector("contact.amplitude", self.amplitude, 2, LoadError)
@@ -89,6 +94,7 @@ class SlidingContact:
         if self.period_s is not None:
             object.__setattr__(self, "period_s", positive_float("contact.period_s", self.period_s))
         object.__setattr__(self, "phase", finite_float("contact.phase", self.phase))
+        object.__setattr__(self, "turn", finite_float("contact.turn", self.turn))
 
     def mu(self, t: np.ndarray, S: float, duration_s: float) -> np.ndarray:
         """Peak location (m) at times ``t`` (s), shape like ``t``."""
@@ -96,6 +102,15 @@ class SlidingContact:
         lo, hi = self.mu_range
         w = 0.5 * (1.0 - np.cos(2.0 * np.pi * (np.asarray(t) / period + self.phase)))
         return S * (lo + (hi - lo) * w)
+
+    def amplitudes(self, t: np.ndarray, duration_s: float) -> np.ndarray:
+        """Body-frame amplitudes ``(ax, ay)`` (N/m) at times ``t (T,)`` (s), shape (T, 2):
+        ``amplitude`` turned by ``turn * t / duration_s``."""
+        t = np.asarray(t, dtype=float).reshape(-1)
+        angle = self.turn * t / duration_s if duration_s > 0 else np.zeros_like(t)
+        c, s = np.cos(angle), np.sin(angle)
+        ax, ay = self.amplitude
+        return np.stack([c * ax - s * ay, s * ax + c * ay], axis=1)
 
 
 @dataclass(frozen=True)
@@ -435,8 +450,9 @@ class _Setup:
         contact, extra = self.contact, self.extra
         mu = contact.mu(t, self.S, self.duration_s)
         params = np.empty((t.size, 1 + extra.n, 4))
-        params[:, 0] = [contact.amplitude[0], contact.amplitude[1], 0.0, contact.c]
+        params[:, 0, :2] = contact.amplitudes(t, self.duration_s)
         params[:, 0, 2] = mu
+        params[:, 0, 3] = contact.c
         if extra.n:
             params[:, 1:] = np.stack([extra.ax, extra.ay, extra.mu, extra.c], axis=1)
         return params
@@ -486,13 +502,14 @@ def _key_markers(
     contact, extra, q0 = setup.contact, setup.extra, setup.q0
     key_alpha = setup.alphas(key_times)
     key_mu = contact.mu(key_times, setup.S, setup.duration_s)
+    key_amp = contact.amplitudes(key_times, setup.duration_s)
     key_markers = np.empty((key_times.size, setup.s_mk.size, 3))
     kwargs: dict[str, Any] = {} if method is None else {"method": method}
     for j, tk in enumerate(key_times):
         qk = Configuration(alpha=tuple(key_alpha[j]), beta=q0.beta)
         loads = GaussianLoads(
-            ax=(contact.amplitude[0], *extra.ax),
-            ay=(contact.amplitude[1], *extra.ay),
+            ax=(float(key_amp[j, 0]), *extra.ax),
+            ay=(float(key_amp[j, 1]), *extra.ay),
             mu=(float(key_mu[j]), *extra.mu),
             c=(contact.c, *extra.c),
         )
@@ -552,6 +569,7 @@ def _meta(
             "mu_range": list(contact.mu_range),
             "period_s": contact.period_s if contact.period_s is not None else duration_s,
             "phase": contact.phase,
+            "turn": contact.turn,
         },
         "second_force": setup.extra.to_dict() if setup.extra.n else None,
         "rotation_sweep": None

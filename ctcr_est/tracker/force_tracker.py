@@ -213,7 +213,8 @@ class ForceTracker:
         self.counts = {"frames": 0, "missing": 0, "gated": 0, "forced": 0, "rejected": 0}
         self._log_likelihood = 0.0
         self.timing = {"estimator_s": 0.0, "filter_s": 0.0}
-        self._history: list[tuple[float, np.ndarray, np.ndarray, FrameFlags]] = []
+        self._history: list[tuple[float, np.ndarray, np.ndarray, FrameFlags, np.ndarray]] = []
+        self._innovations: list[tuple[float, np.ndarray]] | None = None  # while tuning
 
     @property
     def mean(self) -> np.ndarray:
@@ -289,6 +290,8 @@ class ForceTracker:
             logger.info("frame at %.6f s has no estimate: %s", time_s, flags.reason)
             self.timing["filter_s"] += time.perf_counter() - t0
             return flags
+        if self._innovations is not None:
+            self._innovations.append((time_s, z - f.mean()))  # against the predicted profile
         try:
             state, d2 = f.innovation(z, R)
         except (np.linalg.LinAlgError, CtcrError) as err:
@@ -298,8 +301,7 @@ class ForceTracker:
             self.timing["filter_s"] += time.perf_counter() - t0
             return dataclasses.replace(flags, missing=True, reason=reason)
         forced = False
-        # the innovation log-likelihood (gated frames included: a process noise too small to
-        # follow the load makes them many): what process_noise="auto" maximises
+        # the innovation log-likelihood (gated frames included), reported in the metadata
         self._log_likelihood -= 0.5 * (d2 + f.log_det(state))
         if d2 > self._threshold:
             if self._gated_run < self.options.max_gated_run:
@@ -360,7 +362,7 @@ class ForceTracker:
         flags = self._advance(t, markers, qc)
         out = StepResult(self.mean, self.std, flags)
         if self.keep_history:
-            self._history.append((t, out.mean, out.std, flags))
+            self._history.append((t, out.mean, out.std, flags, qc.as_vector()))
         return out
 
     def stream(self, source: MarkerSource, q: Configuration | Any) -> Iterator[StepResult]:
@@ -379,13 +381,21 @@ class ForceTracker:
         if not self.keep_history:
             raise ConfigurationError("history() needs ForceTracker(..., keep_history=True)")
         h = self._history
-        raw = np.full((len(h), N_PROFILE, 2), np.nan)
-        for i, (_, _, _, fl) in enumerate(h):
+        n = len(h)
+        raw = np.full((n, N_PROFILE, 2), np.nan)
+        for i, (_, _, _, fl, _) in enumerate(h):
             if fl.estimate is not None and not fl.missing:
                 raw[i] = fl.estimate.f_body
+        mean = np.array([e[1] for e in h]).reshape(n, N_PROFILE, 2)
+        qs = np.array([e[4] for e in h]) if n else None
+        world = None
+        if qs is not None:
+            configs: dict[bytes, Configuration] = {}  # one object per distinct q: one call each
+            per_frame = [configs.setdefault(v.tobytes(), Configuration.from_vector(v)) for v in qs]
+            world = self._world_frames(per_frame.__getitem__, n)
         return TrackedProfile(
             times=np.array([e[0] for e in h]),
-            mean=np.array([e[1] for e in h]).reshape(len(h), N_PROFILE, 2),
+            mean=mean,
             std=np.array([e[2] for e in h]).reshape(len(h), N_PROFILE, 2),
             gated=np.array([e[3].gated for e in h], dtype=bool),
             missing=np.array([e[3].missing for e in h], dtype=bool),
@@ -393,6 +403,8 @@ class ForceTracker:
             latency_s=np.array([e[3].latency_s for e in h]),
             mahalanobis_sq=np.array([e[3].mahalanobis_sq for e in h]),
             metadata=self._metadata(),
+            **_in_world(mean, world),
+            q=qs,
         )
 
     # ------------------------------------------------------------------ offline
@@ -421,9 +433,12 @@ class ForceTracker:
         process_noise : float or "auto", optional
             The process noise for this run (default the options'). ``"auto"`` chooses it from
             the recording: every frame is estimated once, the filter is run for each of
-            :data:`PROCESS_NOISE_GRID` times the options' value, and the one whose innovations
-            are most likely (the sum over frames of ``-1/2 (d^2 + log det S)``) is kept; the
-            metadata lists the candidates' log-likelihoods. The tracker keeps the chosen value.
+            :data:`PROCESS_NOISE_GRID` times the options' value, and the value at which the
+            innovations become white is kept (:func:`innovation_whiteness`: their lag-1
+            autocorrelation crosses zero); the metadata lists each candidate's autocorrelation.
+            The tracker keeps the chosen value. (Not the innovations' likelihood: the learned
+            estimators' errors persist from frame to frame, which makes the likelihood favour
+            a filter that barely moves; see ``docs/benchmarks.md``.)
         estimates : sequence of ForceEstimate or str, length T, optional
             The frames' estimates made elsewhere (``ctcr_est.frames.estimate_frames``: in
             parallel, resumable); a string is a frame without one (its reason). The estimator
@@ -576,23 +591,26 @@ class ForceTracker:
         return _FilterPass(mean, std, raw, gated, missing, latency, d2, snaps, reasons)
 
     def _tune_process_noise(self, times: np.ndarray, cached: list[Any]) -> dict[str, float]:
-        """Filter the cached estimates with each candidate process noise; keep the most likely
-        one in the filter. Returns ``{candidate: log-likelihood}``."""
+        """Filter the cached estimates with each candidate process noise and keep, in the
+        filter, the one whose innovations are white (:func:`innovation_whiteness` crosses
+        zero; log-interpolated between the candidates that bracket it). Returns
+        ``{candidate: lag-1 autocorrelation of the innovations}``."""
         base = self.options.process_noise
         scores: dict[str, float] = {}
-        best = (-math.inf, base)
-        for factor in PROCESS_NOISE_GRID:
-            qv = base * factor
+        candidates = [base * factor for factor in PROCESS_NOISE_GRID]
+        rho = []
+        for qv in candidates:
             self._filter.q = qv
             self.reset()
+            self._innovations = []
             for i, c in enumerate(cached):
                 self._advance(float(times[i]), None, None, c)
-            ll = self._log_likelihood
-            scores[f"{qv:.6g}"] = ll
-            if ll > best[0]:
-                best = (ll, qv)
-        self._filter.q = best[1]
-        logger.info("process noise %.3g (N/m)^2/s chosen from %d candidates", best[1], len(scores))
+            rho.append(innovation_whiteness(self._innovations, burn_in_s=1.0))
+            scores[f"{qv:.6g}"] = rho[-1]
+        self._innovations = None
+        chosen = _zero_crossing(candidates, rho)
+        self._filter.q = chosen
+        logger.info("process noise %.3g (N/m)^2/s chosen from %d candidates", chosen, len(scores))
         return scores
 
     def _world_frames(self, q_at: Callable[[int], Configuration], n: int) -> Any:
@@ -664,6 +682,47 @@ class ForceTracker:
             **{f"n_{k}": v for k, v in self.counts.items()},
             **self.timing,
         }
+
+
+def innovation_whiteness(
+    innovations: Sequence[tuple[float, np.ndarray]], burn_in_s: float = 1.0
+) -> float:
+    """Lag-1 autocorrelation of a filter's innovations: ``sum_k nu_k . nu_(k-1) / sum_k
+    nu_k . nu_k`` over consecutive measured frames after the first ``burn_in_s`` seconds.
+
+    ``innovations`` are ``(time_s, nu (100,))``, ``nu = z - predicted profile`` (N/m). The
+    innovations of a filter whose process noise fits the data are white (Mehra 1970): with too
+    little process noise the filter lags a moving load and its innovations keep their sign from
+    frame to frame (positive correlation); with too much it follows the measurement noise
+    (negative correlation). NaN when fewer than two pairs remain.
+    """
+    if not innovations:
+        return math.nan
+    start = innovations[0][0] + burn_in_s
+    kept = [nu for t, nu in innovations if t >= start]
+    if len(kept) < 3:
+        kept = [nu for _, nu in innovations]
+    if len(kept) < 3:
+        return math.nan
+    nu = np.asarray(kept)
+    den = float(np.einsum("ij,ij->", nu[1:], nu[1:]))
+    return float(np.einsum("ij,ij->", nu[1:], nu[:-1]) / den) if den > 0 else math.nan
+
+
+def _zero_crossing(candidates: list[float], rho: list[float]) -> float:
+    """The process noise where the whiteness ``rho`` (one per increasing candidate) first
+    falls through zero, log-interpolated; the largest candidate when it never does (still
+    lagging), the smallest when it starts at or below zero."""
+    pairs = [(q, r) for q, r in zip(candidates, rho, strict=True) if math.isfinite(r)]
+    if not pairs:
+        return candidates[len(candidates) // 2]
+    if pairs[0][1] <= 0.0:
+        return pairs[0][0]
+    for (q0, r0), (q1, r1) in zip(pairs, pairs[1:]):
+        if r0 > 0.0 >= r1:
+            w = r0 / (r0 - r1)
+            return float(math.exp((1.0 - w) * math.log(q0) + w * math.log(q1)))
+    return pairs[-1][0]
 
 
 def _in_world(mean: np.ndarray, world: Any) -> dict[str, Any]:
