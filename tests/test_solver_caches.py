@@ -49,7 +49,7 @@ def test_lru_cache_rejects_a_bad_size(maxsize) -> None:
 
 def test_the_caches_are_bounded_by_the_documented_sizes() -> None:
     assert MODEL_CACHE.maxsize == solvers.collocation.MODEL_CACHE_SIZE == 64
-    assert PROBLEM_CACHE.maxsize == solvers.inverse.PROBLEM_CACHE_SIZE == 64
+    assert PROBLEM_CACHE.maxsize == solvers.inverse.PROBLEM_CACHE_SIZE == 128
     assert RESPONSE_CACHE.maxsize == solvers.inverse.RESPONSE_CACHE_SIZE == 256
 
 

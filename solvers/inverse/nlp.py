@@ -36,9 +36,12 @@ __all__ = ["PROBLEM_CACHE", "PROBLEM_CACHE_SIZE", "InverseProblem", "IpoptResult
 
 log = logging.getLogger(__name__)
 
-PROBLEM_CACHE_SIZE = 64
-"""Most NLPs kept (each a few MB: the symbolic problem, up to two Ipopt instances and the Laplace
-Jacobian); one per topology, mesh, N and marker-interval assignment in use."""
+PROBLEM_CACHE_SIZE = 128
+"""Most NLPs kept; one per topology, mesh, N and marker-interval assignment in use. Each takes
+about 12 MB (the symbolic problem, up to two Ipopt instances and the Laplace Jacobian; measured
+on the paper robot), so a full cache holds about 1.5 GB: lower ``PROBLEM_CACHE.maxsize`` to
+trade memory for rebuilds (0.2-0.4 s each). 128 holds every NLP that 300 samples of one N of
+the robot's whole workspace need (about 95); with 64, the workspace benchmark rebuilt 74."""
 
 # the blocks of the NLP parameter vector, in order (see InverseProblem.pack)
 _P_BLOCKS = ("alpha", "beta", "seg_len", "c_fixed", "tip_force", "tip_moment", "markers", "mask",
