@@ -82,6 +82,10 @@ LOCAL_CLUSTER_CONFIG: dict[str, Any] = {
     # the statistical profiler samples every worker thread every 10 ms (for a dashboard the
     # local cluster does not serve)
     "distributed.worker.profile.enabled": False,
+    # every process checks its event loop every 20 ms and its memory every 100 ms: wake-ups
+    # that take the GIL from the estimating thread
+    "distributed.admin.tick.interval": "1s",
+    "distributed.worker.memory.monitor-interval": "1s",
 }
 """Dask settings of the ``LocalCluster`` that :func:`dask_client` starts (one BLAS thread per
 worker, glibc's own trimming, no statistical profiler)."""

@@ -393,6 +393,10 @@ def _live_stream(args: argparse.Namespace, source: Any, live: _LiveSetup, rec: A
         if not state.arrivals:
             raise
         stopped = f"stream stopped ({err})"
+    except ce.DataFileError as err:  # a row the q log's writer appended is malformed
+        if live.q_log is None or not state.latency:
+            raise
+        stopped = f"q log unreadable ({err})"
     finally:
         try:
             state.flush()  # a stream shorter than the registration buffer

@@ -237,3 +237,29 @@ def test_followed_q_log_reads_appended_rows(tmp_path):
         log.configuration(2.0)
     with pytest.raises(ce.DataFileError, match="2 tube"):
         ce.mocap.FollowedQLog(path, 3)
+
+
+def test_a_q_log_that_turns_unreadable_stops_the_stream_and_keeps_what_was_tracked(
+    tmp_path, capsys, monkeypatch
+):
+    traj, _ = simulate_recording(ROBOT, Q, 1.0, 30.0, solve_every=0.25, seed=6, ghost_rate=0.0)
+    log = tmp_path / "q.csv"
+    log.write_text("time,alpha_1,alpha_2,beta_1,beta_2\n0,0.3,0.9,-0.01,0\n0.1,0.3,0.9,-0.01,0\n")
+
+    class Appending(FakeStream):
+        """After 20 frames the controller appends a broken row."""
+
+        def __iter__(self):
+            for i, frame in enumerate(FakeStream.__iter__(self)):
+                if i == 20:
+                    with log.open("a") as fh:
+                        fh.write("0.7,0.3,oops,-0.01,0\n")
+                yield frame
+
+    monkeypatch.setattr(ce.mocap, "NatNetSource", type("S", (Appending,), {"traj": traj}))
+    out = tmp_path / "live.npz"
+    assert main(["--quiet", "track", "--natnet", "127.0.0.1", "--q-log", str(log),
+                 "--out", str(out)]) == 0  # fmt: skip
+    text = capsys.readouterr().out
+    assert "q log unreadable" in text and "line 4: not a number" in text
+    assert 10 <= len(ce.TrackedProfile.load(out)) <= 20
