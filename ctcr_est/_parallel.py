@@ -73,7 +73,8 @@ def process_pool(
 LOCAL_CLUSTER_CONFIG: dict[str, Any] = {
     # Dask's default environment for worker processes also sets MALLOC_TRIM_THRESHOLD_=65536,
     # which makes glibc hand freed memory back to the system at once: the solvers' many small
-    # allocations then cost about 15 % more CPU time per frame. The BLAS limits are kept.
+    # allocations then cost more CPU time per frame (docs/benchmarks.md, "Per-frame estimates
+    # in parallel"). The BLAS limits are kept.
     "distributed.nanny.pre-spawn-environ": {
         "OMP_NUM_THREADS": 1,
         "MKL_NUM_THREADS": 1,
