@@ -32,3 +32,22 @@ def test_modes_benchmark_reports_efficiency_coverage_and_model_selection(tmp_pat
     import numpy as np
 
     np.testing.assert_allclose(np.linalg.norm(dist, axis=2), 5e-4, rtol=1e-9)
+
+
+def test_compare_modes_finds_changed_accuracy_and_reports_latency_ratios(tmp_path, capsys):
+    sys.path.insert(0, str(BENCH))
+    try:
+        import compare_modes
+    finally:
+        sys.path.remove(str(BENCH))
+    head = "## d1, N = 1\nmode  n  a  b  c  d  e  f  g  h  latency median (ms)  p95 (ms)  x\n"
+    row = "hybrid  70  {err}  0.1  0.1  0.01  0.01  0.6  11  0.16  {lat}  {p95}  78 %\n"
+    old, new = tmp_path / "old.txt", tmp_path / "new.txt"
+    old.write_text(head + row.format(err="0.0466", lat="20.0", p95="40.0"))
+    new.write_text(head + row.format(err="0.0466", lat="25.0", p95="40.0"))
+    assert compare_modes.main([str(old), str(new)]) == 0
+    text = capsys.readouterr().out
+    assert "(1.25x)" in text and "0 with other columns differing" in text
+    new.write_text(head + row.format(err="0.0467", lat="20.0", p95="40.0"))
+    compare_modes.main([str(old), str(new)])
+    assert "1 with other columns differing" in capsys.readouterr().out
