@@ -93,9 +93,9 @@ def add_track(sub: Any) -> None:
     p.add_argument(
         "--process-noise",
         default=None,
-        help="(N/m)^2/s (random walk), or 'auto' (the default for a recording): chosen from the "
-        "recording so that the filter's innovations are white; a live stream takes a number "
-        "(default 0.01)",
+        help="(N/m)^2/s (random walk), fixed; or 'auto' (the default): chosen so that the "
+        "filter's innovations are white, from the whole recording, or adapted frame by frame on "
+        "a live stream (from 0.01)",
     )
     p.add_argument("--rerun", metavar="OUT.rrd", help="write a rerun recording")
     p.add_argument(
@@ -494,6 +494,8 @@ def _live_rows(
                          " (packet received -> tracked estimate)" if lat.size else
                          "none measured (every frame was buffered for the registration)"),
         ("frames/s", f"{rate:.0f} received and tracked (first to last frame)"),
+        ("process noise", f"{tracked.metadata['process_noise']:.3g} (N/m)^2/s"
+                          + (" (adapted online)" if args.process_noise in (None, "auto") else "")),
         *([("registration", f"{run.registered} ({REGISTER_FRAMES} frames buffered, tracked "
                              "after it, not in the latency)")] if run.registered else []),
         *([("configuration", f"{args.q_log} followed"
@@ -503,12 +505,11 @@ def _live_rows(
     ]  # fmt: skip
 
 
-def _live_noise(text: str | None) -> dict[str, float]:
-    """``--process-noise`` for a live stream: a number (``auto`` needs the whole recording)."""
-    if text is None:
-        return {}
-    if text == "auto":
-        raise ConfigurationError("--process-noise auto needs a recording; give a number live")
+def _live_noise(text: str | None) -> dict[str, Any]:
+    """``--process-noise`` for a live stream: ``auto`` (the default) adapts it frame by frame
+    from the options' value; a number keeps it fixed."""
+    if text is None or text == "auto":
+        return {"adapt_process_noise": True}
     return {"process_noise": parse_floats(text, "--process-noise")[0]}
 
 

@@ -180,8 +180,14 @@ def test_live_register_model_buffers_then_matches_registered_markers(tmp_path, c
     assert main([*args, "--register", "model", "--out", str(tmp_path / "reg.npz")]) == 0
     text = capsys.readouterr().out
     assert "registration" in text and "30 frames buffered" in text and "RMS" in text
+    assert "(adapted online)" in text  # the live default --process-noise auto
     stream_of(monkeypatch, traj)
     assert main([*args, "--out", str(tmp_path / "base.npz")]) == 0
+    assert "(adapted online)" in capsys.readouterr().out
+    stream_of(monkeypatch, traj)
+    assert main([*args, "--process-noise", "0.02", "--out", str(tmp_path / "fixed.npz")]) == 0
+    text = capsys.readouterr().out
+    assert "0.02 (N/m)^2/s" in text and "adapted" not in text
     registered = ce.TrackedProfile.load(tmp_path / "reg.npz")
     base = ce.TrackedProfile.load(tmp_path / "base.npz")
     assert len(registered) == len(base) == len(traj)  # the buffered frames are tracked too

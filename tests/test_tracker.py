@@ -408,3 +408,43 @@ def test_save_load_round_trip(tmp_path) -> None:
     assert back.smoothed and back.metadata["n_missing"] == 1
     with pytest.raises(ce.DataFileError):
         TrackedProfile.load(tmp_path / "nope.npz")
+
+
+def test_whitening_adapter_raises_a_lagging_process_noise_and_lowers_a_jittery_one():
+    from ctcr_est.tracker import PROCESS_NOISE_GRID, WhiteningAdapter
+
+    opts = TrackerOptions(process_noise=0.01)
+    rng = np.random.default_rng(3)
+    t = np.arange(300) / 30.0
+    for innovations, up in ((np.cumsum(rng.normal(size=(300, 100)), axis=0), True),
+                            (np.diff(rng.normal(size=(301, 100)), axis=0), False)):  # fmt: skip
+        adapter, q = WhiteningAdapter(opts), 0.01
+        for ti, nu in zip(t, innovations):
+            q = adapter.update(float(ti), nu, q)
+        assert (q > 0.05) if up else (q < 0.002)
+        assert 0.01 * PROCESS_NOISE_GRID[0] <= q <= 0.01 * PROCESS_NOISE_GRID[-1]
+    with pytest.raises(ce.ConfigurationError, match="adapt_process_noise"):
+        TrackerOptions(adapt_process_noise=1)
+
+
+def test_live_adaptation_follows_a_sliding_contact_better_than_the_fixed_default():
+    """A contact sliding 0.2 S -> 0.9 S and back every 5 s, 20 s at 30 Hz, frame by frame as a
+    live stream: the fixed default lags; the adapted process noise rises and tracks closer."""
+    from ctcr_est.mocap.simulate import SlidingContact, simulate_recording
+
+    robot = ce.load_robot("paper_2tube")
+    q = robot.default_configuration()
+    traj, truth = simulate_recording(robot, q, 20.0, 30.0, contact=SlidingContact(period_s=5.0),
+                                     seed=10, ghost_rate=0.0, solve_every=0.1)  # fmt: skip
+    est = ce.Estimator.pretrained("paper_2tube", mode="ddca")
+    keep = traj.times >= 5.0
+    errors = {}
+    for adapt in (False, True):
+        tracker = ce.ForceTracker(est, TrackerOptions(adapt_process_noise=adapt),
+                                  keep_history=True)  # fmt: skip
+        for i in range(len(traj)):
+            tracker.step(float(traj.times[i]), traj.positions[i], q)
+        errors[adapt] = profile_error(tracker.history().mean[keep], truth.f_body[keep]).mean()
+        if adapt:
+            assert tracker.history().metadata["process_noise"] > 0.05
+    assert errors[True] < 0.9 * errors[False]

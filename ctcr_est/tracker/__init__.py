@@ -18,13 +18,20 @@ Modules, by job:
     the results: :class:`FrameFlags`, :class:`StepResult`, :class:`TrackedProfile` and its file;
 :mod:`~ctcr_est.tracker.force_tracker`
     :class:`ForceTracker` (gating, missing frames, ``step``/``stream``/``run``,
-    ``process_noise="auto"``, ``check_recording``) and the :class:`ProfileEstimator` protocol.
+    ``process_noise="auto"`` by :func:`innovation_whiteness`, the online
+    :class:`WhiteningAdapter`, ``check_recording``) and the :class:`ProfileEstimator` protocol.
 """
 
 from __future__ import annotations
 
 from ..estimate import N_PROFILE
-from .force_tracker import CovarianceSource, ForceTracker, ProfileEstimator
+from .force_tracker import (
+    CovarianceSource,
+    ForceTracker,
+    ProfileEstimator,
+    WhiteningAdapter,
+    innovation_whiteness,
+)
 from .kalman import PROFILE_DIM
 from .options import PROCESS_NOISE_GRID, TrackerOptions
 from .tracked import FrameFlags, StepResult, TrackedProfile
@@ -44,4 +51,6 @@ __all__ = [
     "StepResult",
     "TrackedProfile",
     "TrackerOptions",
+    "WhiteningAdapter",
+    "innovation_whiteness",
 ]

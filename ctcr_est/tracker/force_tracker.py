@@ -47,7 +47,13 @@ from .kalman import (
 from .options import PROCESS_NOISE_GRID, TrackerOptions
 from .tracked import FrameFlags, StepResult, TrackedProfile
 
-__all__ = ["CovarianceSource", "ForceTracker", "ProfileEstimator"]
+__all__ = [
+    "CovarianceSource",
+    "ForceTracker",
+    "ProfileEstimator",
+    "WhiteningAdapter",
+    "innovation_whiteness",
+]
 
 logger = logging.getLogger(__name__)
 
@@ -215,6 +221,8 @@ class ForceTracker:
         self.timing = {"estimator_s": 0.0, "filter_s": 0.0}
         self._history: list[tuple[float, np.ndarray, np.ndarray, FrameFlags, np.ndarray]] = []
         self._innovations: list[tuple[float, np.ndarray]] | None = None  # while tuning
+        # the adapted process noise (the filter's q) is kept; the adapter's statistics restart
+        self._adapter = WhiteningAdapter(self.options) if self.options.adapt_process_noise else None
 
     @property
     def mean(self) -> np.ndarray:
@@ -274,9 +282,12 @@ class ForceTracker:
             return None, None, FrameFlags(missing=True, reason=str(err), latency_s=latency)
         return z, R, FrameFlags(latency_s=latency, estimate=est)
 
-    def _advance(self, time_s: float, markers: Any, q: Any, cached: Any = None) -> FrameFlags:
+    def _advance(self, time_s: float, markers: Any, q: Any, cached: Any = None,
+                 adapt: bool = False) -> FrameFlags:  # fmt: skip
         """One frame: predict to ``time_s``, estimate (or take ``cached = (z, R, flags)``),
-        gate, update; adds the frame's innovation log-likelihood to ``self._log_likelihood``."""
+        gate, update; adds the frame's innovation log-likelihood to ``self._log_likelihood``.
+        With ``adapt`` (a live frame, ``TrackerOptions.adapt_process_noise``) the innovation
+        also moves the process noise (:class:`WhiteningAdapter`)."""
         self.counts["frames"] += 1
         z, R, flags = self._estimate(markers, q) if cached is None else cached
         self.timing["estimator_s"] += flags.latency_s
@@ -292,6 +303,8 @@ class ForceTracker:
             return flags
         if self._innovations is not None:
             self._innovations.append((time_s, z - f.mean()))  # against the predicted profile
+        elif adapt and self._adapter is not None:
+            f.q = self._adapter.update(time_s, z - f.mean(), f.q)
         try:
             state, d2 = f.innovation(z, R)
         except (np.linalg.LinAlgError, CtcrError) as err:
@@ -359,7 +372,7 @@ class ForceTracker:
             logger.info("frame rejected: %s", err)
             flags = FrameFlags(missing=True, reason=f"rejected: {err}")
             return StepResult(self.mean, self.std, flags)
-        flags = self._advance(t, markers, qc)
+        flags = self._advance(t, markers, qc, adapt=True)
         out = StepResult(self.mean, self.std, flags)
         if self.keep_history:
             self._history.append((t, out.mean, out.std, flags, qc.as_vector()))
@@ -679,6 +692,7 @@ class ForceTracker:
             "estimator_mode": str(getattr(est, "mode", "")),
             "estimator_label": str(getattr(est, "label", "")),
             "gate_threshold": self._threshold if math.isfinite(self._threshold) else None,
+            "process_noise": self._filter.q,
             **{f"n_{k}": v for k, v in self.counts.items()},
             **self.timing,
         }
@@ -707,6 +721,45 @@ def innovation_whiteness(
     nu = np.asarray(kept)
     den = float(np.einsum("ij,ij->", nu[1:], nu[1:]))
     return float(np.einsum("ij,ij->", nu[1:], nu[:-1]) / den) if den > 0 else math.nan
+
+
+class WhiteningAdapter:
+    """The process noise adapted frame by frame (``TrackerOptions.adapt_process_noise``, live
+    streams): the online counterpart of ``run(process_noise="auto")``.
+
+    The lag-1 autocorrelation of the innovations (:func:`innovation_whiteness`), exponentially
+    weighted over :attr:`WINDOW_S`, drives ``log q``: ``d log q / dt = RATE * rho`` after a
+    :attr:`BURN_IN_S` of frames, within :data:`PROCESS_NOISE_GRID` times the options' value. A
+    lagging filter (positive correlation) raises ``q``, one that follows the noise lowers it.
+    """
+
+    WINDOW_S = 1.0
+    RATE = 1.0
+    BURN_IN_S = 1.0
+
+    def __init__(self, options: TrackerOptions) -> None:
+        base = options.process_noise
+        self.lo, self.hi = base * PROCESS_NOISE_GRID[0], base * PROCESS_NOISE_GRID[-1]
+        self.start: float | None = None
+        self.last: tuple[float, np.ndarray] | None = None
+        self.c0 = self.c1 = 0.0
+
+    def update(self, time_s: float, nu: np.ndarray, q: float) -> float:
+        """Take the innovation ``nu (100,)`` (N/m) of the frame at ``time_s`` (s); returns the
+        process noise for the next frame."""
+        if self.start is None:
+            self.start = time_s
+        if self.last is not None:
+            t0, nu0 = self.last
+            dt = max(time_s - t0, 0.0)
+            decay = math.exp(-dt / self.WINDOW_S)
+            self.c1 = decay * self.c1 + float(nu @ nu0)
+            self.c0 = decay * self.c0 + float(nu @ nu)
+            if time_s - self.start >= self.BURN_IN_S and self.c0 > 0.0:
+                q = q * math.exp(self.RATE * (self.c1 / self.c0) * dt)
+                q = min(max(q, self.lo), self.hi)
+        self.last = (time_s, nu)
+        return q
 
 
 def _zero_crossing(candidates: list[float], rho: list[float]) -> float:

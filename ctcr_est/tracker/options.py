@@ -54,6 +54,11 @@ class TrackerOptions:
         :meth:`ForceTracker.run` raises when more than this fraction of the frames gave no
         estimate (a marker layout, unit or frame the estimator cannot use), naming the most
         common reasons, instead of returning a profile that is mostly the prior. In [0, 1].
+    adapt_process_noise : bool
+        Live frames (:meth:`ForceTracker.step`, ``stream``) adapt the process noise, starting
+        from ``process_noise``, so that the filter's innovations stay white
+        (:class:`~ctcr_est.tracker.force_tracker.WhiteningAdapter`; offline, ``run`` chooses it
+        with ``process_noise="auto"`` instead). Default False.
     """
 
     model: str = "random_walk"
@@ -66,6 +71,7 @@ class TrackerOptions:
     structure: str = "auto"
     max_smoother_bytes: int = 1 << 30
     max_missing_fraction: float = 0.5
+    adapt_process_noise: bool = False
 
     def __post_init__(self) -> None:
         if self.model not in _MODELS:
@@ -96,6 +102,11 @@ class TrackerOptions:
         if isinstance(mf, bool) or not isinstance(mf, (int, float)) or not 0.0 <= mf <= 1.0:
             raise ConfigurationError(f"tracker max_missing_fraction must be in [0, 1], got {mf!r}")
         object.__setattr__(self, "max_missing_fraction", float(mf))
+        if not isinstance(self.adapt_process_noise, bool):
+            raise ConfigurationError(
+                "tracker adapt_process_noise must be true or false, got "
+                f"{self.adapt_process_noise!r}"
+            )
         for name in ("max_gated_run", "max_smoother_bytes"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
