@@ -201,6 +201,37 @@ def evaluate(
     }
 
 
+def evaluate_live(
+    estimator: Any, traj: ce.MarkerTrajectory, truth: SimulationTruth, options: TrackerOptions,
+    *, warmup_s: float = 1.0,
+) -> dict[str, Any]:  # fmt: skip
+    """Track ``traj`` frame by frame as a live stream (``ForceTracker.step``) with the process
+    noise adapted online (``options.adapt_process_noise``); the same figures as
+    :func:`evaluate` (no smoother: a live stream has none)."""
+    tracker = ForceTracker(
+        estimator, dataclasses.replace(options, adapt_process_noise=True), keep_history=True
+    )
+    t0 = time.perf_counter()
+    for i in range(len(traj)):
+        tracker.step(float(traj.times[i]), traj.positions[i], truth.q[i])
+    wall = time.perf_counter() - t0
+    out = tracker.history()
+    keep = traj.times >= traj.times[0] + warmup_s
+    has = keep & ~out.missing
+    e_raw = float(profile_error(out.raw[has], truth.f_body[has]).mean())
+    e_filt = float(profile_error(out.mean[keep], truth.f_body[keep]).mean())
+    meta = out.metadata
+    n = len(traj)
+    return {
+        "process_noise": float(meta["process_noise"]), "structure": meta["structure"],
+        "raw": e_raw, "tracked": e_filt, "smoothed": float("nan"),
+        "gated": int(out.gated.sum()), "missing": int(out.missing.sum()),
+        "est_plus_filter_fps": n / max(meta["estimator_s"] + meta["filter_s"], 1e-12),
+        "filter_fps": n / max(meta["filter_s"], 1e-12), "wall_fps": n / wall,
+        "stream_mem_start_kib": float("nan"), "stream_mem_end_kib": float("nan"),
+    }  # fmt: skip
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--duration", type=float, default=60.0, help="recording length (s)")
@@ -220,9 +251,14 @@ def main() -> None:
     parser.add_argument("--model", default="random_walk")
     parser.add_argument(
         "--process-noise", nargs="+", default=["0.01"],
-        help="values ((N/m)^2/s) or 'auto' (chosen from the recording by innovation likelihood)",
+        help="values ((N/m)^2/s), 'auto' (chosen from the recording: white innovations) or "
+        "'adapt' (frame by frame as a live stream, adapted online from 0.01)",
     )  # fmt: skip
     parser.add_argument("--process-length", type=float, default=0.0)
+    parser.add_argument(
+        "--period", type=float, default=None,
+        help="seconds of one there-and-back of the contact (default: the recording's length)",
+    )  # fmt: skip
     parser.add_argument(
         "--turn", type=float, default=0.0,
         help="degrees by which the contact's direction turns from d1 towards d2 over the recording",
@@ -238,7 +274,7 @@ def main() -> None:
         q,
         args.duration,
         args.rate,
-        contact=SlidingContact(turn=float(np.radians(args.turn))),
+        contact=SlidingContact(period_s=args.period, turn=float(np.radians(args.turn))),
         marker_noise=args.noise,
         dropout=args.dropout,
         ghost_rate=args.ghost_rate,
@@ -267,13 +303,17 @@ def main() -> None:
     )
     print("|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for qn in args.process_noise:
-        auto = qn == "auto"
+        auto, adapt = qn == "auto", qn == "adapt"
         opts = TrackerOptions(
-            model=args.model, process_noise=0.01 if auto else float(qn),
+            model=args.model, process_noise=0.01 if auto or adapt else float(qn),
             process_length=args.process_length,
         )  # fmt: skip
-        r = evaluate(est, traj, truth, opts, process_noise="auto" if auto else None)
-        label = f"auto -> {r['process_noise']:.3g}" if auto else f"{float(qn):g}"
+        if adapt:
+            r = evaluate_live(est, traj, truth, opts)
+            label = f"adapt (live) -> {r['process_noise']:.3g}"
+        else:
+            r = evaluate(est, traj, truth, opts, process_noise="auto" if auto else None)
+            label = f"auto -> {r['process_noise']:.3g}" if auto else f"{float(qn):g}"
         print(
             f"| {args.model} | {label} | {r['structure']} | {r['raw']:.4f} | {r['tracked']:.4f} | "
             f"{r['smoothed']:.4f} | {r['tracked'] / r['raw']:.2f} | {r['smoothed'] / r['raw']:.2f} "
