@@ -215,3 +215,20 @@ def test_gauss_newton_hessian_recovers_the_load_like_the_exact_one():
     assert get_problem(ROBOT, q, 1, s, opts)[0] is not get_problem(ROBOT, q, 1, s, NOISE_FREE)[0]
     assert gn.converged and gn.residual <= 1e-6
     np.testing.assert_allclose(gn.loads.to_vector(), exact.loads.to_vector(), rtol=1e-3, atol=1e-4)
+
+
+def test_a_failed_laplace_covariance_keeps_the_estimate_without_a_band(monkeypatch, caplog):
+    import logging
+
+    import solvers.inverse.solve as solve_mod
+
+    def singular(*args, **kwargs):
+        raise np.linalg.LinAlgError("Singular matrix")
+
+    q, loads, _, y = _case(1, 0)
+    monkeypatch.setattr(solve_mod, "laplace_covariance", singular)
+    with caplog.at_level(logging.WARNING, logger=solve_mod.log.name):
+        est = estimate_loads(ROBOT, q, y, 1, options=NOISE_FREE)
+    assert est.converged and est.residual <= 1e-6  # the fit itself is kept
+    assert est.f_body_std is None and est.resultant_cov is None
+    assert "Laplace covariance failed: Singular matrix" in caplog.text

@@ -107,18 +107,14 @@ def _solve_shard(start: int, stop: int) -> dict[str, Any]:
 def _versions() -> dict[str, str]:
     import platform
 
+    import casadi
     import scipy
 
     from .. import __version__
 
     out = {"ctcr_est": __version__, "numpy": np.__version__, "scipy": scipy.__version__}
     out["python"] = platform.python_version()
-    try:
-        import casadi
-
-        out["casadi"] = str(getattr(casadi, "__version__", "unknown"))
-    except ImportError:  # pragma: no cover
-        pass
+    out["casadi"] = str(getattr(casadi, "__version__", "unknown"))  # a hard dependency
     return out
 
 

@@ -327,7 +327,7 @@ def _make_estimate(prob: InverseProblem, robot: Robot, q: Configuration, best: I
             cov = cov_unsorted[np.ix_(perm, perm)]
             band = profile_band(loads, cov, s_grid, opts)
             res_cov = resultant_covariance(loads, cov, s_grid, R, opts)
-        except (RuntimeError, ValueError, np.linalg.LinAlgError) as err:  # pragma: no cover
+        except (RuntimeError, ValueError, np.linalg.LinAlgError) as err:
             log.warning("inverse: Laplace covariance failed: %s", err)
     # the NLP's objective is rho = (sigma / SIGMA_REF)^2 times the true one
     chi2 = 2.0 * best.objective / float(best.params[-1])  # includes the (small) penalty terms
