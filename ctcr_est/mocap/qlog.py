@@ -9,6 +9,7 @@ from pi to -pi interpolates through pi, not through 0), translations linearly.
 from __future__ import annotations
 
 import csv
+import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -90,36 +91,47 @@ def read_q_log(path: str | os.PathLike[str], n_tubes: int | None = None) -> QLog
         rows = [r for r in csv.reader(fh) if r and any(c.strip() for c in r)]
     if not rows:
         raise DataFileError(f"{p}: empty q log")
-    header = [c.strip().lower() for c in rows[0]]
-    ncol = len(header)
-    if ncol < 3 or ncol % 2 == 0 or header[0] not in ("time", "t", "time_s", "time (s)"):
-        raise DataFileError(
-            f"{p}: line 1: expected the header 'time, alpha_1..alpha_m, beta_1..beta_m', got "
-            f"{rows[0]}"
-        )
-    m = (ncol - 1) // 2
-    if n_tubes is not None and m != n_tubes:
-        raise DataFileError(
-            f"{p}: the q log has {m} tube(s) ({ncol} columns) but the robot has {n_tubes}"
-        )
+    ncol = _header_columns(rows[0], f"{p}: line 1", n_tubes, str(p))
     data = np.empty((len(rows) - 1, ncol))
     for i, row in enumerate(rows[1:], start=2):
-        if len(row) != ncol:
-            raise DataFileError(f"{p}: line {i}: {len(row)} values, the header has {ncol}")
-        try:
-            data[i - 2] = [float(v) for v in row]
-        except ValueError as err:
-            raise DataFileError(f"{p}: line {i}: not a number ({err})") from err
+        data[i - 2] = _row_values(row, ncol, f"{p}: line {i}")
     if data.shape[0] < 1:
         raise DataFileError(f"{p}: the q log has a header but no rows")
-    if not np.isfinite(data).all():
-        i = int(np.flatnonzero(~np.isfinite(data).all(axis=1))[0]) + 2
-        raise DataFileError(f"{p}: line {i}: values must be finite")
     t = data[:, 0]
     if data.shape[0] > 1 and not np.all(np.diff(t) > 0):
         i = int(np.flatnonzero(np.diff(t) <= 0)[0]) + 3
         raise DataFileError(f"{p}: line {i}: times must be strictly increasing")
     return QLog(t, data[:, 1:], source=str(p))
+
+
+def _header_columns(row: list[str], where: str, n_tubes: int | None, source: str) -> int:
+    """The column count of a q log's header line ``row`` (``where``: file and line, for
+    messages), checked: ``time`` first, 1 + 2 m columns, m = ``n_tubes`` when given."""
+    header = [c.strip().lower() for c in row]
+    ncol = len(header)
+    if ncol < 3 or ncol % 2 == 0 or header[0] not in ("time", "t", "time_s", "time (s)"):
+        raise DataFileError(
+            f"{where}: expected the header 'time, alpha_1..alpha_m, beta_1..beta_m', got {row}"
+        )
+    m = (ncol - 1) // 2
+    if n_tubes is not None and m != n_tubes:
+        raise DataFileError(
+            f"{source}: the q log has {m} tube(s) ({ncol} columns) but the robot has {n_tubes}"
+        )
+    return ncol
+
+
+def _row_values(row: list[str], ncol: int, where: str) -> list[float]:
+    """The ``ncol`` finite numbers of a q log row (``where``: file and line, for messages)."""
+    if len(row) != ncol:
+        raise DataFileError(f"{where}: {len(row)} values, the header has {ncol}")
+    try:
+        values = [float(v) for v in row]
+    except ValueError as err:
+        raise DataFileError(f"{where}: not a number ({err})") from err
+    if not all(math.isfinite(v) for v in values):
+        raise DataFileError(f"{where}: values must be finite")
+    return values
 
 
 class FollowedQLog:
@@ -179,30 +191,12 @@ class FollowedQLog:
             self._append(row)
 
     def _header(self, row: list[str]) -> None:
-        ncol = len(row)
-        if ncol < 3 or ncol % 2 == 0 or row[0].lower() not in ("time", "t", "time_s", "time (s)"):
-            raise DataFileError(
-                f"{self.path}: line {self._line}: expected the header 'time, alpha_1..alpha_m, "
-                f"beta_1..beta_m', got {row}"
-            )
-        m = (ncol - 1) // 2
-        if self._n_tubes is not None and m != self._n_tubes:
-            raise DataFileError(
-                f"{self.path}: the q log has {m} tube(s) ({ncol} columns) but the robot has "
-                f"{self._n_tubes}"
-            )
-        self._ncol = ncol
+        where = f"{self.path}: line {self._line}"
+        self._ncol = _header_columns(row, where, self._n_tubes, str(self.path))
 
     def _append(self, row: list[str]) -> None:
         where = f"{self.path}: line {self._line}"
-        if len(row) != self._ncol:
-            raise DataFileError(f"{where}: {len(row)} values, the header has {self._ncol}")
-        try:
-            values = [float(v) for v in row]
-        except ValueError as err:
-            raise DataFileError(f"{where}: not a number ({err})") from err
-        if not np.isfinite(values).all():
-            raise DataFileError(f"{where}: values must be finite")
+        values = _row_values(row, self._ncol or 0, where)
         if self._times and values[0] <= self._times[-1]:
             raise DataFileError(f"{where}: times must be strictly increasing")
         self._times.append(values[0])
