@@ -5,14 +5,15 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from dataclasses import dataclass
+from collections import Counter
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from .cli_common import format_table, parse_floats
-from .errors import ConfigurationError
+from .errors import ConfigurationError, MeasurementError
 
 __all__ = ["add_bench", "add_demo", "add_track"]
 
@@ -282,6 +283,10 @@ class _LiveSetup:
 REGISTER_FRAMES = 30
 """Frames of a live stream buffered for ``--register model`` (as offline: the first 30)."""
 
+FIRST_FRAMES = 30
+"""A live stream whose first this many tracked frames all gave no estimate is stopped with their
+reasons (markers in mm, another marker layout, a wrong configuration...)."""
+
 
 @dataclass(frozen=True)
 class _LiveRun:
@@ -294,6 +299,7 @@ class _LiveRun:
     stopped: str
     registered: str | None = None
     no_q: int = 0
+    reasons: Counter[str] = field(default_factory=Counter)
 
 
 def _run_live(args: argparse.Namespace) -> int:
@@ -314,6 +320,9 @@ def _run_live(args: argparse.Namespace) -> int:
     if not run.arrivals:
         raise ce.MeasurementError("the stream delivered no frame")
     tracked = live.tracker.history()
+    error = live.tracker.missing_error(len(tracked), int(tracked.missing.sum()), run.reasons)
+    if error is not None:
+        raise error
     if len(tracked) == 0:
         raise ce.MeasurementError(
             f"none of the {len(run.arrivals)} frames had a configuration: the q log "
@@ -405,7 +414,8 @@ def _live_stream(args: argparse.Namespace, source: Any, live: _LiveSetup, rec: A
                 from . import viz
 
                 viz.close_recording(rec)
-    return _LiveRun(state.latency, state.arrivals, stopped, state.registered, state.no_q)
+    return _LiveRun(state.latency, state.arrivals, stopped, state.registered, state.no_q,
+                    state.reasons)  # fmt: skip
 
 
 class _LiveState:
@@ -423,6 +433,7 @@ class _LiveState:
         self.registered: str | None = None
         self.no_q = 0
         self.shape: Any = None
+        self.reasons: Counter[str] = Counter()  # why frames gave no estimate
 
     def frame(self, i: int, frame: Any, received: float) -> None:
         """One received frame: tracked at once, or buffered for the registration."""
@@ -430,6 +441,13 @@ class _LiveState:
         if self.columns is None or self.columns[0] != frame.labels:
             self.columns = (frame.labels, _live_columns(frame.labels, live.wanted, live.K))
             self.labels = [frame.labels[k] for k in self.columns[1]]
+            n = len(self.labels)
+            if live.register_model and live.K is not None and n != live.K:
+                raise ConfigurationError(
+                    f"the stream has {n} backbone columns, not the model's {live.K} markers: "
+                    "--register model fits the model's markers (give --labels with them), or "
+                    "register with a fixed --register FILE.toml"
+                )
         q = live.q if live.q_log is None else live.q_log.configuration(frame.time_s)
         if q is None:
             self.no_q += 1  # the q log is behind the stream (or starts later)
@@ -458,14 +476,25 @@ class _LiveState:
             self._track(i, t, pts, q)
 
     def _track(self, i: int, time_s: float, pts: np.ndarray, q: Any) -> None:
-        import ctcr_est as ce
-
-        from . import viz
-
         if self.transform is not None:
             pts = self.transform.apply(pts)
-        step = self.live.tracker.step(time_s, pts, q)
+        tracker = self.live.tracker
+        step = tracker.step(time_s, pts, q)
+        if step.flags.missing:
+            self.reasons[step.flags.reason[:160]] += 1
+        counts = tracker.counts
+        if counts["frames"] == FIRST_FRAMES and counts["missing"] == FIRST_FRAMES:
+            from .tracker.force_tracker import top_reasons
+
+            raise MeasurementError(
+                f"none of the first {FIRST_FRAMES} frames of the stream gave an estimate "
+                f"(stopped): {top_reasons(self.reasons)}"
+            )
         if self.rec is not None:
+            import ctcr_est as ce
+
+            from . import viz
+
             if self.shape is None:
                 self.shape = ce.solve_shape(self.live.robot, q)  # unloaded, at the first q
             viz.log_frame(self.rec, i, time_s, self.live.robot, q, self.shape, pts,

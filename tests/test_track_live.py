@@ -269,3 +269,42 @@ def test_a_q_log_that_turns_unreadable_stops_the_stream_and_keeps_what_was_track
     text = capsys.readouterr().out
     assert "q log unreadable" in text and "line 4: not a number" in text
     assert 10 <= len(ce.TrackedProfile.load(out)) <= 20
+
+
+def test_a_live_stream_in_millimetres_stops_with_the_reason_not_zeros(tmp_path, capsys,
+                                                                      monkeypatch):  # fmt: skip
+    traj, _ = simulate_recording(ROBOT, Q, 2.0, 30.0, solve_every=0.5, seed=6, ghost_rate=0.0)
+    mm = ce.MarkerTrajectory(traj.times, traj.positions * 1e3, traj.labels)
+    stream_of(monkeypatch, mm)
+    out = tmp_path / "live.npz"
+    code = main(["track", "--natnet", "127.0.0.1", "--alpha", "0.3,0.9", "--beta", "-0.01,0",
+                 "--out", str(out)])  # fmt: skip
+    err = capsys.readouterr().err.strip()
+    assert code == 1 and len(err.splitlines()) == 1
+    assert "none of the first 30 frames" in err and "millimetres" in err
+    assert not out.exists()
+
+
+def test_a_live_stream_mostly_without_estimates_fails_at_its_end(tmp_path, capsys, monkeypatch):
+    traj, _ = simulate_recording(ROBOT, Q, 2.0, 30.0, solve_every=0.5, seed=6, ghost_rate=0.0)
+    pos = traj.positions.copy()
+    pos[20:] *= 1e3  # usable at first, then millimetres for the rest: 40 of 60 unusable
+    stream_of(monkeypatch, ce.MarkerTrajectory(traj.times, pos, traj.labels))
+    code = main(["track", "--natnet", "127.0.0.1", "--alpha", "0.3,0.9", "--beta", "-0.01,0",
+                 "--out", str(tmp_path / "live.npz")])  # fmt: skip
+    err = capsys.readouterr().err
+    assert code == 1 and "40 of 60 frames gave no estimate" in err and "millimetres" in err
+
+
+def test_live_register_model_refuses_another_marker_layout_and_absurd_values(
+    tmp_path, capsys, monkeypatch
+):
+    traj = unloaded_then_loaded()
+    args = ["track", "--natnet", "127.0.0.1", "--alpha", "0.3,0.9", "--beta", "-0.01,0",
+            "--register", "model", "--out", str(tmp_path / "x.npz")]  # fmt: skip
+    stream_of(monkeypatch, ce.MarkerTrajectory(traj.times, traj.positions[:, :5], traj.labels[:5]))
+    assert main(args) == 2
+    assert "5 backbone columns, not the model's 12" in capsys.readouterr().err
+    stream_of(monkeypatch, ce.MarkerTrajectory(traj.times, traj.positions * 1e300, traj.labels))
+    assert main(args) == 1
+    assert "no finite residual" in capsys.readouterr().err

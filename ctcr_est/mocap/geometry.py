@@ -375,17 +375,24 @@ def register_to_shape(
             mean[k] = head[seen[:, k], k].mean(axis=0)
     labels = list(trajectory.labels)
     keep = np.isfinite(mean).all(axis=1)
-    reg = RigidTransform.fit(np.where(keep[:, None], mean, np.nan), pts, labels=labels)
-    for _ in range(max(int(max_outliers), 0)):
-        res = reg.residuals
-        ok = np.isfinite(res)
-        if ok.sum() <= 4:
-            break
-        worst = int(np.nanargmax(res))
-        if res[worst] <= max(3.0 * float(np.nanmedian(res[ok])), 1e-3):
-            break
-        keep[worst] = False
+    with np.errstate(over="ignore", invalid="ignore"):  # absurd values: the RMS check below
         reg = RigidTransform.fit(np.where(keep[:, None], mean, np.nan), pts, labels=labels)
+        for _ in range(max(int(max_outliers), 0)):
+            res = reg.residuals
+            ok = np.isfinite(res)
+            if ok.sum() <= 4:
+                break
+            worst = int(np.nanargmax(res))
+            if res[worst] <= max(3.0 * float(np.nanmedian(res[ok])), 1e-3):
+                break
+            keep[worst] = False
+            reg = RigidTransform.fit(np.where(keep[:, None], mean, np.nan), pts, labels=labels)
+    if not np.isfinite(reg.rms):
+        size = float(np.nanmax(np.abs(mean)))
+        raise MeasurementError(
+            f"the registration to the model shape has no finite residual (marker coordinates up "
+            f"to {size:.3g}): check the markers' units (m) and values"
+        )
     residuals = np.where(keep, reg.residuals, np.nan)
     return Registration(reg.transform, reg.rms, residuals, reg.labels)
 

@@ -482,13 +482,9 @@ class ForceTracker:
         cached, tuning = self._measurements(traj, q_at, process_noise, estimates)
         self.reset()
         p = self._filter_recording(traj, q_at, cached, smooth, progress)
-        n_missing = int(p.missing.sum())
-        if n and n_missing > self.options.max_missing_fraction * n:
-            top = "; ".join(f"{why} (x{k})" for why, k in p.reasons.most_common(3))
-            raise MeasurementError(
-                f"{n_missing} of {n} frames gave no estimate (more than max_missing_fraction = "
-                f"{self.options.max_missing_fraction:g}): {top}"
-            )
+        error = self.missing_error(n, int(p.missing.sum()), p.reasons)
+        if error is not None:
+            raise error
         meta = self._metadata()
         meta["missing_reasons"] = dict(p.reasons.most_common(10))
         meta["process_noise"] = self._filter.q
@@ -498,6 +494,21 @@ class ForceTracker:
         qs = np.stack([q_at(i).as_vector() for i in range(n)]) if n else None
         world = self._world_frames(q_at, n)
         return self._tracked(traj.times, p, meta, qs, world, smooth)
+
+    def missing_error(
+        self, n: int, n_missing: int, reasons: Counter[str]
+    ) -> MeasurementError | None:
+        """The error for ``n_missing`` of ``n`` frames without an estimate when that is more
+        than ``options.max_missing_fraction`` of them, naming the most common ``reasons``; None
+        when fewer are missing. :meth:`run` raises it; a live stream checks its frames with
+        it."""
+        limit = self.options.max_missing_fraction
+        if not n or n_missing <= limit * n:
+            return None
+        return MeasurementError(
+            f"{n_missing} of {n} frames gave no estimate (more than max_missing_fraction = "
+            f"{limit:g}): {top_reasons(reasons)}"
+        )
 
     def _tracked(
         self,
@@ -696,6 +707,11 @@ class ForceTracker:
             **{f"n_{k}": v for k, v in self.counts.items()},
             **self.timing,
         }
+
+
+def top_reasons(reasons: Counter[str], k: int = 3) -> str:
+    """The ``k`` most common reasons frames gave no estimate, with their counts, on one line."""
+    return "; ".join(f"{why} (x{count})" for why, count in reasons.most_common(k))
 
 
 def innovation_whiteness(
