@@ -359,3 +359,16 @@ def test_track_with_workers_on_the_command_line(recording, tmp_path, capsys):
                  str(serial)]) == 0  # fmt: skip
     np.testing.assert_allclose(ce.TrackedProfile.load(out).mean,
                                ce.TrackedProfile.load(serial).mean, atol=1e-12)  # fmt: skip
+
+
+def test_auto_process_noise_on_too_few_frames_keeps_the_options_value_and_saves(
+    recording, tmp_path
+):
+    short = ce.MarkerTrajectory(recording.times[:2], recording.positions[:2], recording.labels)
+    tracked = ce.ForceTracker.from_estimator(ce.Estimator.pretrained("paper_2tube")).run(
+        short, Q, process_noise="auto"
+    )
+    assert tracked.metadata["process_noise"] == pytest.approx(0.01)  # nothing to tell from
+    assert all(v is None for v in tracked.metadata["process_noise_candidates"].values())
+    tracked.save(tmp_path / "t.npz")  # JSON metadata: no NaN
+    assert ce.TrackedProfile.load(tmp_path / "t.npz").metadata["process_noise"] == 0.01

@@ -553,7 +553,7 @@ class ForceTracker:
         q_at: Callable[[int], Configuration],
         process_noise: float | str | None,
         estimates: Sequence[ForceEstimate | str] | None,
-    ) -> tuple[list[Any] | None, dict[str, float]]:
+    ) -> tuple[list[Any] | None, dict[str, float | None]]:
         """The frames' measurements made before the pass (``estimates``, or every frame
         estimated once for ``process_noise="auto"``; None: estimated during the pass) and the
         process noise set for the run: ``(cached, {candidate: log-likelihood})``."""
@@ -563,7 +563,7 @@ class ForceTracker:
             if len(estimates) != n:
                 raise ConfigurationError(f"estimates has {len(estimates)} entries for {n} frames")
             cached = [self._accept(e, getattr(e, "elapsed_s", 0.0)) for e in estimates]
-        tuning: dict[str, float] = {}
+        tuning: dict[str, float | None] = {}
         if process_noise is not None:
             if process_noise == "auto":
                 if cached is None:
@@ -614,13 +614,14 @@ class ForceTracker:
             bar.close()
         return _FilterPass(mean, std, raw, gated, missing, latency, d2, snaps, reasons)
 
-    def _tune_process_noise(self, times: np.ndarray, cached: list[Any]) -> dict[str, float]:
+    def _tune_process_noise(self, times: np.ndarray, cached: list[Any]) -> dict[str, float | None]:
         """Filter the cached estimates with each candidate process noise and keep, in the
         filter, the one whose innovations are white (:func:`innovation_whiteness` crosses
         zero; log-interpolated between the candidates that bracket it). Returns
-        ``{candidate: lag-1 autocorrelation of the innovations}``."""
+        ``{candidate: lag-1 autocorrelation of the innovations}`` (None where too few frames
+        had estimates to tell)."""
         base = self.options.process_noise
-        scores: dict[str, float] = {}
+        scores: dict[str, float | None] = {}
         candidates = [base * factor for factor in PROCESS_NOISE_GRID]
         rho = []
         for qv in candidates:
@@ -630,7 +631,7 @@ class ForceTracker:
             for i, c in enumerate(cached):
                 self._advance(float(times[i]), None, None, c)
             rho.append(innovation_whiteness(self._innovations, burn_in_s=1.0))
-            scores[f"{qv:.6g}"] = rho[-1]
+            scores[f"{qv:.6g}"] = rho[-1] if math.isfinite(rho[-1]) else None  # JSON metadata
         self._innovations = None
         chosen = _zero_crossing(candidates, rho)
         self._filter.q = chosen
@@ -781,7 +782,8 @@ class WhiteningAdapter:
 def _zero_crossing(candidates: list[float], rho: list[float]) -> float:
     """The process noise where the whiteness ``rho`` (one per increasing candidate) first
     falls through zero, log-interpolated; the largest candidate when it never does (still
-    lagging), the smallest when it starts at or below zero."""
+    lagging), the smallest when it starts at or below zero, the middle one (the options' value)
+    when no candidate has a finite ``rho`` (too few frames with estimates)."""
     pairs = [(q, r) for q, r in zip(candidates, rho, strict=True) if math.isfinite(r)]
     if not pairs:
         return candidates[len(candidates) // 2]
