@@ -314,8 +314,10 @@ class ForceTracker:
             self.timing["filter_s"] += time.perf_counter() - t0
             return dataclasses.replace(flags, missing=True, reason=reason)
         forced = False
-        # the innovation log-likelihood (gated frames included), reported in the metadata
-        self._log_likelihood -= 0.5 * (d2 + f.log_det(state))
+        # the innovation log-likelihood (gated frames included), reported in the metadata; not
+        # while tuning (a log-determinant per frame that no candidate's choice uses)
+        if self._innovations is None:
+            self._log_likelihood -= 0.5 * (d2 + f.log_det(state))
         if d2 > self._threshold:
             if self._gated_run < self.options.max_gated_run:
                 self._gated_run += 1
