@@ -212,11 +212,11 @@ def _register_to_model(traj: Any, robot: Any, q0: Any) -> tuple[Any, str]:
     K = traj.positions.shape[1]
     S = robot.length(q0)
     model = ce.solve_shape(robot, q0).position(S * np.arange(1, K + 1) / K)
-    reg = ce.mocap.register_to_shape(traj, model)
+    reg = ce.mocap.register_to_shape(traj, model, frames=REGISTER_FRAMES)
     left = [lab for lab, r in zip(reg.labels, reg.residuals) if not np.isfinite(r)]
     note = f"; left out {', '.join(left)}" if left else ""
     return reg.transform, (
-        f"fit of the first {min(len(traj), 30)} frames to the unloaded robot: RMS "
+        f"fit of the first {min(len(traj), REGISTER_FRAMES)} frames to the unloaded robot: RMS "
         f"{1e3 * reg.rms:.3f} mm over {int(np.isfinite(reg.residuals).sum())} markers{note}"
     )
 
@@ -281,7 +281,7 @@ class _LiveSetup:
 
 
 REGISTER_FRAMES = 30
-"""Frames of a live stream buffered for ``--register model`` (as offline: the first 30)."""
+"""Leading frames that ``--register model`` fits (a live stream buffers them first)."""
 
 FIRST_FRAMES = 30
 """A live stream whose first this many tracked frames all gave no estimate is stopped with their
