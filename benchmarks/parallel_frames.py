@@ -4,7 +4,9 @@ A simulated recording of the paper robot (a sliding contact, constant q, 0.1 mm 
 dropouts, ``--frames`` frames at 100 Hz) is estimated frame by frame in ``--mode`` (default
 hybrid) by ``ctcr_est.frames.estimate_frames``: once in this process (``workers=1``), once on
 ``--workers`` worker processes, once on a ``LocalCluster`` of ``--workers`` single-threaded
-worker processes (``scheduler="local"``; the cluster's start-up is included). Printed: the wall
+worker processes (``scheduler="local"``; the cluster's start-up is included). The parallel runs
+come first, so that their workers build their own estimator as they do in ``ctcr-est track``
+(before, forked pool workers inherited the one-process run's). Printed: the wall
 times, the speed-ups (goal >= 1.7 with 2 workers) and the largest difference between the sets
 of estimates (goal: identical).
 Figures, never pass/fail.
@@ -50,16 +52,18 @@ def main(argv: list[str] | None = None) -> int:
     print(f"# {len(traj)} frames, {args.mode}, chunks of {args.chunk}; machine "
           f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, one BLAS "
           "thread per process")  # fmt: skip
-    t0 = time.perf_counter()
-    one = estimate_frames(spec, traj.positions, qs, workers=1, chunk=args.chunk)
-    t_one = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    pool = estimate_frames(spec, traj.positions, qs, workers=args.workers, chunk=args.chunk)
-    t_pool = time.perf_counter() - t0
+    # the parallel runs first, as in ``ctcr-est track``: the workers (forked on Linux) find no
+    # estimator or NLP built in this process and build their own
     t0 = time.perf_counter()
     many = estimate_frames(spec, traj.positions, qs, workers=args.workers, scheduler="local",
                            chunk=args.chunk)  # fmt: skip
     t_many = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    pool = estimate_frames(spec, traj.positions, qs, workers=args.workers, chunk=args.chunk)
+    t_pool = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    one = estimate_frames(spec, traj.positions, qs, workers=1, chunk=args.chunk)
+    t_one = time.perf_counter() - t0
     diff, mismatch = 0.0, 0
     for a, b in [*zip(one, many), *zip(one, pool)]:
         if isinstance(a, str) or isinstance(b, str):

@@ -42,9 +42,12 @@ def stop_child_processes(before: set[int]) -> None:
 
 
 def _quiet_worker(initializer: Callable[..., None] | None, *initargs: Any) -> None:
-    """Worker start: Ctrl-C is the parent's to handle (no traceback per worker), then the job's
-    own initializer."""
+    """Worker start: Ctrl-C is the parent's to handle (no traceback per worker), one BLAS
+    thread (the workers are the parallelism), then the job's own initializer."""
+    from ._threads import limit_blas_threads
+
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    limit_blas_threads()
     if initializer is not None:
         initializer(*initargs)
 
@@ -88,15 +91,22 @@ LOCAL_CLUSTER_CONFIG: dict[str, Any] = {
     "distributed.admin.tick.interval": "1s",
     "distributed.worker.memory.monitor-interval": "1s",
 }
+if sys.platform.startswith("linux"):
+    # forked workers start with this process's imports (numpy, torch, CasADi) instead of
+    # importing them again: 1.5 s less start-up and 0.6 s less shut-down with 2 workers; each
+    # worker then limits its own BLAS and torch threads (ctcr_est.frames). Spawned elsewhere
+    # (macOS and Windows cannot fork safely).
+    LOCAL_CLUSTER_CONFIG["distributed.worker.multiprocessing-method"] = "fork"
 """Dask settings of the ``LocalCluster`` that :func:`dask_client` starts (one BLAS thread per
-worker, glibc's own trimming, no statistical profiler)."""
+worker, glibc's own trimming, no statistical profiler, forked workers on Linux)."""
 
 
 @contextmanager
 def dask_client(workers: int, scheduler: str) -> Iterator[Any]:
-    """A Dask client: a ``LocalCluster`` of ``workers`` single-threaded processes for
-    ``scheduler="local"`` (settings :data:`LOCAL_CLUSTER_CONFIG`), else the scheduler at that
-    address (its workers' settings are the cluster's); closed (with the cluster) on exit.
+    """A Dask client: a ``LocalCluster`` of ``workers`` single-threaded processes with one BLAS
+    thread each for ``scheduler="local"`` (settings :data:`LOCAL_CLUSTER_CONFIG`), else the
+    scheduler at that address (its workers' settings are the cluster's); closed (with the
+    cluster) on exit.
 
     Raises
     ------
@@ -113,11 +123,14 @@ def dask_client(workers: int, scheduler: str) -> Iterator[Any]:
     if scheduler == "local":
         import dask
 
+        from ._threads import limit_blas_threads
+
         with dask.config.set(LOCAL_CLUSTER_CONFIG):
             cluster = LocalCluster(
                 n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None
             )
         client = Client(cluster)
+        client.run(limit_blas_threads)  # forked workers keep this process's BLAS threads
     else:
         client = Client(scheduler)
     try:

@@ -173,8 +173,8 @@ def _run_dask(spec_d: dict[str, Any], pos: np.ndarray, qs: np.ndarray,
 def _chunk(spec_d: dict[str, Any], pos: np.ndarray, qs: np.ndarray,
            worker: bool = False) -> dict[str, Any]:  # fmt: skip
     """Estimate the frames of one chunk (the estimator built once per process). In a worker
-    process (``worker``), torch gets one thread: the workers are the parallelism, and threads on
-    top of them would only compete for the same cores (BLAS follows OMP_NUM_THREADS)."""
+    process (``worker``), torch and numpy's BLAS get one thread: the workers are the
+    parallelism, and threads on top of them would only compete for the same cores."""
     import time
 
     from .errors import CtcrError
@@ -183,7 +183,10 @@ def _chunk(spec_d: dict[str, Any], pos: np.ndarray, qs: np.ndarray,
     if worker and not _WORKER.get("threads_limited"):
         import torch
 
+        from ._threads import limit_blas_threads
+
         torch.set_num_threads(1)
+        limit_blas_threads()
         _WORKER["threads_limited"] = True
     if _WORKER.get("key") != key:
         _WORKER["estimator"] = EstimatorSpec(**spec_d).build()

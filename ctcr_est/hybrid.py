@@ -23,6 +23,7 @@ import numpy as np
 
 from solvers.inverse import InverseOptions, estimate_loads, fit_tol_of, marker_linearisation
 
+from ._threads import one_blas_thread
 from .configuration import Configuration
 from .errors import CtcrError, SolverError
 from .estimate import ForceEstimate
@@ -194,6 +195,7 @@ class HybridRefiner:
         path = "weakened" if weaken.any() else "kept"
         return PriorWeight(path, 0.5 * (cov_k + cov_k.T), float(k.max()), tau, statistic)
 
+    @one_blas_thread  # the prior's linear algebra must not leave BLAS threads spinning
     def refine(self, ddca: ForceEstimate, fit: MixtureFit | None, y: np.ndarray,
                q: Configuration, s: np.ndarray, start: float) -> ForceEstimate:  # fmt: skip
         """The hybrid estimate of the frame whose learned estimate is ``ddca``.

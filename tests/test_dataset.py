@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -156,3 +157,17 @@ def test_dask_local_cluster_gives_identical_data():
     a = generate_dataset("paper_2tube", "scenario2", **common)
     b = generate_dataset("paper_2tube", "scenario2", workers=2, scheduler="local", **common)
     _same(a, b)
+
+
+def test_a_dask_worker_sets_up_again_for_another_robot(monkeypatch):
+    """A worker that served another job (a long-lived cluster's, or one forked from a process
+    that ran one) must not reuse that job's robot for a job with the same method."""
+    from ctcr_est.dataset import generation
+
+    monkeypatch.setattr(generation, "_WORKER", {})
+    monkeypatch.setattr(generation, "_solve_shard", lambda a, b: generation._WORKER["robot"])
+    sc = ce.load_scenario("scenario2").to_dict()
+    first = ce.load_robot("paper_2tube")
+    second = dataclasses.replace(first, name="other")
+    assert generation._dask_shard((first.to_dict(), sc, METHOD), 0, 1).name == first.name
+    assert generation._dask_shard((second.to_dict(), sc, METHOD), 0, 1).name == "other"

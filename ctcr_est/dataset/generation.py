@@ -433,9 +433,13 @@ def _run(
 
 
 def _dask_shard(init_args: tuple[Any, ...], start: int, stop: int) -> dict[str, Any]:
-    if _WORKER.get("init") != init_args[2:] or "robot" not in _WORKER:
+    """A shard on a Dask worker, which may have served other jobs (a long-lived cluster's
+    worker, or a forked one that inherited this process's last job): set up again unless its
+    robot, scenario and method are this job's."""
+    key = json.dumps(init_args, sort_keys=True, default=repr)
+    if _WORKER.get("init") != key:
         _init_worker(*init_args)
-        _WORKER["init"] = init_args[2:]
+        _WORKER["init"] = key
     return _solve_shard(start, stop)
 
 
