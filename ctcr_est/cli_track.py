@@ -730,12 +730,16 @@ def _track_rows(
     ]
     if inp.registered:
         rows.append(("registration", inp.registered))
+    smoother = tracked.metadata.get("smoother_process_noise")
+    own = smoother is not None and smoother != tracked.metadata["process_noise"]
+    smoother_text = f"; smoother {smoother:.3g}" if own else ""
     rows += [
         ("estimator", f"{args.mode} ({inp.est.robot.name})"),
         (
             "process noise",
             f"{tracked.metadata['process_noise']:.3g} (N/m)^2/s"
-            + (" (auto: the innovations white)" if args.process_noise in (None, "auto") else ""),
+            + (" (auto: the innovations white)" if args.process_noise in (None, "auto") else "")
+            + smoother_text,
         ),
         ("frames", f"{T}, missing {int(tracked.missing.sum())}, gated {int(tracked.gated.sum())}"),
     ]

@@ -293,6 +293,36 @@ def test_auto_process_noise_follows_a_sliding_contact_better_than_the_fixed_defa
     assert e_auto < 0.9 * e_raw and e_auto < e_fixed
 
 
+def test_auto_smooths_at_a_fraction_of_the_white_point_and_leaves_the_filter_alone():
+    """Noise-dominated (0.5 mm) sliding contact, 4 s at 30 Hz: the smoother's own pass at
+    ``smoother_noise_ratio`` of the chosen process noise smooths better than the filter's value
+    would; the filtered profile and the chosen value are those of ``smoother_noise_ratio=1``."""
+    from ctcr_est.metrics import profile_error
+
+    robot = ce.load_robot("paper_2tube")
+    q = robot.default_configuration()
+    traj, truth = simulate_recording(robot, q, 4.0, 30.0, seed=11, marker_noise=5e-4,
+                                     ghost_rate=0.0, solve_every=0.1)  # fmt: skip
+    est = ce.Estimator.pretrained("paper_2tube", mode="ddca")
+    keep = traj.times >= 1.0
+
+    def run(ratio):
+        options = ce.TrackerOptions(smoother_noise_ratio=ratio)
+        return ce.ForceTracker(est, options).run(traj, q, smooth=True, process_noise="auto")
+
+    own, same = run(0.2), run(1.0)
+    chosen = own.metadata["process_noise"]
+    assert chosen == same.metadata["process_noise"]
+    assert own.metadata["smoother_process_noise"] == pytest.approx(0.2 * chosen)
+    assert same.metadata["smoother_process_noise"] == pytest.approx(chosen)
+    np.testing.assert_array_equal(own.filtered_mean, same.filtered_mean)
+    has = keep & ~own.missing
+    e_raw = profile_error(own.raw[has], truth.f_body[has]).mean()
+    e_own = profile_error(own.mean[keep], truth.f_body[keep]).mean()
+    e_same = profile_error(same.mean[keep], truth.f_body[keep]).mean()
+    assert e_own < 0.95 * e_same and e_own < 0.5 * e_raw
+
+
 def test_innovation_whiteness_and_its_zero_crossing():
     from ctcr_est.tracker.force_tracker import _zero_crossing, innovation_whiteness
 

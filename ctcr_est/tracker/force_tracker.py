@@ -482,8 +482,19 @@ class ForceTracker:
                     "; use a constant measurement covariance (decoupled filter) or fewer frames"
                 )
         cached, tuning = self._measurements(traj, q_at, process_noise, estimates)
+        smoother_pass, smoother_s = None, 0.0
+        q_filter = self._filter.q
+        if smooth and tuning and self.options.smoother_noise_ratio != 1.0:
+            # the smoother's own pass at a fraction of the white point (options docstring);
+            # first, so that the tracker ends in the filter's state
+            t0 = time.perf_counter()
+            self._filter.q = q_filter * self.options.smoother_noise_ratio
+            self.reset()
+            smoother_pass = self._filter_recording(traj, q_at, cached, True, False)
+            self._filter.q = q_filter
+            smoother_s = time.perf_counter() - t0
         self.reset()
-        p = self._filter_recording(traj, q_at, cached, smooth, progress)
+        p = self._filter_recording(traj, q_at, cached, smooth and smoother_pass is None, progress)
         error = self.missing_error(n, int(p.missing.sum()), p.reasons)
         if error is not None:
             raise error
@@ -493,9 +504,16 @@ class ForceTracker:
         meta["log_likelihood"] = self._log_likelihood
         if tuning:
             meta["process_noise_candidates"] = tuning
+        if smooth:
+            meta["smoother_process_noise"] = q_filter * (
+                self.options.smoother_noise_ratio if smoother_pass is not None else 1.0
+            )
         qs = np.stack([q_at(i).as_vector() for i in range(n)]) if n else None
         world = self._world_frames(q_at, n)
-        return self._tracked(traj.times, p, meta, qs, world, smooth)
+        if not smooth:
+            return self._tracked(traj.times, p, meta, qs, world, None)
+        snapshots = (smoother_pass or p).snapshots
+        return self._tracked(traj.times, p, meta, qs, world, snapshots, smoother_s)
 
     def missing_error(
         self, n: int, n_missing: int, reasons: Counter[str]
@@ -519,19 +537,26 @@ class ForceTracker:
         meta: dict[str, Any],
         qs: np.ndarray | None,
         world: Any,
-        smooth: bool,
+        snapshots: list[tuple[np.ndarray, ...]] | None,
+        smoother_s: float = 0.0,
     ) -> TrackedProfile:
-        """The pass as a :class:`TrackedProfile`, RTS-smoothed when ``smooth`` (the smoother's
-        wall time goes into ``meta``)."""
+        """The filter's pass as a :class:`TrackedProfile`, RTS-smoothed from ``snapshots`` (a
+        filter pass's, at the smoother's process noise) unless they are None; the smoother's
+        wall time (plus ``smoother_s``, its own pass) goes into ``meta``."""
         n = len(times)
-        if not smooth or n == 0:
+        if snapshots is None or n == 0:
             return TrackedProfile(times.copy(), p.mean, p.std, p.gated, p.missing, p.raw,
                                   p.latency, p.d2, meta, **_in_world(p.mean, world),
                                   q=qs)  # fmt: skip
         t0 = time.perf_counter()
         dts = np.concatenate([[0.0], np.diff(times)])
-        s_mean, s_std = self._filter.smooth(dts, p.snapshots)
-        meta["smoother_s"] = time.perf_counter() - t0
+        q_filter = self._filter.q
+        self._filter.q = meta["smoother_process_noise"]  # the process noise of the snapshots
+        try:
+            s_mean, s_std = self._filter.smooth(dts, snapshots)
+        finally:
+            self._filter.q = q_filter
+        meta["smoother_s"] = smoother_s + time.perf_counter() - t0
         return TrackedProfile(
             times.copy(),
             s_mean.reshape(n, N_PROFILE, 2),

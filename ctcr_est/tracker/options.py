@@ -59,6 +59,15 @@ class TrackerOptions:
         from ``process_noise``, so that the filter's innovations stay white
         (:class:`~ctcr_est.tracker.force_tracker.WhiteningAdapter`; offline, ``run`` chooses it
         with ``process_noise="auto"`` instead). Default False.
+    smoother_noise_ratio : float
+        With ``run(..., smooth=True, process_noise="auto")``, the RTS smoother's pass runs at
+        this fraction of the chosen (white-innovation) process noise, > 0; 1 smooths at the
+        filter's value. The white point is where a filter's gain is right for errors that are
+        white from frame to frame; a learned estimator's errors persist, the filter then also
+        follows part of them, and a smoother, which sees the future frames too, does better
+        with less: on validation recordings (0.1-1 mm noise, contacts along d1 and turning,
+        ``docs/benchmarks.md``) its error was lowest at 0.2-0.3 times the white point. A
+        process noise given as a number is used by filter and smoother alike.
     """
 
     model: str = "random_walk"
@@ -72,6 +81,7 @@ class TrackerOptions:
     max_smoother_bytes: int = 1 << 30
     max_missing_fraction: float = 0.5
     adapt_process_noise: bool = False
+    smoother_noise_ratio: float = 0.2
 
     def __post_init__(self) -> None:
         if self.model not in _MODELS:
@@ -80,7 +90,12 @@ class TrackerOptions:
             raise ConfigurationError(
                 f"tracker structure must be one of {_STRUCTURES}, got {self.structure!r}"
             )
-        for name in ("process_noise", "initial_std", "initial_velocity_std"):
+        for name in (
+            "process_noise",
+            "initial_std",
+            "initial_velocity_std",
+            "smoother_noise_ratio",
+        ):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)):
                 raise ConfigurationError(f"tracker {name} must be a number, got {value!r}")
