@@ -28,13 +28,19 @@ def child_processes() -> set[int]:
     return {c.pid for c in mp.active_children() if c.pid is not None} if mp is not None else set()
 
 
+_CLUSTER_WORKERS: set[int] = set()
+"""pids of the worker processes of the local Dask clusters open now: :func:`dask_client` ends
+them itself (their nannies would restart a worker ended under them)."""
+
+
 def stop_child_processes(before: set[int]) -> None:
-    """Terminate the multiprocessing children whose pids are not in ``before`` and wait for
-    them (at most 5 s each)."""
+    """Terminate the multiprocessing children whose pids are not in ``before`` (nor a local
+    Dask cluster's workers) and wait for them (at most 5 s each)."""
     mp = sys.modules.get("multiprocessing")
     if mp is None:
         return
-    started = [c for c in mp.active_children() if c.pid not in before]
+    skip = before | _CLUSTER_WORKERS
+    started = [c for c in mp.active_children() if c.pid not in skip]
     for child in started:
         child.terminate()
     for child in started:
@@ -120,22 +126,62 @@ def dask_client(workers: int, scheduler: str) -> Iterator[Any]:
             "the Dask backend needs the 'cluster' extra: pip install 'ctcr-est[cluster]'"
         ) from err
     cluster = None
+    ours: set[int] = set()
     if scheduler == "local":
         import dask
 
-        from ._threads import limit_blas_threads
-
+        before = child_processes()
         with dask.config.set(LOCAL_CLUSTER_CONFIG):
             cluster = LocalCluster(
                 n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None
             )
+        ours = child_processes() - before
+        _CLUSTER_WORKERS.update(ours)
         client = Client(cluster)
-        client.run(limit_blas_threads)  # forked workers keep this process's BLAS threads
+        # as a pool's workers: Ctrl-C is this process's, one BLAS thread (forked workers keep
+        # ours)
+        client.run(_quiet_worker, None)
     else:
         client = Client(scheduler)
     try:
         yield client
+    except BaseException:
+        if cluster is not None:
+            # Ctrl-C, an error, a consumer that stopped: the running tasks' results would be
+            # dropped anyway, and a graceful close waits 4 s for busy workers
+            with _quiet_shutdown():
+                for nanny in cluster.workers.values():
+                    nanny.close_gracefully(reason="ctcr-est: stopped")  # no restarts
+                client.close()  # the scheduler forgets the tasks: none "lost" with the workers
+                _CLUSTER_WORKERS.difference_update(ours)
+                stop_child_processes(set())
+                cluster.close()
+        raise
     finally:
+        _CLUSTER_WORKERS.difference_update(ours)
         client.close()
         if cluster is not None:
             cluster.close()
+
+
+@contextmanager
+def _quiet_shutdown() -> Iterator[None]:
+    """While a local cluster is taken down on purpose: no Ctrl-C (a repeated one would cut the
+    shutdown short and leave Dask's tasks to fail at exit) and none of Dask's warnings about
+    the workers it loses."""
+    import logging
+    import threading
+
+    main = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
+    loggers = [logging.getLogger(name) for name in ("distributed", "tornado")]
+    levels = [lg.level for lg in loggers]
+    for lg in loggers:
+        lg.setLevel(logging.CRITICAL + 1)
+    try:
+        yield
+    finally:
+        for lg, level in zip(loggers, levels):
+            lg.setLevel(level)
+        if main:
+            signal.signal(signal.SIGINT, previous)

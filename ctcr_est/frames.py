@@ -166,8 +166,10 @@ def _run_dask(spec_d: dict[str, Any], pos: np.ndarray, qs: np.ndarray,
         futures = {
             client.submit(_chunk, spec_d, pos[a:b], qs[a:b], True, pure=False): a for a, b in todo
         }
-        for fut in dask_completed(list(futures)):
-            yield futures[fut], fut.result()
+        # results gathered by as_completed's own thread: Ctrl-C meets a plain wait here, not
+        # Dask's synchronous machinery (whose cancel callback then fails noisily)
+        for fut, result in dask_completed(list(futures), with_results=True):
+            yield futures[fut], result
 
 
 def _chunk(spec_d: dict[str, Any], pos: np.ndarray, qs: np.ndarray,

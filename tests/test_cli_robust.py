@@ -238,16 +238,19 @@ def test_train_and_bench_interrupted_say_nothing_was_kept(tmp_path, capsys, monk
 
 
 @pytest.mark.skipif(sys.platform == "win32", reason="SIGINT to a process group")
-@pytest.mark.parametrize("workers", ["1", "2"])
+@pytest.mark.parametrize("workers", ["1", "2", "2 --scheduler local"])
 def test_generate_sigint_is_one_line_exit_130_and_keeps_the_shards(tmp_path, workers) -> None:
     """A real Ctrl-C (SIGINT to the process group, as a terminal sends it) after the first
     shard: one line, exit 130 at once (the pipes close, so no worker outlives it), the
-    finished shards left for the rerun."""
+    finished shards left for the rerun. With a local Dask cluster too: its workers are not
+    restarted under it, and none of Dask's logging reaches the terminal."""
+    if "local" in workers:
+        pytest.importorskip("dask.distributed")
     out = tmp_path / "ds"
     env = {**os.environ, "OPENBLAS_NUM_THREADS": "1"}
     proc = subprocess.Popen(
         [sys.executable, "-m", "ctcr_est.cli", "generate", "scenario1", "-n", "100000",
-         "--shard-size", "10", "--workers", workers, "--out", str(out)],
+         "--shard-size", "10", "--workers", *workers.split(), "--out", str(out)],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
         start_new_session=True,
         # a shell starts background jobs with SIGINT ignored; a terminal's Ctrl-C is not

@@ -450,5 +450,6 @@ def _run_dask(
         from dask.distributed import as_completed
 
         futures = [client.submit(_dask_shard, init_args, a, b, pure=False) for a, b in todo]
-        for fut in as_completed(futures):
-            yield fut.result()
+        # results gathered by as_completed's own thread (Ctrl-C meets a plain wait)
+        for _, result in as_completed(futures, with_results=True):
+            yield result
