@@ -4,12 +4,12 @@ numpy's and scipy's OpenBLAS start one thread per core and, after a call, keep t
 spinning for a while in case another call follows. The hybrid refinement alternates small
 numpy linear algebra (a 100 x 100 solve, eigendecompositions) with single-threaded CasADi/Ipopt
 solves; the spinning threads then take the cores the solver needs: on 2 cores a hybrid estimate
-took 2.2x as long with OpenBLAS's default threads as with one, and two worker processes were
-slower together than one process alone: CasADi's own OpenBLAS (which Ipopt uses) then ran two
-threads in each (``benchmarks/blas_threads.py``). :func:`one_blas_thread`
-limits numpy's, scipy's and CasADi's BLAS to one thread for the duration of a call and restores the
-caller's setting afterwards (threadpoolctl); :func:`limit_blas_threads` does it for the rest of
-a worker process the library started.
+took about twice as long with OpenBLAS's default threads as with one, and two worker processes
+were slower together than one process alone, CasADi's own OpenBLAS (which Ipopt uses) running
+two threads in each (``benchmarks/blas_threads.py``). :func:`one_blas_thread` limits numpy's,
+scipy's and CasADi's BLAS to one thread for the duration of a call and restores the caller's
+setting afterwards (threadpoolctl); :func:`limit_blas_threads` does it for the rest of a worker
+process the library started.
 """
 
 from __future__ import annotations
@@ -49,28 +49,32 @@ def _blas_libraries() -> list[Any]:
     if _STATE["libraries"] is None:
         import threadpoolctl
 
-        class CasadiOpenBLASController(threadpoolctl.OpenBLASController):
-            filename_prefixes = ("libcasadi-tp-openblas",)
+        if hasattr(threadpoolctl, "register"):  # a threadpoolctl that takes custom libraries
 
-        threadpoolctl.register(CasadiOpenBLASController)
-        _load_casadi_blas()
+            class CasadiOpenBLASController(threadpoolctl.OpenBLASController):
+                filename_prefixes = ("libcasadi-tp-openblas",)
+
+            threadpoolctl.register(CasadiOpenBLASController)
+            _load_casadi_blas()
         controller = threadpoolctl.ThreadpoolController().select(user_api="blas")
         _STATE["libraries"] = list(controller.lib_controllers)
     return list(_STATE["libraries"])
 
 
 def _set_threads(lib: Any, n: int) -> None:
-    """Set a library's thread count from this thread (threadpoolctl lets only the thread
-    that set an OpenBLAS limit first change it again; the library's own lock serialises us)."""
-    type(lib).clear_controlling_thread(force=True)
+    """Set a library's thread count from this thread (recent threadpoolctl lets only the
+    thread that set an OpenBLAS limit first change it again; ``_LOCK`` serialises ours)."""
+    clear = getattr(type(lib), "clear_controlling_thread", None)
+    if clear is not None:
+        clear(force=True)
     lib.set_num_threads(n)
 
 
 @contextmanager
 def single_blas_thread() -> Iterator[None]:
-    """numpy's, scipy's and CasADi's BLAS on one thread inside the block; the thread counts they had
-    are restored when the outermost such block is left (nested and concurrent blocks share
-    one limit)."""
+    """numpy's, scipy's and CasADi's BLAS on one thread inside the block; the thread counts
+    they had are restored when the outermost such block is left (nested and concurrent blocks
+    share one limit)."""
     with _LOCK:
         if _STATE["depth"] == 0:
             saved = [(lib, lib.num_threads) for lib in _blas_libraries()]
@@ -103,8 +107,8 @@ def one_blas_thread(func: Callable[P, R]) -> Callable[P, R]:
 
 
 def limit_blas_threads() -> None:
-    """numpy's, scipy's and CasADi's BLAS on one thread for the rest of this process (a worker process
-    the library started: the workers are the parallelism)."""
+    """numpy's, scipy's and CasADi's BLAS on one thread for the rest of this process (a worker
+    process the library started: the workers are the parallelism)."""
     with _LOCK:
         for lib in _blas_libraries():
             _set_threads(lib, 1)
