@@ -167,21 +167,20 @@ def dask_client(workers: int, scheduler: str) -> Iterator[Any]:
 @contextmanager
 def _quiet_shutdown() -> Iterator[None]:
     """While a local cluster is taken down on purpose: no Ctrl-C (a repeated one would cut the
-    shutdown short and leave Dask's tasks to fail at exit) and none of Dask's warnings about
-    the workers it loses."""
+    shutdown short and leave Dask's tasks to fail at exit) and none of Dask's messages about
+    the workers and results it loses."""
     import logging
     import threading
 
     main = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
-    loggers = [logging.getLogger(name) for name in ("distributed", "tornado")]
-    levels = [lg.level for lg in loggers]
-    for lg in loggers:
-        lg.setLevel(logging.CRITICAL + 1)
+    # Dask's loggers carry levels of their own (tornado.application, distributed.client, ...):
+    # all logging is off for the second this takes, until the cluster's event loop has stopped
+    disabled = logging.root.manager.disable
+    logging.disable(logging.CRITICAL)
     try:
         yield
     finally:
-        for lg, level in zip(loggers, levels):
-            lg.setLevel(level)
+        logging.disable(disabled)
         if main:
             signal.signal(signal.SIGINT, previous)
