@@ -604,6 +604,11 @@ def run_track(args: argparse.Namespace) -> int:
         return _run_live(args)
     inp = _track_input(args)
     traj, q = inp.traj, inp.q
+    from .tracker.force_tracker import check_recording
+
+    # marker count, units, frame and q before the tracker is built (its filter's imports take
+    # half a second): markers in mm are a one-line error well within 2 s
+    check_recording(inp.est, traj, q)
     opts: dict[str, Any] = {}
     auto = args.process_noise in (None, "auto")
     if not auto:

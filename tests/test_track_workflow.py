@@ -105,10 +105,17 @@ def test_unordered_columns_with_ghosts_are_assigned_to_the_backbone(recording, t
     assert code == 2 and "needs them first" in capsys.readouterr().err
 
 
-def test_markers_in_millimetres_are_refused_before_any_solve(recording, tmp_path, capsys):
+def test_markers_in_millimetres_are_refused_before_any_solve(
+    recording, tmp_path, capsys, monkeypatch
+):
+    def no_tracker(*args, **kwargs):
+        raise AssertionError("the take is checked before the tracker is built")
+
     rec = _write(tmp_path / "mm.npz", recording.times, recording.positions * 1e3)
-    code = main(["track", rec, "--alpha", "0.3,0.9", "--beta", "-0.01,0",
-                 "--out", str(tmp_path / "t.npz")])  # fmt: skip
+    with monkeypatch.context() as m:  # its filter's imports are half of the 2 s to the error
+        m.setattr(ce.ForceTracker, "from_estimator", no_tracker)
+        code = main(["track", rec, "--alpha", "0.3,0.9", "--beta", "-0.01,0",
+                     "--out", str(tmp_path / "t.npz")])  # fmt: skip
     err = capsys.readouterr().err
     assert code == 1 and "look like millimetres" in err
     y = recording.positions[0] * 1e3

@@ -688,39 +688,9 @@ class ForceTracker:
     def check_recording(
         self, traj: MarkerTrajectory, q: Configuration | Any
     ) -> Callable[[int], Configuration]:
-        """What can be checked before any estimate (``run`` does it first; call it before
-        estimating the frames elsewhere): ``q`` (one or one per frame) against the robot, the
-        marker count against the learned model, and the markers' distance from the base (mm or
-        an unregistered frame). Returns ``frame index -> Configuration``.
-
-        Raises
-        ------
-        ConfigurationError, MeasurementError
-            Naming what is wrong.
-        """
-        if not isinstance(traj, MarkerTrajectory):
-            raise ConfigurationError(f"traj must be a MarkerTrajectory, got {type(traj).__name__}")
-        q_at = _per_frame_configurations(q, len(traj))
-        est = self.estimator
-        robot = getattr(est, "robot", None)
-        if robot is None or len(traj) == 0:
-            return q_at
-        q0 = q_at(0)
-        robot.check_configuration(q0)
-        K = traj.positions.shape[1]
-        model = getattr(est, "model", None)
-        if model is not None and getattr(est, "mode", "") != "ipopt" and K != model.n_markers:
-            labels = ", ".join(traj.labels[:4]) + (", ..." if K > 4 else "")
-            raise MeasurementError(
-                f"the recording has {K} markers per frame ({labels}) but the model was trained "
-                f"with K = {model.n_markers}: select the {model.n_markers} backbone markers in "
-                "order (MarkerTrajectory.select(labels), or `ctcr-est track --labels`)"
-            )
-        seen = np.flatnonzero(~np.isnan(traj.positions[:, :, 0]).all(axis=1))
-        for i in seen[:10]:
-            check_marker_reach(traj.positions[i], robot.length(q_at(int(i))),
-                               name=f"recording frame {int(i)} (t = {traj.times[i]:.4g} s)")  # fmt: skip
-        return q_at
+        """:func:`check_recording` for this tracker's estimator (``run`` does it first; call it
+        before estimating the frames elsewhere). Returns ``frame index -> Configuration``."""
+        return check_recording(self.estimator, traj, q)
 
     def _metadata(self) -> dict[str, Any]:
         est = self.estimator
@@ -735,6 +705,44 @@ class ForceTracker:
             **{f"n_{k}": v for k, v in self.counts.items()},
             **self.timing,
         }
+
+
+def check_recording(
+    estimator: Any, traj: MarkerTrajectory, q: Configuration | Any
+) -> Callable[[int], Configuration]:
+    """What can be checked before any estimate, with the estimator alone (no tracker: the CLI
+    checks a take before it builds one): ``q`` (one or one per frame) against the robot, the
+    marker count against the learned model, and the markers' distance from the base (mm or an
+    unregistered frame). Returns ``frame index -> Configuration``.
+
+    Raises
+    ------
+    ConfigurationError, MeasurementError
+        Naming what is wrong.
+    """
+    if not isinstance(traj, MarkerTrajectory):
+        raise ConfigurationError(f"traj must be a MarkerTrajectory, got {type(traj).__name__}")
+    q_at = _per_frame_configurations(q, len(traj))
+    est = estimator
+    robot = getattr(est, "robot", None)
+    if robot is None or len(traj) == 0:
+        return q_at
+    q0 = q_at(0)
+    robot.check_configuration(q0)
+    K = traj.positions.shape[1]
+    model = getattr(est, "model", None)
+    if model is not None and getattr(est, "mode", "") != "ipopt" and K != model.n_markers:
+        labels = ", ".join(traj.labels[:4]) + (", ..." if K > 4 else "")
+        raise MeasurementError(
+            f"the recording has {K} markers per frame ({labels}) but the model was trained "
+            f"with K = {model.n_markers}: select the {model.n_markers} backbone markers in "
+            "order (MarkerTrajectory.select(labels), or `ctcr-est track --labels`)"
+        )
+    seen = np.flatnonzero(~np.isnan(traj.positions[:, :, 0]).all(axis=1))
+    for i in seen[:10]:
+        check_marker_reach(traj.positions[i], robot.length(q_at(int(i))),
+                           name=f"recording frame {int(i)} (t = {traj.times[i]:.4g} s)")  # fmt: skip
+    return q_at
 
 
 def top_reasons(reasons: Counter[str], k: int = 3) -> str:
