@@ -273,10 +273,10 @@ class HybridRefiner:
         one: the cold (linear-response) start, and with N free one more Gaussian (the DDCA
         profile may hide a peak). Same N: the lower posterior objective wins (marker chi^2 plus
         the prior's -2 log density); N + 1: only a lower residual. A weakened or dropped prior
-        whose fit still misses the markers at their stated noise (the misfit is the model's,
-        e.g. a registration offset, not the prior's), or that put opposing loads at the
-        amplitude bound (markers that cannot separate the loads), is overruled: the learned
-        prior at its default weight decides.
+        whose fit still misses the markers at their stated noise (:meth:`fits_at_noise`; the
+        misfit is then the model's, e.g. a registration offset, not the prior's), or that put
+        opposing loads at the amplitude bound (markers that cannot separate the loads), is
+        overruled: the learned prior at its default weight decides.
         """
         o, opts = self.options, self.inverse_options
         deadline = start + o.max_time_s
@@ -316,7 +316,9 @@ class HybridRefiner:
             if est2.ipopt_success and est2.residual < est.residual:
                 est = attempts.best = est2
         if weight.path != "kept" and (
-            self.at_amplitude_bound(est) or est.residual > fit_tol_of(self.inverse_options)
+            self.at_amplitude_bound(est)
+            or est.residual > fit_tol_of(self.inverse_options)
+            or not self.fits_at_noise(est, y)
         ):
             scale = o.prior_scale_for(fit.loads.n)
             weight = dataclasses.replace(weight, path="kept", scale=scale, cov=scale * cov1)
@@ -352,12 +354,35 @@ class HybridRefiner:
         return {"f_body": est.f_body + delta, "f_world": f_world, "f_body_std": band,
                 "uncertainty": "fused"}  # fmt: skip
 
+    def fits_at_noise(self, est: ForceEstimate, y: np.ndarray) -> bool:
+        """Whether ``est`` fits the markers ``y (K, 3)`` at their stated noise ``sigma``
+        (``InverseOptions.marker_noise``, not the inflated one): its misfit ``K_seen rms^2 /
+        sigma^2`` below the chi^2(3 K_seen - n_free) point at ``prior_conflict``, the level of
+        the conflict test. A fit of a weakened prior that absorbs a registration offset with
+        loads sits above it (on validation offset data, 1.5 x the noise level where a fit at
+        the noise has 1.0), below ``fit_factor * sigma`` (3 x)."""
+        level = self.options.prior_conflict
+        seen = int((~np.isnan(y).any(axis=1)).sum())
+        if level <= 0 or seen == 0 or not math.isfinite(est.residual):
+            return True
+        dof = max(3 * seen - int(est.n_free or 0), 1)
+        chi2_misfit = seen * (est.residual / self.inverse_options.marker_noise) ** 2
+        return bool(chi2_misfit <= _chi2_point(level, dof))
+
     def at_amplitude_bound(self, est: ForceEstimate) -> bool:
         """Whether an amplitude of ``est``'s mixture sits at ``InverseOptions.amplitude_max``."""
         if est.loads is None:
             return False
         amps = np.abs(np.concatenate([est.loads.ax, est.loads.ay]))
         return bool(np.any(amps >= 0.99 * self.inverse_options.amplitude_max))
+
+
+@functools.lru_cache(maxsize=256)
+def _chi2_point(level: float, dof: int) -> float:
+    """The chi^2(dof) upper point at ``level``."""
+    from scipy.stats import chi2
+
+    return float(chi2.isf(level, dof))
 
 
 @functools.lru_cache(maxsize=64)

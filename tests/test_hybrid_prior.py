@@ -4,6 +4,7 @@ learned prior; typed diagnostics; the Laplace covariance of the resultant."""
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 import pytest
@@ -12,7 +13,7 @@ from scipy.stats import chi2
 import ctcr_est as ce
 from ctcr_est.hybrid import PriorWeight
 from ctcr_est.metrics import profile_error
-from solvers.inverse import InverseOptions, marker_linearisation
+from solvers.inverse import InverseOptions, fit_tol_of, marker_linearisation
 
 ROBOT = ce.load_robot("paper_2tube")
 Q = ce.Configuration((0.3, 0.9), (0.0, 0.0))
@@ -241,3 +242,43 @@ def test_a_weakened_fit_that_misses_the_markers_keeps_the_default_prior(shipped,
     offset = hybrid.estimate(y + np.array([0.0, 6e-4, 0.0]), Q)  # no load explains a shift
     assert offset.prior == "kept" and offset.extra["starts_hybrid"] >= 2
     assert offset.uncertainty == "fused"
+
+
+def test_a_weakened_fit_above_the_noise_but_within_fit_tolerance_keeps_the_default_prior(
+    shipped, monkeypatch
+):
+    """The chi-square test at the stated noise, not ``fit_factor * sigma`` (3 sigma), decides
+    whether a weakened fit explains the markers: a 0.25 mm shift (1.5x the noise level of the
+    RMS residual, within 0.3 mm) is absorbed by the weakened loads and must be overruled."""
+    loads = ce.GaussianLoads((0.5,), (0.0,), (0.55 * S,), (1000.0,))
+    y = _markers(loads, seed=7)
+    hybrid = _hybrid_with_a_weakened_prior(shipped, monkeypatch, tau=1.0)
+    refiner = hybrid._refiner
+    shifted = y + np.array([0.0, 2.5e-4, 0.0])
+    seen = []
+    real = refiner.fits_at_noise
+    monkeypatch.setattr(refiner, "fits_at_noise", lambda est, yy: seen.append(est) or real(est, yy))
+    r = hybrid.estimate(shifted, Q)
+    first = seen[0]
+    assert first.residual < fit_tol_of(refiner.inverse_options)  # the old rule kept it
+    assert not real(first, shifted)
+    assert r.prior == "kept" and r.extra["starts_hybrid"] >= 2
+
+
+def test_fits_at_noise_is_a_chi_square_test_at_the_stated_noise(shipped):
+    refiner = ce.Estimator(ROBOT, "hybrid", model=shipped.model, n_loads=1)._refiner
+    sigma = refiner.inverse_options.marker_noise
+    y = np.zeros((12, 3))
+    y[3] = np.nan  # 11 markers seen: chi^2(33 - 3) at 0.01 is 50.9
+    at = dataclasses.replace(_est_stub(), residual=math.sqrt(3) * sigma, n_free=3)
+    assert refiner.fits_at_noise(at, y)  # a fit at the noise: chi^2 = 33
+    above = dataclasses.replace(at, residual=1.5 * math.sqrt(3) * sigma)  # chi^2 = 74
+    assert not refiner.fits_at_noise(above, y)
+    assert refiner.fits_at_noise(dataclasses.replace(at, residual=2.1 * sigma), y)  # 48.5
+    assert not refiner.fits_at_noise(dataclasses.replace(at, residual=2.2 * sigma), y)  # 53.2
+
+
+def _est_stub() -> ce.ForceEstimate:
+    s = np.linspace(0.0, S, 50)
+    return ce.ForceEstimate(s=s, f_body=np.zeros((50, 2)), f_world=np.zeros((50, 3)), loads=None,
+                            mode="hybrid", converged=True, residual=0.0, elapsed_s=0.0, status="")  # fmt: skip
