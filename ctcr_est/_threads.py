@@ -45,8 +45,10 @@ def _load_casadi_blas() -> None:
 
 
 def _blas_libraries() -> list[Any]:
-    """threadpoolctl's controllers of numpy's, scipy's and CasADi's OpenBLAS (found once)."""
+    """threadpoolctl's controllers of numpy's, scipy's and CasADi's OpenBLAS (found once;
+    scipy's is loaded first, as a spawned worker may not have imported it yet)."""
     if _STATE["libraries"] is None:
+        import scipy.linalg  # noqa: F401  (loads scipy's OpenBLAS)
         import threadpoolctl
 
         if hasattr(threadpoolctl, "register"):  # a threadpoolctl that takes custom libraries
