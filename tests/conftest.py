@@ -12,6 +12,8 @@ import shutil
 import sys
 import tempfile
 from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -47,6 +49,18 @@ def _seeded() -> Iterator[None]:
     if torch is not None:
         torch.manual_seed(0)
     yield
+
+
+def import_benchmark(name: str) -> Any:
+    """The script ``benchmarks/NAME.py`` as a module (the folder is not a package)."""
+    import importlib
+
+    bench = str(Path(__file__).resolve().parent.parent / "benchmarks")
+    sys.path.insert(0, bench)
+    try:
+        return importlib.import_module(name)
+    finally:
+        sys.path.remove(bench)
 
 
 def make_rod(length: float = 1.0, diameter: float = 0.01, E: float = 200e9) -> ce.Robot:

@@ -2,18 +2,11 @@
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
-BENCH = Path(__file__).resolve().parent.parent / "benchmarks"
+from conftest import import_benchmark
 
 
 def test_modes_benchmark_reports_efficiency_coverage_and_model_selection(tmp_path, capsys):
-    sys.path.insert(0, str(BENCH))
-    try:
-        import modes
-    finally:
-        sys.path.remove(str(BENCH))
+    modes = import_benchmark("modes")
     out = tmp_path / "modes.md"
     args = ["--n", "2", "--peaks", "1", "--sets", "offset", "--baseline-n", "0",
             "--data", str(tmp_path / "data"), "--out", str(out)]  # fmt: skip
@@ -35,11 +28,7 @@ def test_modes_benchmark_reports_efficiency_coverage_and_model_selection(tmp_pat
 
 
 def test_compare_modes_finds_changed_accuracy_and_reports_latency_ratios(tmp_path, capsys):
-    sys.path.insert(0, str(BENCH))
-    try:
-        import compare_modes
-    finally:
-        sys.path.remove(str(BENCH))
+    compare_modes = import_benchmark("compare_modes")
     head = "## d1, N = 1\nmode  n  a  b  c  d  e  f  g  h  latency median (ms)  p95 (ms)  x\n"
     row = "hybrid  70  {err}  0.1  0.1  0.01  0.01  0.6  11  0.16  {lat}  {p95}  78 %\n"
     old, new = tmp_path / "old.txt", tmp_path / "new.txt"

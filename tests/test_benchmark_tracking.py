@@ -4,17 +4,12 @@ process noise on a turning contact."""
 from __future__ import annotations
 
 import sys
-from pathlib import Path
 
-BENCH = Path(__file__).resolve().parent.parent / "benchmarks"
+from conftest import import_benchmark
 
 
 def test_tracking_benchmark_reports_fixed_auto_and_adapted_rows(capsys, monkeypatch):
-    sys.path.insert(0, str(BENCH))
-    try:
-        import tracking
-    finally:
-        sys.path.remove(str(BENCH))
+    tracking = import_benchmark("tracking")
     monkeypatch.setattr(sys, "argv", [
         "tracking.py", "--duration", "2", "--rate", "30", "--estimator", "ddca", "--turn", "90",
         "--period", "1", "--solve-every", "0.1", "--process-noise", "0.01", "auto", "adapt",

@@ -18,7 +18,10 @@ def _counts() -> dict[str, int]:
 
 @pytest.fixture
 def two_blas_threads():
-    """numpy's, scipy's and CasADi's BLAS at two threads (skipped where they cannot have two)."""
+    """numpy's, scipy's and CasADi's BLAS at two threads. OpenBLAS caps its threads at the
+    cores it found: on a one-core machine there is no second thread to limit, and the tests
+    that need the real libraries are skipped (the limit-and-restore logic is tested on
+    stand-ins below, everywhere)."""
     libs = _threads._blas_libraries()
     saved = [lib.num_threads for lib in libs]
     for lib in libs:
@@ -38,12 +41,30 @@ def test_numpy_scipy_and_casadi_blas_are_found():
     assert any("casadi-tp-openblas" in n for n in names), names
 
 
-def test_single_blas_thread_limits_inside_and_restores_after_nested_blocks(two_blas_threads):
+class _StandIn:
+    """A BLAS library controller with a thread count and nothing else."""
+
+    def __init__(self, n: int) -> None:
+        self.num_threads = n
+
+    def set_num_threads(self, n: int) -> None:
+        self.num_threads = n
+
+
+def test_single_blas_thread_limits_inside_and_restores_after_nested_blocks(monkeypatch):
+    libs = [_StandIn(4), _StandIn(2), _StandIn(1)]
+    monkeypatch.setitem(_threads._STATE, "libraries", libs)
+    with _threads.single_blas_thread():
+        assert [lib.num_threads for lib in libs] == [1, 1, 1]
+        with _threads.single_blas_thread():
+            assert [lib.num_threads for lib in libs] == [1, 1, 1]
+        assert [lib.num_threads for lib in libs] == [1, 1, 1]  # still inside the outer block
+    assert [lib.num_threads for lib in libs] == [4, 2, 1]
+
+
+def test_the_real_libraries_are_limited_and_restored(two_blas_threads):
     with _threads.single_blas_thread():
         assert set(_counts().values()) == {1}
-        with _threads.single_blas_thread():
-            assert set(_counts().values()) == {1}
-        assert set(_counts().values()) == {1}  # still inside the outer block
     assert set(_counts().values()) == {2}
 
 

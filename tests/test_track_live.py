@@ -3,6 +3,7 @@ simulated recording, tracked until --frames, saved, latency reported (issue #14)
 
 from __future__ import annotations
 
+import itertools
 import queue
 import socket
 import struct
@@ -101,22 +102,14 @@ def test_recording_and_natnet_are_exclusive(tmp_path, capsys):
 def test_ctrl_c_saves_what_was_tracked(tmp_path, capsys, monkeypatch):
     traj, _ = simulate_recording(ROBOT, Q, 0.5, 30.0, solve_every=0.25, seed=5)
 
-    class Interrupted:
+    class Interrupted(FakeStream):
         """A stream that delivers 7 frames, then the user presses Ctrl-C."""
 
-        def __init__(self, *args, **kwargs):
-            pass
-
-        def __enter__(self):
-            return self
-
-        def __exit__(self, *exc):
-            return False
-
         def __iter__(self):
-            for i in range(7):
-                yield ce.mocap.MarkerFrame(float(traj.times[i]), traj.positions[i], traj.labels)
+            yield from itertools.islice(super().__iter__(), 7)
             raise KeyboardInterrupt
+
+    Interrupted.traj = traj
 
     monkeypatch.setattr(ce.mocap, "NatNetSource", Interrupted)
     out = tmp_path / "live.npz"

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import import_benchmark
 
 import ctcr_est as ce
 from ctcr_est.cli import _join_negative_values, main
@@ -194,15 +195,7 @@ def test_registration_to_the_model_shape_recovers_the_transform_and_drops_an_out
 
 
 def test_a_raw_take_through_the_command_line_matches_registered_markers(capsys):
-    import sys
-    from pathlib import Path
-
-    bench = Path(__file__).resolve().parent.parent / "benchmarks"
-    sys.path.insert(0, str(bench))
-    try:
-        import track_workflow
-    finally:
-        sys.path.remove(str(bench))
+    track_workflow = import_benchmark("track_workflow")
     assert track_workflow.main(["--duration", "1", "--rate", "30"]) == 0
     out = capsys.readouterr().out
     ratio = float(out.split("ratio take / reference:")[1].split()[0])
