@@ -5,11 +5,14 @@ Prints, side by side in one process:
 1. markers in millimetres to each estimator mode (and the tracker): the time to the
    ``MeasurementError`` against the time of a valid estimate of the same frame (issue #15's
    goal: under 0.1 s of work);
-2. a load far beyond anything the robot holds (1e6 N/m on the 1 m steel rod) to each solver at
+2. the same markers in millimetres through the command line, ``ctcr-est track`` (a 120-frame
+   ``.npz`` take) and ``ctcr-est estimate`` (one frame), each a fresh process: wall time to the
+   exit and its one-line message (issue #14's goal: within 2 s, naming the unit);
+3. a load far beyond anything the robot holds (1e6 N/m on the 1 m steel rod) to each solver at
    its default budget: the time until the ``SolverError`` and its status (goal: no call over
    30 s).
 
-Run: ``python benchmarks/bad_input.py`` (``--quick`` skips part 2, which takes about a minute).
+Run: ``python benchmarks/bad_input.py`` (``--quick`` skips part 3, which takes about a minute).
 """
 
 from __future__ import annotations
@@ -35,6 +38,38 @@ def timed(call: Callable[[], Any]) -> tuple[float, str]:
         status = getattr(err, "status", "")
         what = type(err).__name__ + (f" ({status})" if status else "")
     return time.perf_counter() - start, what
+
+
+def command_line(mm: ce.MarkerTrajectory, q: ce.Configuration) -> None:
+    """Part 2: markers in mm through ``ctcr-est track`` and ``estimate``, fresh processes."""
+    import subprocess
+    import sys
+    import tempfile
+    from pathlib import Path
+
+    alpha, beta = (",".join(f"{v:g}" for v in vals) for vals in (q.alpha, q.beta))
+    with tempfile.TemporaryDirectory() as tmp:
+        take, frame = Path(tmp) / "take_mm.npz", Path(tmp) / "frame_mm.npz"
+        np.savez(take, times=mm.times, positions=mm.positions, labels=np.array(mm.labels))
+        np.savez(frame, markers=mm.positions[0])
+        script = Path(sys.executable).with_name("ctcr-est")  # what a user runs
+        cli = [str(script)] if script.exists() else [sys.executable, "-m", "ctcr_est.cli"]
+        q_args = ["--alpha", alpha, f"--beta={beta}"]
+        runs = {
+            "track (120 frames)": [*cli, "track", str(take), *q_args, "--out", f"{tmp}/t.npz"],
+            "estimate --mode ddca": [*cli, "estimate", "--markers", str(frame), *q_args,
+                                     "--mode", "ddca", "--pretrained", "paper_2tube"],
+        }  # fmt: skip
+        print()
+        print("| millimetres, command line | wall (s) | exit | message |")
+        print("|---|---:|---:|---|")
+        for name, cmd in runs.items():
+            t0 = time.perf_counter()
+            proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
+            wall = time.perf_counter() - t0
+            lines = proc.stderr.strip().splitlines()
+            message = lines[-1][:110] if lines else "(nothing on stderr)"
+            print(f"| {name} | {wall:.2f} | {proc.returncode} | {message} ({len(lines)} line(s)) |")
 
 
 def main() -> None:
@@ -63,6 +98,7 @@ def main() -> None:
     t_ok, _ = timed(lambda: tracker.run(ok, q))
     t_mm, what = timed(lambda: tracker.run(mm, q))
     print(f"| 120 frames | tracker (ddca) | {1e3 * t_ok:.2f} | {1e3 * t_mm:.3f} | {what} |")
+    command_line(mm, q)
     if args.quick:
         return
 
