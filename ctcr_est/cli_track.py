@@ -615,7 +615,7 @@ def run_track(args: argparse.Namespace) -> int:
         opts["process_noise"] = parse_floats(args.process_noise, "--process-noise")[0]
     tracker = ce.ForceTracker.from_estimator(inp.est, **opts)
     t0 = time.perf_counter()
-    estimates = _parallel_estimates(args, tracker, traj, q)
+    estimates = _parallel_estimates(args, traj, q)
     tracked = tracker.run(traj, q, smooth=args.smooth, progress=args.progress,
                           process_noise="auto" if auto else None, estimates=estimates)  # fmt: skip
     wall = time.perf_counter() - t0
@@ -672,14 +672,14 @@ def _track_input(args: argparse.Namespace) -> _TrackInput:
     return _TrackInput(traj, est, q, q0, used, q_text, registered)
 
 
-def _parallel_estimates(args: argparse.Namespace, tracker: Any, traj: Any, q: Any) -> Any:
+def _parallel_estimates(args: argparse.Namespace, traj: Any, q: Any) -> Any:
     """The per-frame estimates of a parallel run (``--workers`` > 1 or ``--scheduler``), kept
-    in the frames folder; None for a serial run (the tracker estimates the frames itself)."""
+    in the frames folder; None for a serial run (the tracker estimates the frames itself). The
+    take was checked (``check_recording``) before."""
     import ctcr_est as ce
 
     if not (args.workers > 1 or args.scheduler):
         return None
-    tracker.check_recording(traj, q)  # before any work: marker count, units, q
     from .frames import EstimatorSpec, estimate_frames
 
     spec = EstimatorSpec(args.checkpoint, args.pretrained, args.mode)
