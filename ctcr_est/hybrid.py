@@ -21,7 +21,13 @@ from typing import Any
 
 import numpy as np
 
-from solvers.inverse import InverseOptions, estimate_loads, fit_tol_of, marker_linearisation
+from solvers.inverse import (
+    InverseOptions,
+    estimate_loads,
+    fit_tol_of,
+    marker_linearisation,
+    misfit_rejects_noise,
+)
 
 from ._threads import one_blas_thread
 from .configuration import Configuration
@@ -361,13 +367,10 @@ class HybridRefiner:
         the conflict test. A fit of a weakened prior that absorbs a registration offset with
         loads sits above it (on validation offset data, 1.5 x the noise level where a fit at
         the noise has 1.0), below ``fit_factor * sigma`` (3 x)."""
-        level = self.options.prior_conflict
         seen = int((~np.isnan(y).any(axis=1)).sum())
-        if level <= 0 or seen == 0 or not math.isfinite(est.residual):
-            return True
-        dof = max(3 * seen - int(est.n_free or 0), 1)
-        chi2_misfit = seen * (est.residual / self.inverse_options.marker_noise) ** 2
-        return bool(chi2_misfit <= _chi2_point(level, dof))
+        return not misfit_rejects_noise(est.residual, seen, int(est.n_free or 0),
+                                        self.inverse_options.marker_noise,
+                                        self.options.prior_conflict)  # fmt: skip
 
     def at_amplitude_bound(self, est: ForceEstimate) -> bool:
         """Whether an amplitude of ``est``'s mixture sits at ``InverseOptions.amplitude_max``."""
@@ -375,14 +378,6 @@ class HybridRefiner:
             return False
         amps = np.abs(np.concatenate([est.loads.ax, est.loads.ay]))
         return bool(np.any(amps >= 0.99 * self.inverse_options.amplitude_max))
-
-
-@functools.lru_cache(maxsize=256)
-def _chi2_point(level: float, dof: int) -> float:
-    """The chi^2(dof) upper point at ``level``."""
-    from scipy.stats import chi2
-
-    return float(chi2.isf(level, dof))
 
 
 @functools.lru_cache(maxsize=64)

@@ -51,10 +51,14 @@ from .response import (
 from .solve import check_markers_suffice, estimate_loads
 from .uncertainty import (
     laplace_covariance,
+    linear_profile_band,
     marker_information,
     marker_linearisation,
+    misfit_inflation,
+    misfit_rejects_noise,
     profile_band,
     resultant_covariance,
+    sampled_profile_band,
 )
 
 __all__ = [
@@ -72,11 +76,15 @@ __all__ = [
     "get_problem",
     "inverse_mesh",
     "laplace_covariance",
+    "linear_profile_band",
     "linear_response_guess",
     "marker_information",
     "marker_linearisation",
+    "misfit_inflation",
+    "misfit_rejects_noise",
     "profile_band",
     "profile_grid",
     "resultant_covariance",
+    "sampled_profile_band",
     "unloaded_response",
 ]

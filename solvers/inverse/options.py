@@ -67,6 +67,15 @@ class InverseOptions:
         :class:`SolverError` (status ``"time_budget"``) saying what was tried.
     covariance : bool
         Compute the Laplace covariance and the profile band.
+    band : {"sampled", "linear"}
+        How the Laplace covariance becomes the profile band: propagated through the profile by
+        sampling (``solvers.inverse.sampled_profile_band``, the default), or linearised at the
+        estimate (``linear_profile_band``: too narrow in the tails of an uncertain Gaussian).
+    misfit_level : float
+        Significance level of the marker chi-square above which the Laplace covariance is
+        scaled by ``chi^2 / dof`` (``solvers.inverse.misfit_inflation``); 0 switches it off.
+    band_samples : int
+        Draws of the sampled band (>= 64; 256: 0.3-0.6 ms for N = 1-3).
     hessian : {"exact", "gauss-newton"}
         Ipopt's Hessian: the exact Hessian of the Lagrangian (default), or the objective's own
         (Gauss-Newton: positive semidefinite, exact only at a zero-residual fit, so with noisy
@@ -95,6 +104,9 @@ class InverseOptions:
     max_iter: int = 200
     max_time_s: float = 20.0
     covariance: bool = True
+    band: str = "sampled"
+    band_samples: int = 256
+    misfit_level: float = 0.01
     hessian: str = "exact"
     fit_factor: float = 3.0
     collocation: CollocationOptions = field(default_factory=inverse_mesh)
@@ -129,6 +141,26 @@ class InverseOptions:
         if self.hessian not in ("gauss-newton", "exact"):
             raise ConfigurationError(
                 f"InverseOptions.hessian must be 'gauss-newton' or 'exact', got {self.hessian!r}"
+            )
+        if not (
+            isinstance(self.misfit_level, (int, float))
+            and not isinstance(self.misfit_level, bool)
+            and 0.0 <= self.misfit_level < 1.0
+        ):
+            raise ConfigurationError(
+                f"InverseOptions.misfit_level must be in [0, 1), got {self.misfit_level!r}"
+            )
+        if self.band not in ("sampled", "linear"):
+            raise ConfigurationError(
+                f"InverseOptions.band must be 'sampled' or 'linear', got {self.band!r}"
+            )
+        if (
+            isinstance(self.band_samples, bool)
+            or not isinstance(self.band_samples, int)
+            or self.band_samples < 64
+        ):
+            raise ConfigurationError(
+                f"InverseOptions.band_samples must be an int >= 64, got {self.band_samples!r}"
             )
         if not isinstance(self.max_iter, int) or self.max_iter < 1:
             raise ConfigurationError(f"InverseOptions.max_iter must be >= 1, got {self.max_iter!r}")

@@ -25,7 +25,12 @@ from ..collocation import CollocationSolution
 from .nlp import InverseProblem, IpoptResult, get_problem
 from .options import InverseOptions, fit_tol_of, profile_grid
 from .response import linear_response_guess
-from .uncertainty import laplace_covariance, profile_band, resultant_covariance
+from .uncertainty import (
+    laplace_covariance,
+    misfit_inflation,
+    profile_band,
+    resultant_covariance,
+)
 
 __all__ = ["check_markers_suffice", "estimate_loads"]
 
@@ -121,7 +126,7 @@ def estimate_loads(
                               deadline=deadline)  # fmt: skip
     converged = best.success and best.rms <= fit_tol
     loads = best.loads.sorted()
-    out = _make_estimate(prob, robot, q, best, loads, opts, start, converged, tried)
+    out = _make_estimate(prob, robot, q, best, loads, opts, start, converged, tried, n_used)
     return out
 
 
@@ -305,7 +310,7 @@ def _solve_from(prob: InverseProblem, robot: Robot, q: Configuration, g: Gaussia
 
 def _make_estimate(prob: InverseProblem, robot: Robot, q: Configuration, best: IpoptResult,
                    loads: GaussianLoads, opts: InverseOptions, start: float, converged: bool,
-                   tried: int) -> ForceEstimate:  # fmt: skip
+                   tried: int, n_seen: int) -> ForceEstimate:  # fmt: skip
     S = robot.length(q)
     s_grid = profile_grid(S)
     f_body = loads.profile(s_grid)
@@ -324,7 +329,9 @@ def _make_estimate(prob: InverseProblem, robot: Robot, q: Configuration, best: I
             order = np.argsort(best.loads.mu, kind="stable")
             n_blocks = prob.n_theta // prob.n
             perm = np.concatenate([b * prob.n + order for b in range(n_blocks)])
-            cov = cov_unsorted[np.ix_(perm, perm)]
+            cov = cov_unsorted[np.ix_(perm, perm)] * misfit_inflation(
+                best.rms, n_seen, prob.n_theta, opts
+            )
             band = profile_band(loads, cov, s_grid, opts)
             res_cov = resultant_covariance(loads, cov, s_grid, R, opts)
         except (RuntimeError, ValueError, np.linalg.LinAlgError) as err:

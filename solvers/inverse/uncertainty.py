@@ -5,6 +5,8 @@ linearisation of the markers in the loads (:func:`marker_information`, the Fishe
 
 from __future__ import annotations
 
+import functools
+import math
 from dataclasses import replace
 from typing import Any
 
@@ -20,11 +22,16 @@ from .nlp import InverseProblem, IpoptResult, get_problem
 from .options import InverseOptions
 
 __all__ = [
+    "BAND_SEED",
     "laplace_covariance",
+    "linear_profile_band",
     "marker_information",
     "marker_linearisation",
+    "misfit_inflation",
+    "misfit_rejects_noise",
     "profile_band",
     "resultant_covariance",
+    "sampled_profile_band",
 ]
 
 
@@ -47,14 +54,162 @@ def laplace_covariance(prob: InverseProblem, solved: IpoptResult) -> np.ndarray:
         return np.linalg.pinv(H)
 
 
+def misfit_rejects_noise(rms: float, n_seen: int, n_free: int, sigma: float,
+                         level: float) -> bool:  # fmt: skip
+    """Whether a fit's marker misfit rejects the noise ``sigma`` (m): ``chi^2 = K rms^2 /
+    sigma^2`` (``K`` seen markers, ``rms`` their RMS residual in m) above the chi^2(3 K -
+    n_free) point at ``level``. False for ``level <= 0``, no degree of freedom or a non-finite
+    ``rms``."""
+    dof = 3 * int(n_seen) - int(n_free)
+    if level <= 0 or dof < 1 or not math.isfinite(rms):
+        return False
+    return bool(n_seen * (rms / sigma) ** 2 > _chi2_point(float(level), dof))
+
+
+def misfit_inflation(rms: float, n_seen: int, n_free: int, opts: InverseOptions) -> float:
+    """Factor (>= 1) on the Laplace covariance of a fit that does not explain the markers at
+    their noise ``sigma = opts.marker_noise``: ``chi^2 / dof`` when the misfit rejects the noise
+    at ``opts.misfit_level`` (:func:`misfit_rejects_noise`), else 1.
+
+    The least-squares covariance with the noise estimated from the residual, used only where the
+    data reject the stated noise (a registration offset, a contact the mixture cannot shape):
+    a fit at the noise keeps its band, one that misses the markers gets a band as wide as its
+    misfit says. ``misfit_level = 0`` switches it off.
+    """
+    sigma = opts.marker_noise
+    if not misfit_rejects_noise(rms, n_seen, n_free, sigma, opts.misfit_level):
+        return 1.0
+    return float(n_seen * (rms / sigma) ** 2 / (3 * int(n_seen) - int(n_free)))
+
+
+@functools.lru_cache(maxsize=256)
+def _chi2_point(level: float, dof: int) -> float:
+    """The chi^2(dof) upper point at ``level``."""
+    from scipy.stats import chi2
+
+    return float(chi2.isf(level, dof))
+
+
 def profile_band(loads: GaussianLoads, cov: np.ndarray, s: np.ndarray,
                   opts: InverseOptions) -> np.ndarray:  # fmt: skip
-    """One-sigma band of the body-frame profile from the parameter covariance (linearised)."""
+    """One-sigma band (n, 2) N/m of the body-frame profile at ``s`` from the covariance ``cov``
+    of the SI load parameters ``(ax, [ay], mu, [c])`` (components sorted as in ``loads``):
+    :func:`sampled_profile_band` for ``opts.band == "sampled"`` (the default), else
+    :func:`linear_profile_band`."""
+    if opts.band == "sampled":
+        return sampled_profile_band(loads, cov, s, opts)
+    return linear_profile_band(loads, cov, s, opts)
+
+
+def linear_profile_band(loads: GaussianLoads, cov: np.ndarray, s: np.ndarray,
+                        opts: InverseOptions) -> np.ndarray:  # fmt: skip
+    """One-sigma band (n, 2) N/m of the body-frame profile, linearised: ``sqrt(diag(J cov
+    J^T))`` with ``J`` the profile's Jacobian at ``loads``. Exact for a Gaussian posterior
+    whose spread is small against the Gaussians' width; in the tails of a component whose
+    position is uncertain it is far too narrow (the profile is exponential in ``mu`` there)."""
     J = loads.profile_jacobian(s, opts.directions, with_c=opts.estimate_c)
     Jx, Jy = J[:, 0, :], J[:, 1, :]
     vx = np.einsum("ij,jk,ik->i", Jx, cov, Jx)
     vy = np.einsum("ij,jk,ik->i", Jy, cov, Jy)
     return np.sqrt(np.maximum(np.column_stack([vx, vy]), 0.0))
+
+
+BAND_SEED = 20261215
+"""Seed of the standard normal draws of :func:`sampled_profile_band` (the same draws on every
+call: a band is a deterministic function of the estimate)."""
+
+
+def sampled_profile_band(loads: GaussianLoads, cov: np.ndarray, s: np.ndarray,
+                         opts: InverseOptions) -> np.ndarray:  # fmt: skip
+    """One-sigma band (n, 2) N/m of the body-frame profile, the Laplace posterior propagated
+    through the profile without linearising it.
+
+    ``opts.band_samples`` load vectors are drawn from ``N(theta_hat, cov)`` restricted to the
+    NLP's bounds (``|a| <= amplitude_max``, ``mu / S`` in ``mu_bounds``, ``c`` in ``c_bounds``,
+    ``S = s[-1]``; draws outside are rejected, and when fewer than a quarter of four rounds of
+    draws fall inside, the rest are clipped to the bounds). At every profile point the
+    deviations ``d = |f(theta_j) - f(theta_hat)|`` have a 68.3 % point ``q1`` and a 95.4 % point
+    ``q2``; the band is ``sqrt(q1 q2 / 2)``, the sigma of the normal law that matches both in
+    the log (for a normal posterior ``q1 = q2 / 2 = sigma``: the linearised band). Where the
+    profile is nonlinear in the parameters (the tails of a Gaussian whose position is
+    uncertain, an amplitude the markers barely see), the deviations are skewed and heavy-tailed
+    and the linearised band misses the truth there (docs/hybrid.md, "The band").
+    """
+    theta_hat, lo, hi = _theta_box(loads, s, opts)
+    p = theta_hat.size
+    cov = 0.5 * (np.asarray(cov, dtype=float) + np.asarray(cov, dtype=float).T)
+    if cov.shape != (p, p) or not np.all(np.isfinite(cov)):
+        raise ValueError(f"covariance of shape {cov.shape} for {p} load parameters")
+    ev, vecs = np.linalg.eigh(cov)
+    factor = vecs * np.sqrt(np.clip(ev, 0.0, None))  # cov = factor factor^T
+    n = int(opts.band_samples)
+    draws = theta_hat + _standard_normal(4 * n, p) @ factor.T
+    inside = np.all((draws >= lo) & (draws <= hi), axis=1)
+    kept = draws[inside][:n]
+    if kept.shape[0] < n:  # a posterior mostly outside the bounds: the rest at the bounds
+        extra = np.clip(draws[~inside][: n - kept.shape[0]], lo, hi)
+        kept = np.vstack([kept, extra])
+    f_hat = loads.profile(s)
+    dev = np.abs(_mixture_profiles(kept, loads, s, opts) - f_hat[None])  # (n, len(s), 2)
+    q1, q2 = _quantiles(dev.reshape(n, -1), (0.683, 0.954))
+    return np.sqrt(q1 * 0.5 * q2).reshape(f_hat.shape)
+
+
+def _quantiles(x: np.ndarray, levels: tuple[float, ...]) -> list[np.ndarray]:
+    """Quantiles of ``x (M, m)`` over its rows (``np.quantile``'s linear rule; a sort of the
+    contiguous transpose, three times faster than ``np.quantile(axis=0)`` on (512, 100))."""
+    srt = np.sort(np.ascontiguousarray(x.T), axis=1)
+    out = []
+    for q in levels:
+        h = (srt.shape[1] - 1) * q
+        i = int(math.floor(h))
+        j = min(i + 1, srt.shape[1] - 1)
+        out.append(srt[:, i] + (h - i) * (srt[:, j] - srt[:, i]))
+    return out
+
+
+def _theta_box(loads: GaussianLoads, s: np.ndarray,
+               opts: InverseOptions) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+    """The SI parameter vector ``(ax, [ay], mu, [c])`` of ``loads`` and the NLP's bounds on it."""
+    n = loads.n
+    S = float(np.max(s))
+    blocks = [np.asarray(loads.ax, dtype=float)]
+    bounds = [(-opts.amplitude_max, opts.amplitude_max)]
+    if opts.directions == "d1d2":
+        blocks.append(np.asarray(loads.ay, dtype=float))
+        bounds.append((-opts.amplitude_max, opts.amplitude_max))
+    blocks.append(np.asarray(loads.mu, dtype=float))
+    bounds.append((opts.mu_bounds[0] * S, opts.mu_bounds[1] * S))
+    if opts.estimate_c:
+        blocks.append(np.asarray(loads.c, dtype=float))
+        bounds.append(opts.c_bounds)
+    lo = np.concatenate([np.full(n, b[0]) for b in bounds])
+    hi = np.concatenate([np.full(n, b[1]) for b in bounds])
+    # the estimate itself may sit a rounding error outside (Ipopt's bound relaxation)
+    theta = np.concatenate(blocks)
+    return theta, np.minimum(lo, theta), np.maximum(hi, theta)
+
+
+def _mixture_profiles(theta: np.ndarray, loads: GaussianLoads, s: np.ndarray,
+                      opts: InverseOptions) -> np.ndarray:  # fmt: skip
+    """Body-frame profiles (M, n, 2) N/m of the parameter vectors ``theta (M, P)`` (the layout
+    of :func:`_theta_box`; ``ay`` and ``c`` from ``loads`` when not among them)."""
+    n = loads.n
+    blocks = iter(np.split(theta, theta.shape[1] // n, axis=1))
+    ax = next(blocks)
+    ay = next(blocks) if opts.directions == "d1d2" else np.broadcast_to(loads.ay, ax.shape)
+    mu = next(blocks)
+    c = next(blocks) if opts.estimate_c else np.broadcast_to(loads.c, ax.shape)
+    g = np.exp(-c[:, None, :] * (s[None, :, None] - mu[:, None, :]) ** 2)  # (M, n, N)
+    return g @ np.stack([ax, ay], axis=-1)  # (M, n, 2)
+
+
+@functools.lru_cache(maxsize=32)
+def _standard_normal(m: int, p: int) -> np.ndarray:
+    """``(m, p)`` standard normal draws from :data:`BAND_SEED` (read-only, cached)."""
+    z = np.random.default_rng(BAND_SEED).standard_normal((m, p))
+    z.setflags(write=False)
+    return z
 
 
 def resultant_covariance(loads: GaussianLoads, cov: np.ndarray, s: np.ndarray, frames: np.ndarray,
