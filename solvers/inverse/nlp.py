@@ -43,6 +43,13 @@ on the paper robot), so a full cache holds about 1.5 GB: lower ``PROBLEM_CACHE.m
 trade memory for rebuilds (0.2-0.4 s each). 128 holds every NLP that 300 samples of one N of
 the robot's whole workspace need (about 95); with 64, the workspace benchmark rebuilt 74."""
 
+SHARED_CACHE_SIZE = 32
+"""Most models whose constraints and derivatives (:class:`_SharedParts`) are kept for the NLPs
+of their marker-interval assignments; a few MB each."""
+
+SHARED_CACHE: LRUCache[Any] = LRUCache(SHARED_CACHE_SIZE, "inverse NLP constraints")
+"""The shared constraint parts by (model key, marker count, directions, estimate_c)."""
+
 # the blocks of the NLP parameter vector, in order (see InverseProblem.pack)
 _P_BLOCKS = ("alpha", "beta", "seg_len", "c_fixed", "tip_force", "tip_moment", "markers", "mask",
              "weights", "theta0", "prec0", "tikhonov", "rho")  # fmt: skip
@@ -237,45 +244,32 @@ def _position_quadrature(
     return pos_of, g_pos
 
 
-def _objective(
-    lay: CollocationLayout,
-    marker_intervals: tuple[int, ...],
-    v: _Variables,
-    prm: _Parameters,
-    pos_of: dict[int, Any],
-    mu: Any,
-    options: InverseOptions,
-    Ls: float,
-) -> tuple[Any, list[Any], Any]:
-    """The objective, the model's markers (m) and the SI load parameters ``(ax, [ay], mu, [c])``
-    (``mu``: the centres in m).
+def _marker_position(lay: CollocationLayout, iv: int, weights: Any, pos_of: dict[int, Any],
+                     Ls: float) -> Any:  # fmt: skip
+    """The position (m) of a marker in interval ``iv`` with Lagrange weights ``weights (d+1)``
+    on the interval's points (the points' positions ``pos_of`` in units of ``Ls``)."""
+    pts = lay.interval_points[iv]
+    return sum(weights[r] * pos_of[int(pts[r])] for r in range(lay.degree + 1)) * Ls
 
-    The objective is multiplied by ``rho = (sigma / SIGMA_REF)^2``: the misfit is always scaled
-    by ``SIGMA_REF``, so Ipopt sees the same numbers whatever the noise level, and the noise
-    level is a parameter, not part of the built NLP.
-    """
-    d = lay.degree
-    sigma = SIGMA_REF
-    misfit = 0
-    marker_pos = []
-    for k, iv in enumerate(marker_intervals):
-        pts = lay.interval_points[iv]
-        pk = sum(prm.Wm[r, k] * pos_of[int(pts[r])] for r in range(d + 1)) * Ls
-        marker_pos.append(pk)
-        misfit += prm.mask[k] * ca.sumsqr((pk - prm.Y[:, k]) / sigma)
-    amps = ca.sumsqr(v.ax) + ca.sumsqr(v.ay)
-    theta_si = ca.vertcat(*([v.ax] + ([v.ay] if options.directions == "d1d2" else []) + [mu]
-                            + ([v.cv] if v.cv is not None else [])))  # fmt: skip
-    dtheta = theta_si - prm.theta0
-    prior = ca.dot(dtheta, prm.prec0 @ dtheta)
-    f = 0.5 * misfit + 0.5 * prm.rho * (prm.lam * amps + prior)
-    return f, marker_pos, theta_si
+
+def _theta_si(v: _Variables, mu: Any, options: InverseOptions) -> Any:
+    """The SI load parameters ``(ax, [ay], mu, [c])`` (``mu``: the centres in m)."""
+    return ca.vertcat(*([v.ax] + ([v.ay] if options.directions == "d1d2" else []) + [mu]
+                        + ([v.cv] if v.cv is not None else [])))  # fmt: skip
+
+
+def _term(name: str, inputs: list[Any], value: Any, x: Any) -> Any:
+    """``inputs -> (value, gradient in x, upper triangle of the Hessian in x)``."""
+    hess, grad = ca.hessian(value, x)
+    return ca.Function(name, inputs, [value, grad, ca.triu(hess)])
 
 
 def _ipopt_options(
-    options: InverseOptions, x: Any, p: Any, f: Any, g: Any
+    options: InverseOptions, derivatives: dict[str, Any]
 ) -> tuple[dict[str, Any], dict[str, Any]]:
-    """nlpsol options of the cold-start and the warm-start Ipopt instances.
+    """nlpsol options of the cold-start and the warm-start Ipopt instances, both given the
+    derivative functions ``derivatives`` (``grad_f``, ``jac_g``, ``hess_lag``: see
+    :func:`_derivatives`) rather than deriving their own.
 
     Warm starts (a guess close to the answer) use a monotone barrier from ``mu = 1e-4``, which
     keeps Ipopt near the guess instead of pushing it to the central path; cold starts keep
@@ -301,44 +295,163 @@ def _ipopt_options(
         "fast_step_computation": "yes",
         "min_refinement_steps": 0,
     }
-    nlp_opts: dict[str, Any] = {"ipopt": ipopt_opts, "print_time": False}
-    if options.hessian == "gauss-newton":
-        # the objective's Hessian only (PSD): exact at a zero-residual fit, where the
-        # constraint multipliers vanish; avoids Ipopt's inertia corrections
-        lam_f = ca.SX.sym("lam_f")
-        lam_g = ca.SX.sym("lam_g", g.numel())
-        H = lam_f * ca.hessian(f, x)[0]
-        nlp_opts["hess_lag"] = ca.Function(
-            "nlp_hess_l", [x, p, lam_f, lam_g], [ca.triu(H)],
-            ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"],
-        )  # fmt: skip
+    nlp_opts: dict[str, Any] = {"ipopt": ipopt_opts, "print_time": False, **derivatives}
     warm_ipopt = dict(ipopt_opts, mu_strategy="monotone", mu_init=1e-4)
     return nlp_opts, dict(nlp_opts, ipopt=warm_ipopt)
 
 
-def _laplace_function(
-    g: Any, v: _Variables, prm: _Parameters, marker_pos: list[Any], theta_si: Any
-) -> Any:
+def _laplace_function(shared: _SharedParts, v: _Variables, prm: _Parameters,
+                      marker_pos: list[Any], theta_si: Any) -> Any:  # fmt: skip
     """``(x, p) -> (J, d theta_si / d theta)``: the Jacobian of the weighted marker residuals
     (per ``SIGMA_REF``) with respect to ``theta``, the states following through the model.
 
     The states (w, P) are implicit functions of theta, so ``J = R_t - R_x G_x^-1 G_t``; the
-    sparse solve runs inside CasADi (QR with the symbolic analysis done here, once).
+    sparse solve ``G_x^-1 G_t`` is the model's (:attr:`_SharedParts.states_in_theta`, its QR
+    analysis done once per model), the marker rows ``R`` this assignment's.
     """
     sigma = SIGMA_REF
     xs = ca.vertcat(v.w, ca.reshape(v.P, -1, 1))
     res_markers = ca.vertcat(*[ca.sqrt(prm.mask[k]) * (marker_pos[k] - prm.Y[:, k]) / sigma
                                for k in range(len(marker_pos))])  # fmt: skip
     sens = ca.Function(
-        "sens",
+        "sens_markers",
         [v.x, prm.p],
-        [ca.jacobian(g, xs), ca.jacobian(g, v.theta), ca.jacobian(res_markers, xs),
-         ca.jacobian(res_markers, v.theta), ca.diag(ca.jacobian(theta_si, v.theta))],
+        [ca.jacobian(res_markers, xs), ca.jacobian(res_markers, v.theta),
+         ca.diag(ca.jacobian(theta_si, v.theta))],
     )  # fmt: skip
     x_mx, p_mx = ca.MX.sym("x", v.x.sparsity()), ca.MX.sym("p", prm.p.sparsity())
-    Gx, Gt, Rx, Rt, Tt = sens(x_mx, p_mx)
-    J_mx = Rt - ca.mtimes(Rx, ca.solve(Gx, ca.densify(Gt), "qr"))
+    Rx, Rt, Tt = sens(x_mx, p_mx)
+    J_mx = Rt - ca.mtimes(Rx, shared.states_in_theta(x_mx, p_mx))
     return ca.Function("laplace_jacobian", [x_mx, p_mx], [ca.densify(J_mx), ca.densify(Tt)])
+
+
+@dataclass
+class _SharedParts:
+    """What every marker-interval assignment of one model, marker count and load layout
+    shares (:func:`_shared_parts`): the symbols, the constraints and their derivatives.
+
+    The constraints (collocation residual, position quadrature) do not depend on which interval
+    each marker lies in; only the objective does. Deriving them once per model leaves a new
+    assignment the objective's derivatives and two ``nlpsol`` set-ups (about 0.1 s instead of
+    0.2-0.4 s).
+    """
+
+    v: _Variables
+    prm: _Parameters
+    mu: Any  # the centres (m)
+    theta_si: Any
+    pos_of: dict[int, Any]
+    g: Any
+    g_fn: Any  # (x, p) -> g
+    jac_g: Any  # (x, p) -> (g, jac_g_x)
+    hess_g: Any  # (x, p, lam_g) -> triu(hess(lam_g . g)), built on first use
+    states_in_theta: Any  # (x, p) -> G_x^-1 G_t (MX)
+    regulariser: Any  # (x, p) -> the Tikhonov and prior terms, their gradient and Hessian
+    marker_terms: dict[int, Any]  # interval -> (x, p, weights, y, mask) -> term, derivatives
+    build_s: float
+
+    def marker_term(self, lay: CollocationLayout, iv: int, Ls: float) -> Any:
+        """``(x, p, weights (d+1), y (3), mask) -> (value, gradient, triu Hessian)`` of one
+        marker's misfit ``mask |p - y|^2 / (2 SIGMA_REF^2)`` in interval ``iv``, built once."""
+        term = self.marker_terms.get(iv)
+        if term is None:
+            t0 = time.perf_counter()
+            weights = ca.SX.sym("weights", lay.degree + 1)
+            y, mask = ca.SX.sym("y", 3), ca.SX.sym("mask")
+            pk = _marker_position(lay, iv, weights, self.pos_of, Ls)
+            value = 0.5 * mask * ca.sumsqr((pk - y) / SIGMA_REF)
+            term = _term(f"marker_in_{iv}", [self.v.x, self.prm.p, weights, y, mask], value,
+                         self.v.x)  # fmt: skip
+            self.marker_terms[iv] = term
+            self.build_s += time.perf_counter() - t0
+        return term
+
+
+def _shared_parts(model: CollocationModel, K: int, options: InverseOptions) -> _SharedParts:
+    """The cached :class:`_SharedParts` of ``model`` with ``K`` markers and ``options``' load
+    layout (:data:`SHARED_CACHE`)."""
+    key = (model.key, K, options.directions, options.estimate_c)
+    shared = SHARED_CACHE.get(key)
+    if shared is None:
+        t0 = time.perf_counter()
+        lay = model.equations.layout
+        v = _decision_variables(lay, model.n_loads, options)
+        prm = _nlp_parameters(lay, model.n_loads, K, int(v.theta.numel()))
+        mu = v.mub * ca.sum1(prm.seg_len)
+        g_colloc = _collocation_residual(model, v, prm, mu)
+        pos_of, g_pos = _position_quadrature(lay, v, prm, model.equations.scales["length"])
+        g = ca.vertcat(g_colloc, *g_pos)
+        g_fn = ca.Function("g", [v.x, prm.p], [g])
+        theta_si = _theta_si(v, mu, options)
+        # the Tikhonov penalty and the prior, times rho = (sigma / SIGMA_REF)^2 like the misfit's
+        # 1 / SIGMA_REF^2: Ipopt sees the same numbers whatever the noise level
+        dtheta = theta_si - prm.theta0
+        reg = 0.5 * prm.rho * (prm.lam * (ca.sumsqr(v.ax) + ca.sumsqr(v.ay))
+                               + ca.dot(dtheta, prm.prec0 @ dtheta))  # fmt: skip
+        regulariser = _term("regulariser", [v.x, prm.p], reg, v.x)
+        jac_g = ca.Function("nlp_jac_g", [v.x, prm.p], [g, ca.jacobian(g, v.x)], ["x", "p"],
+                            ["g", "jac_g_x"])  # fmt: skip
+        xs = ca.vertcat(v.w, ca.reshape(v.P, -1, 1))
+        sens = ca.Function("sens_g", [v.x, prm.p], [ca.jacobian(g, xs), ca.jacobian(g, v.theta)])
+        x_mx, p_mx = ca.MX.sym("x", v.x.sparsity()), ca.MX.sym("p", prm.p.sparsity())
+        Gx, Gt = sens(x_mx, p_mx)
+        states_in_theta = ca.Function(
+            "states_in_theta", [x_mx, p_mx], [ca.solve(Gx, ca.densify(Gt), "qr")]
+        )
+        shared = _SharedParts(v, prm, mu, theta_si, pos_of, g, g_fn, jac_g, None,
+                              states_in_theta, regulariser, {}, time.perf_counter() - t0)  # fmt: skip
+        SHARED_CACHE.put(key, shared)
+    return shared
+
+
+def _hess_g(shared: _SharedParts) -> Any:
+    """``(x, p, lam_g) -> triu(hess(lam_g . g))`` of the shared constraints, built once."""
+    if shared.hess_g is None:
+        t0 = time.perf_counter()
+        x, p, g = shared.v.x, shared.prm.p, shared.g
+        lam_g = ca.SX.sym("lam_g", g.numel())
+        H = ca.triu(ca.hessian(ca.dot(lam_g, g), x)[0])
+        shared.hess_g = ca.Function("hess_g", [x, p, lam_g], [H])
+        shared.build_s += time.perf_counter() - t0
+    return shared.hess_g
+
+
+def _objective(shared: _SharedParts, lay: CollocationLayout, marker_intervals: tuple[int, ...],
+               Ls: float, options: InverseOptions) -> tuple[Any, dict[str, Any]]:  # fmt: skip
+    """The NLP oracle ``(x, p) -> (f, g)`` of one marker-interval assignment and the nlpsol
+    derivative options (``grad_f``, ``jac_g``, ``hess_lag``), all assembled (MX) from the
+    model's shared functions: the constraints, the regulariser, one misfit term per marker.
+
+    ``f = sum_k mask_k |p_k - y_k|^2 / (2 SIGMA_REF^2) + rho / 2 (lambda |a|^2 + (theta -
+    theta_0)^T P_0 (theta - theta_0))``: the objective times ``rho = (sigma / SIGMA_REF)^2``
+    (the misfit is always scaled by ``SIGMA_REF``, so Ipopt sees the same numbers whatever the
+    noise level, and the noise level is a parameter, not part of the built NLP). ``hess_lag``
+    is ``lam_f`` times the objective's Hessian plus the constraints' (exact); with ``hessian =
+    "gauss-newton"`` the objective's alone (positive semidefinite, exact at a zero-residual fit,
+    where the constraint multipliers vanish; no inertia corrections).
+    """
+    v, prm = shared.v, shared.prm
+    x, p = v.x, prm.p
+    # the terms' SX functions called on the NLP's own symbols: their expressions, inlined
+    f, grad, hess = shared.regulariser(x, p)
+    for k, iv in enumerate(marker_intervals):
+        term = shared.marker_term(lay, iv, Ls)(x, p, prm.Wm[:, k], prm.Y[:, k], prm.mask[k])
+        f, grad, hess = f + term[0], grad + term[1], hess + term[2]
+    X, P = ca.MX.sym("x", x.sparsity()), ca.MX.sym("p", p.sparsity())
+    f_fn = ca.Function("f", [x, p], [f])
+    oracle = ca.Function("nlp", [X, P], [f_fn(X, P), shared.g_fn(X, P)], ["x", "p"], ["f", "g"])
+    hess_f = ca.Function("hess_f", [x, p], [hess])
+    lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", shared.g.numel())
+    H = lam_f * hess_f(X, P)
+    if options.hessian == "exact":
+        H = H + _hess_g(shared)(X, P, lam_g)
+    derivatives = {
+        "grad_f": ca.Function("nlp_grad_f", [x, p], [f, grad], ["x", "p"], ["f", "grad_f_x"]),
+        "jac_g": shared.jac_g,
+        "hess_lag": ca.Function("nlp_hess_l", [X, P, lam_f, lam_g], [H],
+                                ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"]),
+    }  # fmt: skip
+    return oracle, derivatives
 
 
 def _variable_bounds(
@@ -385,28 +498,27 @@ class InverseProblem:
         self.K = K = len(marker_intervals)
         self.Ls = Ls = eqs.scales["length"]
         self._end_points = _interval_ends(lay)
-        v = _decision_variables(lay, n, options)
+        shared_before = SHARED_CACHE.get((model.key, K, options.directions, options.estimate_c))
+        shared = _shared_parts(model, K, options)
+        v, prm, g = shared.v, shared.prm, shared.g
         self.n_theta = int(v.theta.numel())
         self.nw, self.nP = lay.nw, 3 * lay.n_int
-        prm = _nlp_parameters(lay, n, K, self.n_theta)
         self._p_sizes = prm.sizes
-        mu = v.mub * ca.sum1(prm.seg_len)  # centres (m)
-        g_colloc = _collocation_residual(model, v, prm, mu)
-        pos_of, g_pos = _position_quadrature(lay, v, prm, Ls)
-        g = ca.vertcat(g_colloc, *g_pos)
-        f, marker_pos, theta_si = _objective(lay, marker_intervals, v, prm, pos_of, mu, options, Ls)
-        self._nlp = {"x": v.x, "p": prm.p, "f": f, "g": g}
-        self._nlp_opts, self._warm_nlp_opts = _ipopt_options(options, v.x, prm.p, f, g)
+        marker_pos = [_marker_position(lay, iv, prm.Wm[:, k], shared.pos_of, Ls)
+                      for k, iv in enumerate(marker_intervals)]  # fmt: skip
+        self._nlp, derivatives = _objective(shared, lay, marker_intervals, Ls, options)
+        self._nlp_opts, self._warm_nlp_opts = _ipopt_options(options, derivatives)
         self._solver: Any = None  # both Ipopt instances are built on first use
         self._warm_solver: Any = None
         self._markers_fn = (
             ca.Function("markers", [v.x, prm.p], [ca.horzcat(*marker_pos)]) if K else None
         )
-        self._laplace_fn = _laplace_function(g, v, prm, marker_pos, theta_si)
+        self._laplace_fn = _laplace_function(shared, v, prm, marker_pos, shared.theta_si)
         self.theta_offset = self.nw + self.nP
         self.lbx, self.ubx = _variable_bounds(int(v.x.numel()), self.theta_offset, n, options)
         self.n_g = int(g.numel())
         self.build_s = time.perf_counter() - t0
+        self.shared_built = shared_before is None  # whether this NLP derived the constraints
         log.debug("inverse: built NLP (%d variables, %d constraints) in %.2f s", v.x.numel(),
                   self.n_g, self.build_s)  # fmt: skip
 
