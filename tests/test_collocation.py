@@ -245,3 +245,21 @@ def test_inverse_mesh_markers_match_shooting(name: str, seed: int) -> None:
     sol = model.solve(q, loads, tip)
     err = float(np.abs(model.positions(sol, s_markers) - ref).max())
     assert err <= MARKER_TOL, f"inverse-mesh markers off by {err * 1e6:.3f} um"
+
+
+@pytest.mark.parametrize("alpha", [(0.293, 6.2725), (5.964, 1.464), (1.008, 5.274)])
+def test_a_solution_satisfies_the_equations_of_its_configuration_past_half_a_turn(alpha):
+    """Tubes turned more than pi apart: the solver turns in the relative rotation wrapped to
+    (-pi, pi]; the parameters of q must say the same, or a warm start from the solution (the
+    hybrid's, from the DDCA mixture's solve) misses the base conditions by a full turn."""
+    from solvers.inverse import inverse_mesh
+
+    robot = ce.load_robot("paper_2tube")
+    q = ce.Configuration.from_vector([*alpha, -0.0645, -0.0053])
+    loads = ce.GaussianLoads((0.2,), (-0.3,), (0.5 * robot.length(q),), (1000.0,))
+    model = get_model(robot, q, 1, inverse_mesh(), tip_load=True)
+    sol = model.solve(q, loads)
+    eqs = model.equations
+    g = ca.Function("g", [eqs.w, eqs.params], [eqs.g])
+    assert np.abs(np.asarray(g(sol.w, sol.params))).max() < 1e-8
+    assert np.abs(np.asarray(g(sol.w, model.pack_params(q, loads)))).max() < 1e-8

@@ -158,7 +158,11 @@ class CollocationModel:
             )
         pl = self.param_layout
         out = np.zeros(pl.size)
-        out[pl.alpha] = q.alpha
+        # the tubes' rotations relative to tube 1 wrapped to (-pi, pi], as the solver turns
+        # them in (_scaled_params): a warm start from one solve then meets the same base
+        # conditions in another (an NLP at alpha_2 = 6.2 rad and a solution turned in to
+        # alpha_2 - 2 pi differ by a full turn of the twist; Ipopt could not close it)
+        out[pl.alpha] = q.alpha[0] + q.relative_rotations()
         out[pl.beta] = q.beta
         out[pl.seg_len] = [seg.length for seg in segs]
         if self.n_loads:
