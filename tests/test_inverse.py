@@ -198,8 +198,9 @@ def test_estimate_c_recovers_the_contact_width():
     fixed = estimate_loads(ROBOT, q, y, 1, options=InverseOptions(
         marker_noise=1e-6, fit_tolerance=1e-6, c=500.0))  # fmt: skip
     assert est.converged and est.residual <= 1e-6
-    # the markers see the width weakly (they integrate the load): most of the way to the truth
-    assert abs(est.loads.c[0] - loads.c[0]) < 0.2 * abs(500.0 - loads.c[0])
+    # the markers see the width weakly (they integrate the load), but noise-free they pin it
+    # down: c / C_REF is of order one in the NLP (in 1/m^2 Ipopt stopped 10 % short)
+    assert abs(est.loads.c[0] - loads.c[0]) < 0.02 * loads.c[0]
     s = np.linspace(0.0, ROBOT.length(q), 50)
     truth = loads.profile(s)
     assert profile_error(est.loads.profile(s), truth).mean() < 0.5 * profile_error(

@@ -3,7 +3,7 @@
 Decision variables: the collocation unknowns ``w`` of :mod:`solvers.collocation`, the positions
 ``P`` of the mesh-interval end points (dimensionless, length scale ``L_1``), and the load
 parameters ``theta = (ax_1..ax_N, ay_1..ay_N, mu_1..mu_N)`` (N/m, N/m, and ``mu`` as a fraction
-of ``S``); optionally ``c_1..c_N`` too. Constraints: the collocation equations and boundary
+of ``S``); optionally ``c_1..c_N`` too (as ``c / C_REF``, ``C_REF = 1000 / m^2``). Constraints: the collocation equations and boundary
 conditions ``g(w, params) = 0`` and the collocation quadrature of the positions, interval by
 interval (``P_end = P_start + h sum_r A_dr R(q_r) e3``; the stage positions inside an interval are
 the same quadrature as expressions), which keeps the KKT matrix sparse and banded. The default
@@ -20,11 +20,15 @@ on the noise level; ``sigma`` is a parameter of the built NLP, not part of it.
 with ``m_k = 0`` for a missing (NaN) marker. Bounds: ``mu_lo <= mu_k / S <= mu_hi`` (inside
 (0, 1)), ``|ax_k|, |ay_k| <= a_max``. The NLP is built once per (robot, segment topology, mesh,
 N, marker-interval assignment, options) and cached; ``q``, the marker data and weights, the
-interpolation weights, the prior and the Tikhonov weight are parameters.
+interpolation weights, the prior and the Tikhonov weight are parameters. The constraints and
+their derivatives do not depend on the assignment: they are derived once per model
+(``nlp.SHARED_CACHE``), and a new assignment adds its misfit terms only (0.03-0.06 s).
 
 After the solve, the Gauss-Newton (Laplace) covariance of the load parameters is computed from the
 implicit-function sensitivities of the marker positions, ``Cov = (J^T J / sigma^2 + lambda I / a^2
-+ Sigma_0^-1)^-1``, and turned into a +/- 1 sigma band on the body-frame profile.
++ Sigma_0^-1)^-1``, scaled by ``chi^2 / dof`` when the marker misfit rejects the stated noise
+(:func:`misfit_inflation`), and turned into a +/- 1 sigma band on the body-frame profile by
+sampling it through the profile (:func:`sampled_profile_band`; ``InverseOptions.band``).
 
 Cold start (no guess given): the linear response of the unloaded robot to a dictionary of
 Gaussians on a grid of ``mu`` (one factorisation of the collocation Jacobian) gives a regularised

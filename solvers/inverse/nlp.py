@@ -37,11 +37,16 @@ __all__ = ["PROBLEM_CACHE", "PROBLEM_CACHE_SIZE", "InverseProblem", "IpoptResult
 log = logging.getLogger(__name__)
 
 PROBLEM_CACHE_SIZE = 128
-"""Most NLPs kept; one per topology, mesh, N and marker-interval assignment in use. Each takes
-about 12 MB (the symbolic problem, up to two Ipopt instances and the Laplace Jacobian; measured
-on the paper robot), so a full cache holds about 1.5 GB: lower ``PROBLEM_CACHE.maxsize`` to
-trade memory for rebuilds (0.2-0.4 s each). 128 holds every NLP that 300 samples of one N of
-the robot's whole workspace need (about 95); with 64, the workspace benchmark rebuilt 74."""
+"""Most NLPs kept; one per topology, mesh, N and marker-interval assignment in use (the
+objective's functions, up to two Ipopt instances and the Laplace Jacobian; the constraints are
+the model's, in :data:`SHARED_CACHE`): lower ``PROBLEM_CACHE.maxsize`` to trade memory for
+rebuilds (0.03-0.06 s each on the paper robot). 128 holds every NLP that 300 samples of one N
+of the robot's whole workspace need (about 95)."""
+
+C_REF = 1000.0
+"""1/m^2: an estimated ``c`` is the decision variable ``c / C_REF`` (of order 1 like the
+amplitudes and ``mu / S``; in 1/m^2 its gradient is a thousand times smaller than theirs and
+Ipopt stopped short of it)."""
 
 SHARED_CACHE_SIZE = 32
 """Most models whose constraints and derivatives (:class:`_SharedParts`) are kept for the NLPs
@@ -101,7 +106,7 @@ class _Variables(NamedTuple):
     ax: Any
     ay: Any
     mub: Any  # mu / S
-    cv: Any  # c, or None when fixed
+    cv: Any  # c / C_REF, or None when fixed
     theta: Any
     x: Any
 
@@ -144,7 +149,7 @@ def _decision_variables(lay: CollocationLayout, n: int, options: InverseOptions)
     ax = ca.SX.sym("ax", n)
     ay = ca.SX.sym("ay", n) if options.directions == "d1d2" else ca.SX.zeros(n)
     mub = ca.SX.sym("mub", n)
-    cv = ca.SX.sym("c", n) if options.estimate_c else None
+    cv = ca.SX.sym("c_scaled", n) if options.estimate_c else None  # c / C_REF
     theta_parts = [ax] + ([ay] if options.directions == "d1d2" else []) + [mub]
     if cv is not None:
         theta_parts.append(cv)
@@ -186,7 +191,7 @@ def _collocation_residual(model: CollocationModel, v: _Variables, prm: _Paramete
     eqs = model.equations
     pl = eqs.param_layout
     g_fn = ca.Function("g", [eqs.w, eqs.params], [eqs.g])
-    c_used = v.cv if v.cv is not None else prm.c_fixed
+    c_used = C_REF * v.cv if v.cv is not None else prm.c_fixed
     colloc_params = ca.SX.zeros(pl.size)
     colloc_params[pl.alpha] = prm.alpha
     colloc_params[pl.beta] = prm.beta
@@ -255,7 +260,7 @@ def _marker_position(lay: CollocationLayout, iv: int, weights: Any, pos_of: dict
 def _theta_si(v: _Variables, mu: Any, options: InverseOptions) -> Any:
     """The SI load parameters ``(ax, [ay], mu, [c])`` (``mu``: the centres in m)."""
     return ca.vertcat(*([v.ax] + ([v.ay] if options.directions == "d1d2" else []) + [mu]
-                        + ([v.cv] if v.cv is not None else [])))  # fmt: skip
+                        + ([C_REF * v.cv] if v.cv is not None else [])))  # fmt: skip
 
 
 def _term(name: str, inputs: list[Any], value: Any, x: Any) -> Any:
@@ -332,8 +337,9 @@ class _SharedParts:
 
     The constraints (collocation residual, position quadrature) do not depend on which interval
     each marker lies in; only the objective does. Deriving them once per model leaves a new
-    assignment the objective's derivatives and two ``nlpsol`` set-ups (about 0.1 s instead of
-    0.2-0.4 s).
+    assignment its misfit terms (per-interval functions of the model, inlined) and the
+    ``nlpsol`` set-ups given every derivative (0.03-0.06 s on the paper robot instead of
+    0.25-0.45 s).
     """
 
     v: _Variables
@@ -468,8 +474,8 @@ def _variable_bounds(
     lbx[off + n_amp : off + n_amp + n] = options.mu_bounds[0]
     ubx[off + n_amp : off + n_amp + n] = options.mu_bounds[1]
     if options.estimate_c:
-        lbx[off + n_amp + n :] = options.c_bounds[0]
-        ubx[off + n_amp + n :] = options.c_bounds[1]
+        lbx[off + n_amp + n :] = options.c_bounds[0] / C_REF
+        ubx[off + n_amp + n :] = options.c_bounds[1] / C_REF
     return lbx, ubx
 
 
@@ -530,7 +536,7 @@ class InverseProblem:
             parts.append(np.asarray(loads.ay))
         parts.append(np.asarray(loads.mu) / S)
         if self.options.estimate_c:
-            parts.append(np.asarray(loads.c))
+            parts.append(np.asarray(loads.c) / C_REF)
         return np.concatenate(parts)
 
     def loads_from_theta(self, theta: np.ndarray, S: float, c: float) -> GaussianLoads:
@@ -546,7 +552,7 @@ class InverseProblem:
             ay = np.zeros(n)
         mu = theta[k : k + n] * S
         k += n
-        cc = theta[k : k + n] if self.options.estimate_c else np.full(n, c)
+        cc = C_REF * theta[k : k + n] if self.options.estimate_c else np.full(n, c)
         return GaussianLoads(tuple(ax), tuple(ay), tuple(mu), tuple(cc))
 
     def theta_si_from_loads(self, loads: GaussianLoads) -> np.ndarray:
