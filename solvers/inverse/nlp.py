@@ -354,14 +354,12 @@ class _SharedParts:
     states_in_theta: Any  # (x, p) -> G_x^-1 G_t (MX)
     regulariser: Any  # (x, p) -> the Tikhonov and prior terms, their gradient and Hessian
     marker_terms: dict[int, Any]  # interval -> (x, p, weights, y, mask) -> term, derivatives
-    build_s: float
 
     def marker_term(self, lay: CollocationLayout, iv: int, Ls: float) -> Any:
         """``(x, p, weights (d+1), y (3), mask) -> (value, gradient, triu Hessian)`` of one
         marker's misfit ``mask |p - y|^2 / (2 SIGMA_REF^2)`` in interval ``iv``, built once."""
         term = self.marker_terms.get(iv)
         if term is None:
-            t0 = time.perf_counter()
             weights = ca.SX.sym("weights", lay.degree + 1)
             y, mask = ca.SX.sym("y", 3), ca.SX.sym("mask")
             pk = _marker_position(lay, iv, weights, self.pos_of, Ls)
@@ -369,7 +367,6 @@ class _SharedParts:
             term = _term(f"marker_in_{iv}", [self.v.x, self.prm.p, weights, y, mask], value,
                          self.v.x)  # fmt: skip
             self.marker_terms[iv] = term
-            self.build_s += time.perf_counter() - t0
         return term
 
 
@@ -405,20 +402,20 @@ def _shared_parts(model: CollocationModel, K: int, options: InverseOptions) -> _
             "states_in_theta", [x_mx, p_mx], [ca.solve(Gx, ca.densify(Gt), "qr")]
         )
         shared = _SharedParts(v, prm, mu, theta_si, pos_of, g, g_fn, jac_g, None,
-                              states_in_theta, regulariser, {}, time.perf_counter() - t0)  # fmt: skip
+                              states_in_theta, regulariser, {})  # fmt: skip
         SHARED_CACHE.put(key, shared)
+        log.debug("inverse: derived the constraints of model %s (%d markers) in %.2f s",
+                  model.key, K, time.perf_counter() - t0)  # fmt: skip
     return shared
 
 
 def _hess_g(shared: _SharedParts) -> Any:
     """``(x, p, lam_g) -> triu(hess(lam_g . g))`` of the shared constraints, built once."""
     if shared.hess_g is None:
-        t0 = time.perf_counter()
         x, p, g = shared.v.x, shared.prm.p, shared.g
         lam_g = ca.SX.sym("lam_g", g.numel())
         H = ca.triu(ca.hessian(ca.dot(lam_g, g), x)[0])
         shared.hess_g = ca.Function("hess_g", [x, p, lam_g], [H])
-        shared.build_s += time.perf_counter() - t0
     return shared.hess_g
 
 
@@ -504,7 +501,6 @@ class InverseProblem:
         self.K = K = len(marker_intervals)
         self.Ls = Ls = eqs.scales["length"]
         self._end_points = _interval_ends(lay)
-        shared_before = SHARED_CACHE.get((model.key, K, options.directions, options.estimate_c))
         shared = _shared_parts(model, K, options)
         v, prm, g = shared.v, shared.prm, shared.g
         self.n_theta = int(v.theta.numel())
@@ -524,7 +520,6 @@ class InverseProblem:
         self.lbx, self.ubx = _variable_bounds(int(v.x.numel()), self.theta_offset, n, options)
         self.n_g = int(g.numel())
         self.build_s = time.perf_counter() - t0
-        self.shared_built = shared_before is None  # whether this NLP derived the constraints
         log.debug("inverse: built NLP (%d variables, %d constraints) in %.2f s", v.x.numel(),
                   self.n_g, self.build_s)  # fmt: skip
 
