@@ -482,13 +482,24 @@ class Estimator:
         return n_out - 1
 
     def _unloaded(self, q: Configuration) -> Any:
-        """The unloaded shape at ``q`` (cached per q: streams usually keep q fixed)."""
+        """The unloaded shape at ``q`` on the inverse mesh (cached per q: streams usually keep
+        q fixed). Started from the learned model's unloaded shape at ``q`` when that is cached
+        (its features needed it; the same equilibrium on a finer mesh): Newton converges in a
+        few steps where turning the tubes in from the aligned robot takes up to 0.25 s."""
         key = q.alpha + q.beta
         shape = self._unloaded_cache.get(key)
         if shape is None:
             from .forward import solve_shape
 
-            shape = solve_shape(self.robot, q, None, **self._mesh)
+            kin = getattr(self.model, "kinematics", None) if self.model is not None else None
+            warm = kin.cached(q) if kin is not None else None
+            try:
+                shape = solve_shape(self.robot, q, None, warm=warm, **self._mesh)
+            except CtcrError:
+                if warm is None:
+                    raise
+                log.debug("unloaded solve from the learned model's shape failed; solving cold")
+                shape = solve_shape(self.robot, q, None, **self._mesh)
             if len(self._unloaded_cache) > 256:
                 self._unloaded_cache.clear()
             self._unloaded_cache[key] = shape

@@ -120,6 +120,11 @@ class UnloadedKinematics:
             self._shapes.popitem(last=False)
         return shape
 
+    def cached(self, q: Configuration | Any) -> Shape | None:
+        """The unloaded shape at ``q`` if it is cached, else None (no solve)."""
+        q = q if isinstance(q, Configuration) else Configuration.coerce(q)
+        return self._shapes.get(q.alpha + q.beta)
+
     def response_operator(
         self,
         q: Configuration | Any,

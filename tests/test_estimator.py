@@ -170,3 +170,18 @@ def test_hybrid_with_best_fit_starts_from_the_chosen_cascade():
     assert r.converged, r.status
     assert r.ddca_residual == pytest.approx(chosen.residual, rel=1e-9)
     assert r.residual <= r.ddca_residual
+
+
+def test_the_unloaded_shape_starts_from_the_learned_models_one(ddca):
+    """Tubes turned far apart (the workspace): the inverse-mesh unloaded shape starts from the
+    learned model's unloaded shape at q (cached for the features) instead of turning the tubes
+    in again; the same equilibrium, in a few Newton steps."""
+    q = ce.Configuration.from_vector([5.597, 1.452, -0.09, -0.032])  # 4 steps from aligned
+    est = ce.Estimator(ROBOT, "ddca", model=ddca.model)
+    cold = est._unloaded(q)
+    est._unloaded_cache.clear()
+    ddca.model.kinematics.shape(q)
+    warm = est._unloaded(q)
+    assert warm.info.continuation_steps == 1 < cold.info.continuation_steps
+    s = ROBOT.length(q) * np.linspace(0.05, 1.0, 20)
+    np.testing.assert_allclose(warm.position(s), cold.position(s), atol=1e-9)
