@@ -489,17 +489,11 @@ class Estimator:
         key = q.alpha + q.beta
         shape = self._unloaded_cache.get(key)
         if shape is None:
-            from .forward import solve_shape
+            from .kinematics import solve_unloaded
 
             kin = getattr(self.model, "kinematics", None) if self.model is not None else None
-            warm = kin.cached(q) if kin is not None else None
-            try:
-                shape = solve_shape(self.robot, q, None, warm=warm, **self._mesh)
-            except CtcrError:
-                if warm is None:
-                    raise
-                log.debug("unloaded solve from the learned model's shape failed; solving cold")
-                shape = solve_shape(self.robot, q, None, **self._mesh)
+            shape = solve_unloaded(self.robot, q, kin.cached(q) if kin is not None else None,
+                                   self._mesh)  # fmt: skip
             if len(self._unloaded_cache) > 256:
                 self._unloaded_cache.clear()
             self._unloaded_cache[key] = shape

@@ -58,6 +58,22 @@ def default_marker_arc_lengths(S: Any, K: int) -> np.ndarray:
     return S * frac if S.ndim == 0 else S[:, None] * frac[None, :]
 
 
+def solve_unloaded(robot: Robot, q: Configuration, warm: Shape | None,
+                   mesh: Mapping[str, Any]) -> Shape:  # fmt: skip
+    """The unloaded shape at ``q`` on ``mesh`` (collocation options), Newton from ``warm`` (a
+    nearby solution) when given, solved cold (the tubes turned in from the aligned robot) when
+    that fails or none is given."""
+    from .forward import solve_shape
+
+    try:
+        return solve_shape(robot, q, None, warm=warm, **mesh)
+    except CtcrError:
+        if warm is None:
+            raise
+        log.debug("unloaded solve warm-started from a nearby shape failed; solving cold")
+        return solve_shape(robot, q, None, **mesh)
+
+
 class UnloadedKinematics:
     """Cached unloaded shapes of one robot (see the module docstring).
 
@@ -100,21 +116,13 @@ class UnloadedKinematics:
         SolverError
             The collocation solve failed (after its own fallbacks).
         """
-        from .forward import solve_shape
-
         q = q if isinstance(q, Configuration) else Configuration.coerce(q)
         key = q.alpha + q.beta
         shape = self._shapes.get(key)
         if shape is not None:
             self._shapes.move_to_end(key)
             return shape
-        try:
-            shape = solve_shape(self.robot, q, None, warm=warm, **self.mesh)
-        except CtcrError:
-            if warm is None:
-                raise
-            log.debug("unloaded solve warm-started from a neighbour failed; solving cold")
-            shape = solve_shape(self.robot, q, None, **self.mesh)
+        shape = solve_unloaded(self.robot, q, warm, self.mesh)
         self._shapes[key] = shape
         if len(self._shapes) > self.cache_size:
             self._shapes.popitem(last=False)
