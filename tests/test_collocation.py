@@ -249,9 +249,10 @@ def test_inverse_mesh_markers_match_shooting(name: str, seed: int) -> None:
 
 @pytest.mark.parametrize("alpha", [(0.293, 6.2725), (5.964, 1.464), (1.008, 5.274)])
 def test_a_solution_satisfies_the_equations_of_its_configuration_past_half_a_turn(alpha):
-    """Tubes turned more than pi apart: the solver turns in the relative rotation wrapped to
-    (-pi, pi]; the parameters of q must say the same, or a warm start from the solution (the
-    hybrid's, from the DDCA mixture's solve) misses the base conditions by a full turn."""
+    """Tubes turned more than pi apart: the continuation turns in the relative rotation
+    wrapped to (-pi, pi]; its solution must then satisfy q's own equations (the twist shifted by
+    the whole turn), or a warm start from it (the hybrid's, from the DDCA mixture's solve) misses
+    the base conditions by a full turn."""
     from solvers.inverse import inverse_mesh
 
     robot = ce.load_robot("paper_2tube")

@@ -176,7 +176,7 @@ def test_the_unloaded_shape_starts_from_the_learned_models_one(ddca):
     """Tubes turned far apart (the workspace): the inverse-mesh unloaded shape starts from the
     learned model's unloaded shape at q (cached for the features) instead of turning the tubes
     in again; the same equilibrium, in a few Newton steps."""
-    q = ce.Configuration.from_vector([5.597, 1.452, -0.09, -0.032])  # 4 steps from aligned
+    q = ce.Configuration.from_vector([4.9361, 2.5406, -0.0707, -0.0352])  # 4 steps from aligned
     est = ce.Estimator(ROBOT, "ddca", model=ddca.model)
     cold = est._unloaded(q)
     est._unloaded_cache.clear()

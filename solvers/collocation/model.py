@@ -158,11 +158,7 @@ class CollocationModel:
             )
         pl = self.param_layout
         out = np.zeros(pl.size)
-        # the tubes' rotations relative to tube 1 wrapped to (-pi, pi], as the solver turns
-        # them in (_scaled_params): a warm start from one solve then meets the same base
-        # conditions in another (an NLP at alpha_2 = 6.2 rad and a solution turned in to
-        # alpha_2 - 2 pi differ by a full turn of the twist; Ipopt could not close it)
-        out[pl.alpha] = q.alpha[0] + q.relative_rotations()
+        out[pl.alpha] = q.alpha
         out[pl.beta] = q.beta
         out[pl.seg_len] = [seg.length for seg in segs]
         if self.n_loads:
@@ -382,6 +378,7 @@ class CollocationModel:
             total_its += its
             last_res = res
             if ok:
+                w = self._unwrap_twist(w, params)
                 return self._make_solution(w, params, res, total_its, steps, "continuation", start)
         left = deadline - time.perf_counter()
         if opts.shooting_fallback and opts.continuation != "never" and left > 0:
@@ -444,6 +441,26 @@ class CollocationModel:
         if self.tip_load:
             out[pl.tip_force] *= t
             out[pl.tip_moment] *= t
+        return out
+
+    def _unwrap_twist(self, w: np.ndarray, params: np.ndarray) -> np.ndarray:
+        """``w`` solved at the relative rotations wrapped to (-pi, pi] (the continuation's
+        target), made a solution at ``params``' own: the relative twists shifted by the whole
+        turns between the two (the equations are periodic in the twist, so this is the same
+        equilibrium). Without it a solution at ``alpha_2 - alpha_1`` past half a turn missed its
+        own base conditions by a full turn, and a warm start from it (the hybrid's) could not
+        close that."""
+        pl = self.param_layout
+        alpha = params[pl.alpha]
+        rel = alpha - alpha[0]
+        turns = rel - (np.pi - np.mod(np.pi - rel, 2.0 * np.pi))  # multiples of 2 pi
+        if not np.any(turns[1:]):
+            return w
+        out = np.array(w, dtype=float)
+        idx = self.layout.state_index[:, self.layout.slices["theta"]]  # (n_points, m - 1)
+        for i in range(idx.shape[1]):
+            known = idx[:, i] >= 0
+            out[idx[known, i]] += turns[i + 1]
         return out
 
     def _continuation(
