@@ -9,11 +9,9 @@ cache                                  entries    holds
 =====================================  =========  ============================================
 ``solvers.collocation.MODEL_CACHE``    64         collocation models (CasADi functions and
                                                   the KINSOL/Newton rootfinder, ~1-5 MB each)
-``solvers.inverse.PROBLEM_CACHE``      128        Ipopt NLPs per marker-interval assignment
-                                                  (the objective, two Ipopt instances, the
-                                                  Laplace Jacobian)
-``solvers.inverse.nlp.SHARED_CACHE``   32         the NLPs' constraints and their derivatives,
-                                                  per model (a few MB each)
+``solvers.inverse.PROBLEM_CACHE``      128        Ipopt NLPs, one per model and options (the
+                                                  symbolic problem, two Ipopt instances, the
+                                                  Laplace Jacobian, a few MB)
 ``solvers.inverse.RESPONSE_CACHE``     256        linear-response functions of the unloaded
                                                   robot (one CasADi function each, smaller)
 =====================================  =========  ============================================

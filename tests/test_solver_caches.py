@@ -18,7 +18,6 @@ from solvers.inverse import (
     get_problem,
     unloaded_response,
 )
-from solvers.inverse.nlp import SHARED_CACHE, SHARED_CACHE_SIZE
 
 ROBOT = ce.load_robot("paper_2tube")
 Q = ce.Configuration(alpha=(0.0, 0.7), beta=(0.0, 0.0))
@@ -52,7 +51,6 @@ def test_the_caches_are_bounded_by_the_documented_sizes() -> None:
     assert MODEL_CACHE.maxsize == solvers.collocation.MODEL_CACHE_SIZE == 64
     assert PROBLEM_CACHE.maxsize == solvers.inverse.PROBLEM_CACHE_SIZE == 128
     assert RESPONSE_CACHE.maxsize == solvers.inverse.RESPONSE_CACHE_SIZE == 256
-    assert SHARED_CACHE.maxsize == SHARED_CACHE_SIZE == 32
 
 
 def test_model_cache_evicts_beyond_its_size(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -72,30 +70,29 @@ def test_problem_cache_evicts_beyond_its_size(monkeypatch: pytest.MonkeyPatch) -
     opts = InverseOptions()
     first, _, _ = get_problem(ROBOT, Q, 1, S_MARKERS, opts)
     assert get_problem(ROBOT, Q, 1, S_MARKERS, opts)[0] is first
-    get_problem(ROBOT, Q, 1, S_MARKERS[:6], opts)  # another marker layout: another NLP
+    get_problem(ROBOT, Q, 2, S_MARKERS, opts)  # another N: another NLP
     assert len(PROBLEM_CACHE) == 1
     assert get_problem(ROBOT, Q, 1, S_MARKERS, opts)[0] is not first
 
 
-def test_the_nlps_of_one_model_share_its_constraints() -> None:
-    """Another marker layout on the same model is another NLP, with the model's constraint
-    functions reused (derived once) and its own objective; both recover the load alike."""
+def test_one_nlp_serves_every_marker_layout() -> None:
+    """Markers in other intervals, fewer markers, missing ones: the same built NLP (the
+    layout is a parameter), each recovering the load."""
     clear_caches()
     opts = InverseOptions(marker_noise=1e-6, fit_tolerance=1e-6)
-    layouts = (S_MARKERS, 0.85 * S_MARKERS)  # the second: two markers in other intervals
-    probs = [get_problem(ROBOT, Q, 1, s, opts)[0] for s in layouts]
-    assert probs[0] is not probs[1] and probs[0].marker_intervals != probs[1].marker_intervals
-    assert len(SHARED_CACHE) == 1
-    jac = [p._nlp_opts["jac_g"] for p in probs] + [p._warm_nlp_opts["jac_g"] for p in probs]
-    assert all(j is jac[0] for j in jac)
-    assert probs[0]._nlp_opts["hess_lag"] is not probs[1]._nlp_opts["hess_lag"]
+    layouts = (S_MARKERS, 0.85 * S_MARKERS, S_MARKERS[::2])
+    found = [get_problem(ROBOT, Q, 1, s, opts) for s in layouts]
+    assert all(prob is found[0][0] for prob, _, _ in found) and len(PROBLEM_CACHE) == 1
+    assert tuple(found[0][1].intervals) != tuple(found[1][1].intervals)
+    shape = solve_collocation(ROBOT, Q, LOADS)
     for s in layouts:
-        y = solve_collocation(ROBOT, Q, LOADS).position(s)
+        y = shape.position(s)
+        if len(s) == 12:
+            y[3] = np.nan  # a missing marker
         est = estimate_loads(ROBOT, Q, y, 1, s_markers=s, options=opts)
         assert est.converged and est.residual <= 1e-6
         np.testing.assert_allclose(est.loads.to_vector(), LOADS.to_vector(), atol=2e-3)
-    clear_caches()
-    assert len(SHARED_CACHE) == 0
+        assert np.all(np.isfinite(est.f_body_std))
 
 
 def test_response_cache_evicts_beyond_its_size(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -19,10 +19,11 @@ on the noise level; ``sigma`` is a parameter of the built NLP, not part of it.
 
 with ``m_k = 0`` for a missing (NaN) marker. Bounds: ``mu_lo <= mu_k / S <= mu_hi`` (inside
 (0, 1)), ``|ax_k|, |ay_k| <= a_max``. The NLP is built once per (robot, segment topology, mesh,
-N, marker-interval assignment, options) and cached; ``q``, the marker data and weights, the
-interpolation weights, the prior and the Tikhonov weight are parameters. The constraints and
-their derivatives do not depend on the assignment: they are derived once per model
-(``nlp.SHARED_CACHE``), and a new assignment adds its misfit terms only (0.03-0.06 s).
+N, options) and cached; ``q``, the prior, the Tikhonov weight and the markers are parameters:
+a marker is a Lagrange combination of its mesh interval's points, so the misfit of an interval's
+markers is a quadratic form in those points whose coefficients (the Gram matrix of the markers'
+weights and their weighted sum, about a reference point) are computed from the markers, and one
+NLP serves every marker layout (``nlp.InverseProblem.pack``).
 
 After the solve, the Gauss-Newton (Laplace) covariance of the load parameters is computed from the
 implicit-function sensitivities of the marker positions, ``Cov = (J^T J / sigma^2 + lambda I / a^2

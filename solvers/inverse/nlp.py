@@ -1,7 +1,9 @@
 """The inverse problem's NLP (:class:`InverseProblem`): decision variables, parameters,
 constraints (the collocation equations and the position quadrature), objective, Ipopt options,
-bounds and the Jacobian behind the Laplace covariance; cached per model, marker layout and
-options (:func:`get_problem`, :data:`PROBLEM_CACHE`).
+bounds and the Jacobian behind the Laplace covariance; cached per model and options
+(:func:`get_problem`, :data:`PROBLEM_CACHE`). The markers enter as parameters only (their
+interval's Gram matrix of Lagrange weights, see :meth:`InverseProblem.pack`), so one NLP serves
+every marker layout.
 
 See :mod:`solvers.inverse` for the formulation.
 """
@@ -32,32 +34,47 @@ from ..collocation import (
 )
 from .options import SIGMA_REF, InverseOptions
 
-__all__ = ["PROBLEM_CACHE", "PROBLEM_CACHE_SIZE", "InverseProblem", "IpoptResult", "get_problem"]
+__all__ = [
+    "PROBLEM_CACHE",
+    "PROBLEM_CACHE_SIZE",
+    "InverseProblem",
+    "IpoptResult",
+    "MarkerLayout",
+    "get_problem",
+    "marker_layout",
+]
 
 log = logging.getLogger(__name__)
 
 PROBLEM_CACHE_SIZE = 128
-"""Most NLPs kept; one per topology, mesh, N and marker-interval assignment in use (the
-objective's functions, up to two Ipopt instances and the Laplace Jacobian; the constraints are
-the model's, in :data:`SHARED_CACHE`): lower ``PROBLEM_CACHE.maxsize`` to trade memory for
-rebuilds (0.03-0.06 s each on the paper robot). 128 holds every NLP that 300 samples of one N
-of the robot's whole workspace need (about 95)."""
+"""Most NLPs kept; one per topology, mesh, N and options in use (the symbolic problem, up to two
+Ipopt instances and the Laplace Jacobian). The marker layout is a parameter: 300 samples of
+one N of the robot's whole workspace need 4-12."""
 
 C_REF = 1000.0
 """1/m^2: an estimated ``c`` is the decision variable ``c / C_REF`` (of order 1 like the
 amplitudes and ``mu / S``; in 1/m^2 its gradient is a thousand times smaller than theirs and
 Ipopt stopped short of it)."""
 
-SHARED_CACHE_SIZE = 32
-"""Most models whose constraints and derivatives (:class:`_SharedParts`) are kept for the NLPs
-of their marker-interval assignments; a few MB each."""
-
-SHARED_CACHE: LRUCache[Any] = LRUCache(SHARED_CACHE_SIZE, "inverse NLP constraints")
-"""The shared constraint parts by (model key, marker count, directions, estimate_c)."""
-
 # the blocks of the NLP parameter vector, in order (see InverseProblem.pack)
-_P_BLOCKS = ("alpha", "beta", "seg_len", "c_fixed", "tip_force", "tip_moment", "markers", "mask",
-             "weights", "theta0", "prec0", "tikhonov", "rho")  # fmt: skip
+_P_BLOCKS = ("alpha", "beta", "seg_len", "c_fixed", "tip_force", "tip_moment", "offset", "gram",
+             "cross", "ysq", "theta0", "prec0", "tikhonov", "rho")  # fmt: skip
+
+
+@dataclass(frozen=True)
+class MarkerLayout:
+    """Where the markers sit on the mesh of one model (:func:`get_problem`).
+
+    Attributes
+    ----------
+    intervals : ndarray of int, shape (K,)
+        The mesh interval of every marker.
+    weights : ndarray, shape (d + 1, K)
+        The Lagrange weights of every marker on its interval's points.
+    """
+
+    intervals: np.ndarray
+    weights: np.ndarray
 
 
 @dataclass
@@ -84,6 +101,10 @@ class IpoptResult:
         The model's markers (m).
     params : ndarray
         The NLP parameter vector it solved.
+    layout : MarkerLayout
+        The markers' places on the mesh.
+    mask : ndarray, shape (K,)
+        1 for the markers used, 0 for missing ones.
     """
 
     loads: GaussianLoads
@@ -95,6 +116,8 @@ class IpoptResult:
     iterations: int
     markers_model: np.ndarray
     params: np.ndarray
+    layout: MarkerLayout
+    mask: np.ndarray
 
 
 class _Variables(NamedTuple):
@@ -120,9 +143,10 @@ class _Parameters(NamedTuple):
     c_fixed: Any
     tipF: Any
     tipM: Any
-    Y: Any  # (3, K) markers (m)
-    mask: Any  # (K,)
-    Wm: Any  # (d + 1, K) Lagrange weights of each marker in its interval
+    offset: Any  # (3, n_int) a reference point per interval (m): the misfit is taken from it
+    gram: Any  # (d + 1, (d + 1) n_int): sum over an interval's markers of mask w w^T
+    cross: Any  # (d + 1, 3 n_int): sum over an interval's markers of mask w (y - offset)^T
+    ysq: Any  # sum over the markers of mask |y - offset|^2 (m^2)
     theta0: Any
     prec0: Any
     lam: Any
@@ -158,31 +182,35 @@ def _decision_variables(lay: CollocationLayout, n: int, options: InverseOptions)
     return _Variables(w, P, ax, ay, mub, cv, theta, x)
 
 
-def _nlp_parameters(lay: CollocationLayout, n: int, K: int, n_theta: int) -> _Parameters:
-    """The parameters of the built NLP: ``q``, segment lengths, fixed ``c``, tip load, markers,
-    mask, Lagrange weights, prior, Tikhonov weight and noise level."""
+def _nlp_parameters(lay: CollocationLayout, n: int, n_theta: int) -> _Parameters:
+    """The parameters of the built NLP: ``q``, segment lengths, fixed ``c``, tip load, the
+    markers' sufficient statistics per interval, prior, Tikhonov weight and noise level."""
     m = lay.n_tubes
-    d = lay.degree
+    d1 = lay.degree + 1
+    ni = lay.n_int
     alpha = ca.SX.sym("alpha", m)
     beta = ca.SX.sym("beta", m)
     seg_len = ca.SX.sym("seg_len", lay.n_seg)
     c_fixed = ca.SX.sym("cfix", n)
     tipF = ca.SX.sym("tipF", 3)
     tipM = ca.SX.sym("tipM", 3)
-    Y = ca.SX.sym("Y", 3, K)  # markers (m)
-    mask = ca.SX.sym("mask", K)
-    Wm = ca.SX.sym("Wm", d + 1, K)  # Lagrange weights of each marker in its interval
+    offset = ca.SX.sym("offset", 3, ni)
+    gram = ca.SX.sym("gram", d1, d1 * ni)
+    cross = ca.SX.sym("cross", d1, 3 * ni)
+    ysq = ca.SX.sym("ysq")
     theta0 = ca.SX.sym("theta0", n_theta)
     prec0 = ca.SX.sym("prec0", n_theta, n_theta)
     lam = ca.SX.sym("lam")
     rho = ca.SX.sym("rho")  # (sigma / SIGMA_REF)^2
     p = ca.vertcat(
-        alpha, beta, seg_len, c_fixed, tipF, tipM, ca.reshape(Y, -1, 1), mask,
-        ca.reshape(Wm, -1, 1), theta0, ca.reshape(prec0, -1, 1), lam, rho,
+        alpha, beta, seg_len, c_fixed, tipF, tipM, ca.reshape(offset, -1, 1),
+        ca.reshape(gram, -1, 1), ca.reshape(cross, -1, 1), ysq, theta0,
+        ca.reshape(prec0, -1, 1), lam, rho,
     )  # fmt: skip
-    sizes = [m, m, lay.n_seg, n, 3, 3, 3 * K, K, (d + 1) * K, n_theta, n_theta**2, 1, 1]
-    return _Parameters(alpha, beta, seg_len, c_fixed, tipF, tipM, Y, mask, Wm, theta0, prec0,
-                       lam, rho, p, sizes)  # fmt: skip
+    sizes = [m, m, lay.n_seg, n, 3, 3, 3 * ni, d1 * d1 * ni, 3 * d1 * ni, 1, n_theta,
+             n_theta**2, 1, 1]  # fmt: skip
+    return _Parameters(alpha, beta, seg_len, c_fixed, tipF, tipM, offset, gram, cross, ysq,
+                       theta0, prec0, lam, rho, p, sizes)  # fmt: skip
 
 
 def _collocation_residual(model: CollocationModel, v: _Variables, prm: _Parameters, mu: Any) -> Any:
@@ -249,12 +277,11 @@ def _position_quadrature(
     return pos_of, g_pos
 
 
-def _marker_position(lay: CollocationLayout, iv: int, weights: Any, pos_of: dict[int, Any],
-                     Ls: float) -> Any:  # fmt: skip
-    """The position (m) of a marker in interval ``iv`` with Lagrange weights ``weights (d+1)``
-    on the interval's points (the points' positions ``pos_of`` in units of ``Ls``)."""
-    pts = lay.interval_points[iv]
-    return sum(weights[r] * pos_of[int(pts[r])] for r in range(lay.degree + 1)) * Ls
+def _stage_positions(lay: CollocationLayout, pos_of: dict[int, Any], Ls: float) -> Any:
+    """The positions (m) of every interval's points, ``(3, (d + 1) n_int)``, interval by
+    interval (a marker is a Lagrange combination of its interval's ``d + 1`` columns)."""
+    cols = [pos_of[int(j)] * Ls for pts in lay.interval_points for j in pts]
+    return ca.horzcat(*cols)
 
 
 def _theta_si(v: _Variables, mu: Any, options: InverseOptions) -> Any:
@@ -263,18 +290,39 @@ def _theta_si(v: _Variables, mu: Any, options: InverseOptions) -> Any:
                         + ([C_REF * v.cv] if v.cv is not None else [])))  # fmt: skip
 
 
-def _term(name: str, inputs: list[Any], value: Any, x: Any) -> Any:
-    """``inputs -> (value, gradient in x, upper triangle of the Hessian in x)``."""
-    hess, grad = ca.hessian(value, x)
-    return ca.Function(name, inputs, [value, grad, ca.triu(hess)])
+def _objective(lay: CollocationLayout, v: _Variables, prm: _Parameters, stage: Any,
+               theta_si: Any) -> Any:  # fmt: skip
+    """The objective of every marker layout: the misfit from each interval's sufficient
+    statistics plus the Tikhonov and prior terms.
+
+    With ``p_r`` an interval's point positions and ``o`` its reference point, the markers
+    ``y_k = sum_r w_rk p_r`` of the interval (``sum_r w_rk = 1``) have the misfit ``sum_k m_k |
+    sum_r w_rk (p_r - o) - (y_k - o)|^2 = sum_rr' G_rr' (p_r - o).(p_r' - o) - 2 sum_r (p_r -
+    o).C_r + sum_k m_k |y_k - o|^2`` with ``G = sum_k m_k w_k w_k^T`` and ``C = sum_k m_k w_k (y_k
+    - o)^T`` (parameters); ``o``, the mean of the interval's markers, keeps the terms small
+    (interval size, not robot size) so they cancel to the misfit without losing digits.
+
+    The objective is multiplied by ``rho = (sigma / SIGMA_REF)^2``: the misfit is always scaled
+    by ``SIGMA_REF``, so Ipopt sees the same numbers whatever the noise level, and the noise
+    level is a parameter, not part of the built NLP.
+    """
+    d1 = lay.degree + 1
+    misfit = prm.ysq
+    for iv in range(lay.n_int):
+        Pr = stage[:, iv * d1 : (iv + 1) * d1] - ca.repmat(prm.offset[:, iv], 1, d1)  # (3, d+1)
+        G = prm.gram[:, iv * d1 : (iv + 1) * d1]
+        C = prm.cross[:, 3 * iv : 3 * (iv + 1)]  # (d+1, 3)
+        misfit += ca.trace(Pr @ G @ Pr.T) - 2 * ca.trace(Pr @ C)
+    amps = ca.sumsqr(v.ax) + ca.sumsqr(v.ay)
+    dtheta = theta_si - prm.theta0
+    prior = ca.dot(dtheta, prm.prec0 @ dtheta)
+    return 0.5 * misfit / SIGMA_REF**2 + 0.5 * prm.rho * (prm.lam * amps + prior)
 
 
 def _ipopt_options(
-    options: InverseOptions, derivatives: dict[str, Any]
+    options: InverseOptions, x: Any, p: Any, f: Any, g: Any
 ) -> tuple[dict[str, Any], dict[str, Any]]:
-    """nlpsol options of the cold-start and the warm-start Ipopt instances, both given the
-    derivative functions ``derivatives`` (``grad_f``, ``jac_g``, ``hess_lag``: see
-    :func:`_derivatives`) rather than deriving their own.
+    """nlpsol options of the cold-start and the warm-start Ipopt instances.
 
     Warm starts (a guess close to the answer) use a monotone barrier from ``mu = 1e-4``, which
     keeps Ipopt near the guess instead of pushing it to the central path; cold starts keep
@@ -300,161 +348,44 @@ def _ipopt_options(
         "fast_step_computation": "yes",
         "min_refinement_steps": 0,
     }
-    nlp_opts: dict[str, Any] = {"ipopt": ipopt_opts, "print_time": False, **derivatives}
+    nlp_opts: dict[str, Any] = {"ipopt": ipopt_opts, "print_time": False}
+    if options.hessian == "gauss-newton":
+        # the objective's Hessian only (PSD): exact at a zero-residual fit, where the
+        # constraint multipliers vanish; avoids Ipopt's inertia corrections
+        lam_f = ca.SX.sym("lam_f")
+        lam_g = ca.SX.sym("lam_g", g.numel())
+        H = lam_f * ca.hessian(f, x)[0]
+        nlp_opts["hess_lag"] = ca.Function(
+            "nlp_hess_l", [x, p, lam_f, lam_g], [ca.triu(H)],
+            ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"],
+        )  # fmt: skip
     warm_ipopt = dict(ipopt_opts, mu_strategy="monotone", mu_init=1e-4)
     return nlp_opts, dict(nlp_opts, ipopt=warm_ipopt)
 
 
-def _laplace_function(shared: _SharedParts, v: _Variables, prm: _Parameters,
-                      marker_pos: list[Any], theta_si: Any) -> Any:  # fmt: skip
-    """``(x, p) -> (J, d theta_si / d theta)``: the Jacobian of the weighted marker residuals
-    (per ``SIGMA_REF``) with respect to ``theta``, the states following through the model.
+def _laplace_function(g: Any, v: _Variables, prm: _Parameters, stage: Any,
+                      theta_si: Any) -> Any:  # fmt: skip
+    """``(x, p) -> (dP / d theta, d theta_si / d theta)``: the Jacobian of every interval point's
+    position (m, the columns of :func:`_stage_positions` stacked) with respect to ``theta``, the
+    states following through the model.
 
-    The states (w, P) are implicit functions of theta, so ``J = R_t - R_x G_x^-1 G_t``; the
-    sparse solve ``G_x^-1 G_t`` is the model's (:attr:`_SharedParts.states_in_theta`, its QR
-    analysis done once per model), the marker rows ``R`` this assignment's.
+    The states (w, P) are implicit functions of theta, so ``dP/dtheta = P_t - P_x G_x^-1
+    G_t``; the sparse solve runs inside CasADi (QR with the symbolic analysis done here, once).
+    A marker's row is the Lagrange combination of its interval's points (:meth:`InverseProblem.
+    residual_jacobian`).
     """
-    sigma = SIGMA_REF
     xs = ca.vertcat(v.w, ca.reshape(v.P, -1, 1))
-    res_markers = ca.vertcat(*[ca.sqrt(prm.mask[k]) * (marker_pos[k] - prm.Y[:, k]) / sigma
-                               for k in range(len(marker_pos))])  # fmt: skip
+    pos = ca.reshape(stage, -1, 1)
     sens = ca.Function(
-        "sens_markers",
+        "sens",
         [v.x, prm.p],
-        [ca.jacobian(res_markers, xs), ca.jacobian(res_markers, v.theta),
-         ca.diag(ca.jacobian(theta_si, v.theta))],
+        [ca.jacobian(g, xs), ca.jacobian(g, v.theta), ca.jacobian(pos, xs),
+         ca.jacobian(pos, v.theta), ca.diag(ca.jacobian(theta_si, v.theta))],
     )  # fmt: skip
     x_mx, p_mx = ca.MX.sym("x", v.x.sparsity()), ca.MX.sym("p", prm.p.sparsity())
-    Rx, Rt, Tt = sens(x_mx, p_mx)
-    J_mx = Rt - ca.mtimes(Rx, shared.states_in_theta(x_mx, p_mx))
+    Gx, Gt, Rx, Rt, Tt = sens(x_mx, p_mx)
+    J_mx = Rt - ca.mtimes(Rx, ca.solve(Gx, ca.densify(Gt), "qr"))
     return ca.Function("laplace_jacobian", [x_mx, p_mx], [ca.densify(J_mx), ca.densify(Tt)])
-
-
-@dataclass
-class _SharedParts:
-    """What every marker-interval assignment of one model, marker count and load layout
-    shares (:func:`_shared_parts`): the symbols, the constraints and their derivatives.
-
-    The constraints (collocation residual, position quadrature) do not depend on which interval
-    each marker lies in; only the objective does. Deriving them once per model leaves a new
-    assignment its misfit terms (per-interval functions of the model, inlined) and the
-    ``nlpsol`` set-ups given every derivative (0.03-0.06 s on the paper robot instead of
-    0.25-0.45 s).
-    """
-
-    v: _Variables
-    prm: _Parameters
-    mu: Any  # the centres (m)
-    theta_si: Any
-    pos_of: dict[int, Any]
-    g: Any
-    g_fn: Any  # (x, p) -> g
-    jac_g: Any  # (x, p) -> (g, jac_g_x)
-    hess_g: Any  # (x, p, lam_g) -> triu(hess(lam_g . g)), built on first use
-    states_in_theta: Any  # (x, p) -> G_x^-1 G_t (MX)
-    regulariser: Any  # (x, p) -> the Tikhonov and prior terms, their gradient and Hessian
-    marker_terms: dict[int, Any]  # interval -> (x, p, weights, y, mask) -> term, derivatives
-
-    def marker_term(self, lay: CollocationLayout, iv: int, Ls: float) -> Any:
-        """``(x, p, weights (d+1), y (3), mask) -> (value, gradient, triu Hessian)`` of one
-        marker's misfit ``mask |p - y|^2 / (2 SIGMA_REF^2)`` in interval ``iv``, built once."""
-        term = self.marker_terms.get(iv)
-        if term is None:
-            weights = ca.SX.sym("weights", lay.degree + 1)
-            y, mask = ca.SX.sym("y", 3), ca.SX.sym("mask")
-            pk = _marker_position(lay, iv, weights, self.pos_of, Ls)
-            value = 0.5 * mask * ca.sumsqr((pk - y) / SIGMA_REF)
-            term = _term(f"marker_in_{iv}", [self.v.x, self.prm.p, weights, y, mask], value,
-                         self.v.x)  # fmt: skip
-            self.marker_terms[iv] = term
-        return term
-
-
-def _shared_parts(model: CollocationModel, K: int, options: InverseOptions) -> _SharedParts:
-    """The cached :class:`_SharedParts` of ``model`` with ``K`` markers and ``options``' load
-    layout (:data:`SHARED_CACHE`)."""
-    key = (model.key, K, options.directions, options.estimate_c)
-    shared = SHARED_CACHE.get(key)
-    if shared is None:
-        t0 = time.perf_counter()
-        lay = model.equations.layout
-        v = _decision_variables(lay, model.n_loads, options)
-        prm = _nlp_parameters(lay, model.n_loads, K, int(v.theta.numel()))
-        mu = v.mub * ca.sum1(prm.seg_len)
-        g_colloc = _collocation_residual(model, v, prm, mu)
-        pos_of, g_pos = _position_quadrature(lay, v, prm, model.equations.scales["length"])
-        g = ca.vertcat(g_colloc, *g_pos)
-        g_fn = ca.Function("g", [v.x, prm.p], [g])
-        theta_si = _theta_si(v, mu, options)
-        # the Tikhonov penalty and the prior, times rho = (sigma / SIGMA_REF)^2 like the misfit's
-        # 1 / SIGMA_REF^2: Ipopt sees the same numbers whatever the noise level
-        dtheta = theta_si - prm.theta0
-        reg = 0.5 * prm.rho * (prm.lam * (ca.sumsqr(v.ax) + ca.sumsqr(v.ay))
-                               + ca.dot(dtheta, prm.prec0 @ dtheta))  # fmt: skip
-        regulariser = _term("regulariser", [v.x, prm.p], reg, v.x)
-        jac_g = ca.Function("nlp_jac_g", [v.x, prm.p], [g, ca.jacobian(g, v.x)], ["x", "p"],
-                            ["g", "jac_g_x"])  # fmt: skip
-        xs = ca.vertcat(v.w, ca.reshape(v.P, -1, 1))
-        sens = ca.Function("sens_g", [v.x, prm.p], [ca.jacobian(g, xs), ca.jacobian(g, v.theta)])
-        x_mx, p_mx = ca.MX.sym("x", v.x.sparsity()), ca.MX.sym("p", prm.p.sparsity())
-        Gx, Gt = sens(x_mx, p_mx)
-        states_in_theta = ca.Function(
-            "states_in_theta", [x_mx, p_mx], [ca.solve(Gx, ca.densify(Gt), "qr")]
-        )
-        shared = _SharedParts(v, prm, mu, theta_si, pos_of, g, g_fn, jac_g, None,
-                              states_in_theta, regulariser, {})  # fmt: skip
-        SHARED_CACHE.put(key, shared)
-        log.debug("inverse: derived the constraints of model %s (%d markers) in %.2f s",
-                  model.key, K, time.perf_counter() - t0)  # fmt: skip
-    return shared
-
-
-def _hess_g(shared: _SharedParts) -> Any:
-    """``(x, p, lam_g) -> triu(hess(lam_g . g))`` of the shared constraints, built once."""
-    if shared.hess_g is None:
-        x, p, g = shared.v.x, shared.prm.p, shared.g
-        lam_g = ca.SX.sym("lam_g", g.numel())
-        H = ca.triu(ca.hessian(ca.dot(lam_g, g), x)[0])
-        shared.hess_g = ca.Function("hess_g", [x, p, lam_g], [H])
-    return shared.hess_g
-
-
-def _objective(shared: _SharedParts, lay: CollocationLayout, marker_intervals: tuple[int, ...],
-               Ls: float, options: InverseOptions) -> tuple[Any, dict[str, Any]]:  # fmt: skip
-    """The NLP oracle ``(x, p) -> (f, g)`` of one marker-interval assignment and the nlpsol
-    derivative options (``grad_f``, ``jac_g``, ``hess_lag``), all assembled (MX) from the
-    model's shared functions: the constraints, the regulariser, one misfit term per marker.
-
-    ``f = sum_k mask_k |p_k - y_k|^2 / (2 SIGMA_REF^2) + rho / 2 (lambda |a|^2 + (theta -
-    theta_0)^T P_0 (theta - theta_0))``: the objective times ``rho = (sigma / SIGMA_REF)^2``
-    (the misfit is always scaled by ``SIGMA_REF``, so Ipopt sees the same numbers whatever the
-    noise level, and the noise level is a parameter, not part of the built NLP). ``hess_lag``
-    is ``lam_f`` times the objective's Hessian plus the constraints' (exact); with ``hessian =
-    "gauss-newton"`` the objective's alone (positive semidefinite, exact at a zero-residual fit,
-    where the constraint multipliers vanish; no inertia corrections).
-    """
-    v, prm = shared.v, shared.prm
-    x, p = v.x, prm.p
-    # the terms' SX functions called on the NLP's own symbols: their expressions, inlined
-    f, grad, hess = shared.regulariser(x, p)
-    for k, iv in enumerate(marker_intervals):
-        term = shared.marker_term(lay, iv, Ls)(x, p, prm.Wm[:, k], prm.Y[:, k], prm.mask[k])
-        f, grad, hess = f + term[0], grad + term[1], hess + term[2]
-    X, P = ca.MX.sym("x", x.sparsity()), ca.MX.sym("p", p.sparsity())
-    f_fn = ca.Function("f", [x, p], [f])
-    oracle = ca.Function("nlp", [X, P], [f_fn(X, P), shared.g_fn(X, P)], ["x", "p"], ["f", "g"])
-    hess_f = ca.Function("hess_f", [x, p], [hess])
-    lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", shared.g.numel())
-    H = lam_f * hess_f(X, P)
-    if options.hessian == "exact":
-        H = H + _hess_g(shared)(X, P, lam_g)
-    derivatives = {
-        "grad_f": ca.Function("nlp_grad_f", [x, p], [f, grad], ["x", "p"], ["f", "grad_f_x"]),
-        "jac_g": shared.jac_g,
-        "hess_lag": ca.Function("nlp_hess_l", [X, P, lam_f, lam_g], [H],
-                                ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"]),
-    }  # fmt: skip
-    return oracle, derivatives
 
 
 def _variable_bounds(
@@ -477,7 +408,7 @@ def _variable_bounds(
 
 
 class InverseProblem:
-    """One built NLP for a robot, segment topology, mesh, N and marker-interval assignment.
+    """One built NLP for a robot, segment topology, mesh, N and options; every marker layout.
 
     Use :func:`get_problem` (cached) rather than the constructor. Building is one pass through
     named steps: the decision variables, the parameters, the constraints (collocation residual
@@ -485,37 +416,33 @@ class InverseProblem:
     bounds; the Ipopt instances themselves are built on first use.
     """
 
-    def __init__(
-        self,
-        model: CollocationModel,
-        marker_intervals: tuple[int, ...],
-        options: InverseOptions,
-    ) -> None:
+    def __init__(self, model: CollocationModel, options: InverseOptions) -> None:
         t0 = time.perf_counter()
         self.model = model
         self.options = options
-        self.marker_intervals = marker_intervals
         eqs = model.equations
         lay = eqs.layout
         self.n = n = model.n_loads
-        self.K = K = len(marker_intervals)
         self.Ls = Ls = eqs.scales["length"]
         self._end_points = _interval_ends(lay)
-        shared = _shared_parts(model, K, options)
-        v, prm, g = shared.v, shared.prm, shared.g
+        v = _decision_variables(lay, n, options)
         self.n_theta = int(v.theta.numel())
         self.nw, self.nP = lay.nw, 3 * lay.n_int
+        prm = _nlp_parameters(lay, n, self.n_theta)
         self._p_sizes = prm.sizes
-        marker_pos = [_marker_position(lay, iv, prm.Wm[:, k], shared.pos_of, Ls)
-                      for k, iv in enumerate(marker_intervals)]  # fmt: skip
-        self._nlp, derivatives = _objective(shared, lay, marker_intervals, Ls, options)
-        self._nlp_opts, self._warm_nlp_opts = _ipopt_options(options, derivatives)
+        mu = v.mub * ca.sum1(prm.seg_len)  # centres (m)
+        g_colloc = _collocation_residual(model, v, prm, mu)
+        pos_of, g_pos = _position_quadrature(lay, v, prm, Ls)
+        g = ca.vertcat(g_colloc, *g_pos)
+        stage = _stage_positions(lay, pos_of, Ls)
+        theta_si = _theta_si(v, mu, options)
+        f = _objective(lay, v, prm, stage, theta_si)
+        self._nlp = {"x": v.x, "p": prm.p, "f": f, "g": g}
+        self._nlp_opts, self._warm_nlp_opts = _ipopt_options(options, v.x, prm.p, f, g)
         self._solver: Any = None  # both Ipopt instances are built on first use
         self._warm_solver: Any = None
-        self._markers_fn = (
-            ca.Function("markers", [v.x, prm.p], [ca.horzcat(*marker_pos)]) if K else None
-        )
-        self._laplace_fn = _laplace_function(shared, v, prm, marker_pos, shared.theta_si)
+        self._stage_fn = ca.Function("stage_positions", [v.x, prm.p], [stage])
+        self._laplace_fn = _laplace_function(g, v, prm, stage, theta_si)
         self.theta_offset = self.nw + self.nP
         self.lbx, self.ubx = _variable_bounds(int(v.x.numel()), self.theta_offset, n, options)
         self.n_g = int(g.numel())
@@ -565,14 +492,19 @@ class InverseProblem:
         colloc_params: np.ndarray,
         markers: np.ndarray,
         mask: np.ndarray,
-        weights: np.ndarray,
+        layout: MarkerLayout,
         prior: tuple[np.ndarray, np.ndarray] | None,
         c: float,
         tikhonov: float,
         marker_noise: float,
     ) -> np.ndarray:
-        """The NLP parameter vector (``marker_noise``: sigma in m)."""
+        """The NLP parameter vector (``markers (K, 3)`` m, NaN-free where ``mask (K,)`` is 1;
+        ``marker_noise``: sigma in m). Per interval: the mean of its markers as the reference
+        point, the Gram matrix of their Lagrange weights and their weighted sum (see
+        :func:`_objective`)."""
         pl = self.model.param_layout
+        lay = self.model.layout
+        d1 = lay.degree + 1
         tf = colloc_params[pl.tip_force] if self.model.tip_load else np.zeros(3)
         tm = colloc_params[pl.tip_moment] if self.model.tip_load else np.zeros(3)
         if prior is None:
@@ -580,11 +512,28 @@ class InverseProblem:
             prec0 = np.zeros((self.n_theta, self.n_theta))
         else:
             theta0, prec0 = prior
+        y = np.nan_to_num(np.asarray(markers, dtype=float))
+        m = np.asarray(mask, dtype=float)
+        iv, W = layout.intervals, layout.weights
+        offset = np.zeros((3, lay.n_int))
+        gram = np.zeros((d1, d1 * lay.n_int))
+        cross = np.zeros((d1, 3 * lay.n_int))
+        for j in np.unique(iv):
+            k = np.flatnonzero((iv == j) & (m > 0))
+            if k.size == 0:
+                continue
+            o = y[k].mean(axis=0)
+            Wk = W[:, k] * m[k]  # (d+1, k)
+            offset[:, j] = o
+            gram[:, d1 * j : d1 * (j + 1)] = Wk @ W[:, k].T
+            cross[:, 3 * j : 3 * (j + 1)] = Wk @ (y[k] - o)
+        rel = y - offset.T[iv]
+        ysq = float(np.sum(m[:, None] * rel**2))
         parts = [
             colloc_params[pl.alpha], colloc_params[pl.beta], colloc_params[pl.seg_len],
-            np.full(self.n, c), tf, tm, np.nan_to_num(markers).T.reshape(-1, order="F"),
-            mask, weights.reshape(-1, order="F"), theta0, prec0.reshape(-1, order="F"),
-            [tikhonov], [(marker_noise / SIGMA_REF) ** 2],
+            np.full(self.n, c), tf, tm, offset.reshape(-1, order="F"),
+            gram.reshape(-1, order="F"), cross.reshape(-1, order="F"), [ysq], theta0,
+            prec0.reshape(-1, order="F"), [tikhonov], [(marker_noise / SIGMA_REF) ** 2],
         ]  # fmt: skip
         return np.concatenate([np.asarray(v, dtype=float).ravel() for v in parts])
 
@@ -601,23 +550,30 @@ class InverseProblem:
     def solver(self) -> Any:
         """The Ipopt instance for cold starts (adaptive barrier), built once on first use."""
         if self._solver is None:
-            t0 = time.perf_counter()
-            self._solver = ca.nlpsol("ctcr_inverse", "ipopt", self._nlp, self._nlp_opts)
-            self.build_s += time.perf_counter() - t0
+            self._solver = self._nlpsol("ctcr_inverse", self._nlp_opts, self._warm_solver)
         return self._solver
 
     def warm_solver(self) -> Any:
         """The Ipopt instance for warm starts (monotone barrier from mu = 1e-4), built once."""
         if self._warm_solver is None:
-            t0 = time.perf_counter()
-            self._warm_solver = ca.nlpsol(
-                "ctcr_inverse_warm", "ipopt", self._nlp, self._warm_nlp_opts
-            )
-            self.build_s += time.perf_counter() - t0
+            self._warm_solver = self._nlpsol("ctcr_inverse_warm", self._warm_nlp_opts,
+                                             self._solver)  # fmt: skip
         return self._warm_solver
 
+    def _nlpsol(self, name: str, opts: dict[str, Any], other: Any) -> Any:
+        """An Ipopt instance of this NLP; given the ``other`` one, with its derivative functions
+        (CasADi derives them once: 0.02 s instead of 0.2 s for the second instance)."""
+        t0 = time.perf_counter()
+        if other is not None:
+            opts = dict(opts, **{key: other.get_function(f"nlp_{fn}") for key, fn in
+                                 (("grad_f", "grad_f"), ("jac_g", "jac_g"),
+                                  ("hess_lag", "hess_l"))})  # fmt: skip
+        solver = ca.nlpsol(name, "ipopt", self._nlp, opts)
+        self.build_s += time.perf_counter() - t0
+        return solver
+
     def solve(self, x0: np.ndarray, p: np.ndarray, S: float, c: float, markers: np.ndarray,
-              mask: np.ndarray, warm: bool = False) -> IpoptResult:  # fmt: skip
+              mask: np.ndarray, layout: MarkerLayout, warm: bool = False) -> IpoptResult:  # fmt: skip
         """Run Ipopt from ``x0`` (``warm``: a guess near the answer); always returns (check
         ``success``)."""
         solver = self.warm_solver() if warm else self.solver
@@ -626,7 +582,7 @@ class InverseProblem:
         x = np.asarray(sol["x"]).ravel()
         theta = x[self.theta_offset :]
         loads = self.loads_from_theta(theta, S, c)
-        mk = self.model_markers(x, p)
+        mk = self.model_markers(x, p, layout)
         used = mask > 0
         rms = (
             float(np.sqrt(np.mean(np.sum((mk[used] - markers[used]) ** 2, axis=1))))
@@ -644,55 +600,73 @@ class InverseProblem:
             iterations=int(stats.get("iter_count", 0)),
             markers_model=mk,
             params=p,
+            layout=layout,
+            mask=np.asarray(mask, dtype=float),
         )
 
-    def residual_jacobian(self, x: np.ndarray, p: np.ndarray) -> np.ndarray:
-        """Jacobian of the weighted marker residuals ``(y_model - y) / sigma`` (3 K rows, marker
-        by marker) with respect to the SI load parameters (ax, [ay], mu, [c]), the states
-        following the loads through the model equations (implicit function theorem)."""
-        J, dtheta_si = (np.asarray(v) for v in self._laplace_fn(x, p))
-        rho = float(p[-1])  # the function divides by SIGMA_REF; sigma = SIGMA_REF sqrt(rho)
-        return J / (math.sqrt(rho) * dtheta_si.ravel()[None, :])  # d theta_si / d theta: 1 or S
+    def residual_jacobian(self, x: np.ndarray, p: np.ndarray, layout: MarkerLayout,
+                          mask: np.ndarray) -> np.ndarray:  # fmt: skip
+        """Jacobian of the weighted marker residuals ``sqrt(mask) (y_model - y) / sigma`` (3 K
+        rows, marker by marker) with respect to the SI load parameters (ax, [ay], mu, [c]), the
+        states following the loads through the model equations (implicit function theorem)."""
+        dP, dtheta_si = (np.asarray(v) for v in self._laplace_fn(x, p))
+        d1 = self.model.layout.degree + 1
+        n_cols = dP.shape[0] // 3
+        dP = dP.reshape(n_cols, 3, -1)  # (points, 3, n_theta), column-major stack of (3, cols)
+        idx = layout.intervals[:, None] * d1 + np.arange(d1)[None, :]  # (K, d+1)
+        J = np.einsum("rk,krct->kct", layout.weights, dP[idx])  # (K, 3, n_theta)
+        sigma = SIGMA_REF * math.sqrt(float(p[-1]))
+        J = J * (np.sqrt(np.asarray(mask, dtype=float))[:, None, None] / sigma)
+        return J.reshape(3 * len(layout.intervals), -1) / dtheta_si.ravel()[None, :]
 
-    def model_markers(self, x: np.ndarray, p: np.ndarray) -> np.ndarray:
+    def model_markers(self, x: np.ndarray, p: np.ndarray, layout: MarkerLayout) -> np.ndarray:
         """The model's markers (m), shape (K, 3), at the decision vector ``x``."""
-        if self._markers_fn is None:
-            return np.zeros((0, 3))
-        return np.asarray(self._markers_fn(x, p)).T
+        stage = np.asarray(self._stage_fn(x, p))  # (3, (d+1) n_int)
+        d1 = self.model.layout.degree + 1
+        idx = layout.intervals[:, None] * d1 + np.arange(d1)[None, :]  # (K, d+1)
+        return np.einsum("rk,ckr->kc", layout.weights, stage[:, idx])
 
     def param_block(self, p: np.ndarray, name: str) -> np.ndarray:
         """The block ``name`` of the NLP parameter vector ``p`` (see :meth:`pack`), flat: one of
-        ``alpha, beta, seg_len, c_fixed, tip_force, tip_moment, markers, mask, weights, theta0,
-        prec0, tikhonov, rho``."""
+        ``alpha, beta, seg_len, c_fixed, tip_force, tip_moment, offset, gram, cross, ysq,
+        theta0, prec0, tikhonov, rho``."""
         k = _P_BLOCKS.index(name)
         sizes = np.cumsum([0] + self._p_sizes)
         return p[sizes[k] : sizes[k + 1]]
 
 
 PROBLEM_CACHE: LRUCache[InverseProblem] = LRUCache(PROBLEM_CACHE_SIZE, "inverse NLPs")
-"""Built NLPs by (model key, marker intervals, ``InverseOptions.build_key``), least recently
-used evicted first."""
+"""Built NLPs by (model key, ``InverseOptions.build_key``), least recently used evicted
+first."""
 
 
-def get_problem(
-    robot: Robot, q: Configuration, n_loads: int, s_markers: np.ndarray, options: InverseOptions
-) -> tuple[InverseProblem, np.ndarray, np.ndarray]:
-    """The cached NLP for ``q``'s topology and the marker layout; also the Lagrange weights
-    (d+1, K) and the collocation parameter vector of ``q`` (zero loads)."""
-    model = get_model(robot, q, n_loads, options.collocation, tip_load=True)
-    zero = GaussianLoads((0.0,) * n_loads, (0.0,) * n_loads, (0.5 * robot.length(q),) * n_loads,
-                         (options.c,) * n_loads)  # fmt: skip
-    params = model.pack_params(q, zero)
+def marker_layout(
+    model: CollocationModel, params: np.ndarray, s_markers: np.ndarray
+) -> MarkerLayout:
+    """Where markers at arc lengths ``s_markers (K,)`` (m) sit on ``model``'s mesh at the
+    collocation parameters ``params`` (the segment lengths of q)."""
     lay = model.layout
     seg_len = params[model.param_layout.seg_len]
     h = lay.interval_lengths(seg_len)
     bounds = np.concatenate([[0.0], np.cumsum(h)])
     k = np.clip(np.searchsorted(bounds, s_markers, side="right") - 1, 0, lay.n_int - 1)
     xloc = np.clip((s_markers - bounds[k]) / h[k], 0.0, 1.0)
-    weights = lagrange_weights(lay.tau, xloc).T  # (d+1, K)
-    key = (model.key, tuple(int(v) for v in k), options.build_key)
+    return MarkerLayout(k.astype(int), lagrange_weights(lay.tau, xloc).T)
+
+
+def get_problem(
+    robot: Robot, q: Configuration, n_loads: int, s_markers: np.ndarray, options: InverseOptions
+) -> tuple[InverseProblem, MarkerLayout, np.ndarray]:
+    """The cached NLP for ``q``'s topology; also the markers' layout on its mesh and the
+    collocation parameter vector of ``q`` (zero loads)."""
+    model = get_model(robot, q, n_loads, options.collocation, tip_load=True)
+    zero = GaussianLoads((0.0,) * n_loads, (0.0,) * n_loads, (0.5 * robot.length(q),) * n_loads,
+                         (options.c,) * n_loads)  # fmt: skip
+    params = model.pack_params(q, zero)
+    layout = marker_layout(model, params, np.asarray(s_markers, dtype=float))
+    key = (model.key, options.build_key)
     prob = PROBLEM_CACHE.get(key)
     if prob is None:
-        prob = InverseProblem(model, tuple(int(v) for v in k), options)
+        prob = InverseProblem(model, options)
         PROBLEM_CACHE.put(key, prob)
-    return prob, weights, params
+    return prob, layout, params

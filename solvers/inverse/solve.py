@@ -22,7 +22,7 @@ from ctcr_est.robot import Robot
 from ctcr_est.shape import body_to_world
 
 from ..collocation import CollocationSolution
-from .nlp import InverseProblem, IpoptResult, get_problem
+from .nlp import InverseProblem, IpoptResult, MarkerLayout, get_problem
 from .options import InverseOptions, fit_tol_of, profile_grid
 from .response import linear_response_guess
 from .uncertainty import (
@@ -106,9 +106,9 @@ def estimate_loads(
     if not isinstance(n_loads, int) or isinstance(n_loads, bool) or n_loads < 1:
         raise ConfigurationError(f"n_loads must be an integer >= 1, got {n_loads!r}")
     check_markers_suffice(y, s, mask, n_loads, opts.directions, opts.marker_noise)
-    prob, weights, params0 = get_problem(robot, q, n_loads, s, opts)
+    prob, layout, params0 = get_problem(robot, q, n_loads, s, opts)
     prior_p = _prior_precision(prior, prob)
-    p = prob.pack(params0, y, mask, weights, prior_p, opts.c, opts.tikhonov, opts.marker_noise)
+    p = prob.pack(params0, y, mask, layout, prior_p, opts.c, opts.tikhonov, opts.marker_noise)
     fit_tol = fit_tol_of(opts)
 
     starts: list[tuple[GaussianLoads, np.ndarray | None]] = []
@@ -121,7 +121,8 @@ def estimate_loads(
         g0, w_unloaded = linear_response_guess(robot, q, y, s, mask, n_loads, opts)
         starts.append((g0, None))
         newton_from = w_unloaded  # the forward solves at the guesses start from it
-    best, tried = _run_starts(prob, robot, q, starts, p, y, mask, newton_from, opts, fit_tol,
+    best, tried = _run_starts(prob, robot, q, starts, p, y, mask, layout, newton_from, opts,
+                              fit_tol,
                               warm=guess is not None, multistart=multistart,
                               deadline=deadline)  # fmt: skip
     converged = best.success and best.rms <= fit_tol
@@ -209,8 +210,9 @@ def _prior_precision(
 
 def _run_starts(prob: InverseProblem, robot: Robot, q: Configuration,
                 starts: list[tuple[GaussianLoads, np.ndarray | None]], p: np.ndarray,
-                y: np.ndarray, mask: np.ndarray, newton_from: np.ndarray | None,
-                opts: InverseOptions, fit_tol: float, *, warm: bool, multistart: bool,
+                y: np.ndarray, mask: np.ndarray, layout: MarkerLayout,
+                newton_from: np.ndarray | None, opts: InverseOptions, fit_tol: float, *,
+                warm: bool, multistart: bool,
                 deadline: float) -> tuple[IpoptResult, int]:  # fmt: skip
     """Ipopt from each start until one fits (``fit_tol``, m), then (``multistart``) from a grid
     of ``mu``; returns the best solve and the number of starts tried.
@@ -236,7 +238,7 @@ def _run_starts(prob: InverseProblem, robot: Robot, q: Configuration,
                 )
             tried += 1
             # the caller's guess is a warm start; the cold start's guesses are not
-            res = _solve_from(prob, robot, q, g, w, p, S, opts, y, mask, newton_from,
+            res = _solve_from(prob, robot, q, g, w, p, S, opts, y, mask, layout, newton_from,
                               warm=warm and attempt == 0)  # fmt: skip
             if res is not None and (best is None or _better(res, best)):
                 best = res
@@ -282,8 +284,8 @@ def _multistart(n: int, S: float, opts: InverseOptions) -> list[GaussianLoads]:
 
 def _solve_from(prob: InverseProblem, robot: Robot, q: Configuration, g: GaussianLoads,
                 w: np.ndarray | None, p: np.ndarray, S: float, opts: InverseOptions,
-                y: np.ndarray, mask: np.ndarray, newton_from: np.ndarray | None = None,
-                warm: bool = False) -> IpoptResult | None:  # fmt: skip
+                y: np.ndarray, mask: np.ndarray, layout: MarkerLayout,
+                newton_from: np.ndarray | None = None, warm: bool = False) -> IpoptResult | None:  # fmt: skip
     """Ipopt from the guess ``g``: states ``w`` if given (a forward solve at ``g``), else a
     forward solve at ``g`` started from ``newton_from`` (unknowns of a nearby solution)."""
     model = prob.model
@@ -304,7 +306,7 @@ def _solve_from(prob: InverseProblem, robot: Robot, q: Configuration, g: Gaussia
     else:
         params = model.pack_params(q, g)
     x0 = prob.initial_x(w, params, prob.theta_from_loads(g, S))
-    res = prob.solve(x0, p, S, opts.c, y, mask, warm=warm)
+    res = prob.solve(x0, p, S, opts.c, y, mask, layout, warm=warm)
     return res
 
 

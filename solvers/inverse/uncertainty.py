@@ -39,7 +39,7 @@ def laplace_covariance(prob: InverseProblem, solved: IpoptResult) -> np.ndarray:
     """Gauss-Newton covariance of the SI load parameters (ax, [ay], mu, [c]) at a solution of
     ``prob``: ``(J^T J + Sigma_0^-1 + lambda I_amplitudes)^-1`` (a pseudo-inverse when
     singular), ``J`` from :meth:`InverseProblem.residual_jacobian`."""
-    J_si = prob.residual_jacobian(solved.x, solved.params)
+    J_si = prob.residual_jacobian(solved.x, solved.params, solved.layout, solved.mask)
     p = solved.params
     prec0 = prob.param_block(p, "prec0").reshape(prob.n_theta, prob.n_theta, order="F")
     lam = float(
@@ -266,12 +266,13 @@ def marker_information(
     if len(set(loads.c)) != 1:
         raise LoadError(f"marker_information needs one shared c, got {loads.c}")
     opts = replace(opts, c=float(loads.c[0]), estimate_c=False)
-    prob, weights, params0 = get_problem(robot, q, loads.n, s, opts)
+    prob, layout, params0 = get_problem(robot, q, loads.n, s, opts)
     sol = prob.model.solve(q, loads)
     x = prob.initial_x(sol.w, sol.params, prob.theta_from_loads(loads, S))
     y = prob.model.positions(sol, s)
-    p = prob.pack(params0, y, np.ones(len(s)), weights, None, opts.c, 0.0, opts.marker_noise)
-    J = prob.residual_jacobian(x, p)
+    ones = np.ones(len(s))
+    p = prob.pack(params0, y, ones, layout, None, opts.c, 0.0, opts.marker_noise)
+    J = prob.residual_jacobian(x, p, layout, ones)
     return J.T @ J
 
 
@@ -314,12 +315,12 @@ def marker_linearisation(
     S = robot.length(q)
     y, s = check_markers(markers, s_markers, S)
     mask = (~np.isnan(y).any(axis=1)).astype(float)
-    prob, weights, params0 = get_problem(robot, q, loads.n, s, opts)
+    prob, layout, params0 = get_problem(robot, q, loads.n, s, opts)
     w = warm
     if w is None or np.shape(w) != (prob.nw,):
         w = prob.model.solve(q, loads).w
     x = prob.initial_x(w, prob.model.pack_params(q, loads), prob.theta_from_loads(loads, S))
-    p = prob.pack(params0, y, mask, weights, None, opts.c, 0.0, opts.marker_noise)
-    model_markers = prob.model_markers(x, p)
+    p = prob.pack(params0, y, mask, layout, None, opts.c, 0.0, opts.marker_noise)
+    model_markers = prob.model_markers(x, p, layout)
     r = ((model_markers - np.nan_to_num(y)) * mask[:, None] / opts.marker_noise).reshape(-1)
-    return r, prob.residual_jacobian(x, p)
+    return r, prob.residual_jacobian(x, p, layout, mask)
