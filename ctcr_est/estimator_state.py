@@ -118,11 +118,14 @@ def default_inverse_options(opts: EstimatorOptions, mode: str) -> Any:
     """The estimator's :class:`solvers.inverse.InverseOptions` when the caller gives none."""
     from solvers.inverse import InverseOptions
 
-    # noisy data: tol 1e-6 is far below the noise; the hybrid's refinement is bounded
+    # noisy data: tol 1e-6 is far below the noise. The hybrid's refinement is bounded and
+    # stops at 1e-4 (an optimality error of 1e-4 marker sigmas, far inside the posterior; the
+    # constraints still to 1e-6, InverseOptions.constr_viol_tol): on validation scenario-2 sets
+    # 1.1-2.7 ms (7-12 %) faster, profile and resultant errors equal to 4-5 digits
     return InverseOptions(
         marker_noise=opts.marker_noise,
         c=opts.c,
-        ipopt_tol=1e-6,
+        ipopt_tol=1e-4 if mode == "hybrid" else 1e-6,
         max_iter=50 if mode == "hybrid" else 200,
         max_time_s=opts.max_time_s,
     )

@@ -332,6 +332,7 @@ def _ipopt_options(
         "print_level": 0,
         "sb": "yes",
         "tol": options.ipopt_tol,
+        "constr_viol_tol": options.constr_viol_tol,
         "max_iter": options.max_iter,
         "max_wall_time": options.max_time_s,
         "mu_strategy": "adaptive",

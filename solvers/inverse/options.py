@@ -59,6 +59,10 @@ class InverseOptions:
         Ipopt's ``tol`` on the dimensionless NLP (misfit in units of ``SIGMA_REF``); the default
         gives the marker residual and errors of 1e-8 (docs/benchmarks.md, "Design notes:
         solvers").
+    constr_viol_tol : float
+        Ipopt's ``constr_viol_tol``: the largest violation of the (dimensionless) model
+        equations at a solution, whatever ``ipopt_tol`` (a loose optimality tolerance must not
+        loosen the shape).
     max_iter : int
         Ipopt's ``max_iter``.
     max_time_s : float
@@ -101,6 +105,7 @@ class InverseOptions:
     c_bounds: tuple[float, float] = (100.0, 1e5)
     directions: str = "d1d2"
     ipopt_tol: float = 1e-6
+    constr_viol_tol: float = 1e-6
     max_iter: int = 200
     max_time_s: float = 20.0
     covariance: bool = True
@@ -121,8 +126,8 @@ class InverseOptions:
             ):
                 raise ConfigurationError(f"InverseOptions.{name} must be > 0, got {value!r}")
 
-        for name in ("marker_noise", "amplitude_max", "c", "ipopt_tol", "fit_factor",
-                     "max_time_s"):  # fmt: skip
+        for name in ("marker_noise", "amplitude_max", "c", "ipopt_tol", "constr_viol_tol",
+                     "fit_factor", "max_time_s"):  # fmt: skip
             positive(name)
         if not (math.isfinite(self.tikhonov) and self.tikhonov >= 0):
             raise ConfigurationError(f"InverseOptions.tikhonov must be >= 0, got {self.tikhonov!r}")
@@ -179,6 +184,7 @@ class InverseOptions:
             self.c_bounds,
             self.directions,
             self.ipopt_tol,
+            self.constr_viol_tol,
             self.max_iter,
             self.max_time_s,
             self.hessian,
