@@ -299,8 +299,11 @@ def _objective(lay: CollocationLayout, v: _Variables, prm: _Parameters, stage: A
     ``y_k = sum_r w_rk p_r`` of the interval (``sum_r w_rk = 1``) have the misfit ``sum_k m_k |
     sum_r w_rk (p_r - o) - (y_k - o)|^2 = sum_rr' G_rr' (p_r - o).(p_r' - o) - 2 sum_r (p_r -
     o).C_r + sum_k m_k |y_k - o|^2`` with ``G = sum_k m_k w_k w_k^T`` and ``C = sum_k m_k w_k (y_k
-    - o)^T`` (parameters); ``o``, the mean of the interval's markers, keeps the terms small
-    (interval size, not robot size) so they cancel to the misfit without losing digits.
+    - o)^T`` (parameters); ``o``, the mean of the interval's markers, keeps the terms of
+    interval size, not robot size. They cancel to the misfit with a rounding error of about
+    1e-10 (objective units, ``SIGMA_REF`` = 0.1 mm): nothing at a misfit of the 0.1 mm noise,
+    but at micrometre weighting near a noise-free optimum it is no longer negligible (noise-free
+    N = 3 cold starts: 13 / 20 successes instead of 16; docs/benchmarks.md).
 
     The objective is multiplied by ``rho = (sigma / SIGMA_REF)^2``: the misfit is always scaled
     by ``SIGMA_REF``, so Ipopt sees the same numbers whatever the noise level, and the noise
