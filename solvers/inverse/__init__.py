@@ -21,8 +21,8 @@ with ``m_k = 0`` for a missing (NaN) marker. Bounds: ``mu_lo <= mu_k / S <= mu_h
 (0, 1)), ``|ax_k|, |ay_k| <= a_max``. The NLP is built once per (robot, segment topology, mesh,
 N, options) and cached; ``q``, the prior, the Tikhonov weight and the markers are parameters:
 a marker is a Lagrange combination of its mesh interval's points, so the misfit of an interval's
-markers is a quadratic form in those points whose coefficients (the Gram matrix of the markers'
-weights and their weighted sum, about a reference point) are computed from the markers, and one
+markers is, exactly, that of ``d + 1`` residuals of those points (the QR factors of the markers'
+weights and the markers projected on them, computed from the markers) plus a constant, and one
 NLP serves every marker layout (``nlp.InverseProblem.pack``).
 
 After the solve, the Gauss-Newton (Laplace) covariance of the load parameters is computed from the

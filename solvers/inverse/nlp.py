@@ -1,9 +1,9 @@
 """The inverse problem's NLP (:class:`InverseProblem`): decision variables, parameters,
 constraints (the collocation equations and the position quadrature), objective, Ipopt options,
 bounds and the Jacobian behind the Laplace covariance; cached per model and options
-(:func:`get_problem`, :data:`PROBLEM_CACHE`). The markers enter as parameters only (their
-interval's Gram matrix of Lagrange weights, see :meth:`InverseProblem.pack`), so one NLP serves
-every marker layout.
+(:func:`get_problem`, :data:`PROBLEM_CACHE`). The markers enter as parameters only (each
+interval's markers folded into ``d + 1`` residuals of its points, see :meth:`InverseProblem.pack`),
+so one NLP serves every marker layout.
 
 See :mod:`solvers.inverse` for the formulation.
 """
@@ -57,8 +57,8 @@ amplitudes and ``mu / S``; in 1/m^2 its gradient is a thousand times smaller tha
 Ipopt stopped short of it)."""
 
 # the blocks of the NLP parameter vector, in order (see InverseProblem.pack)
-_P_BLOCKS = ("alpha", "beta", "seg_len", "c_fixed", "tip_force", "tip_moment", "offset", "gram",
-             "cross", "ysq", "theta0", "prec0", "tikhonov", "rho")  # fmt: skip
+_P_BLOCKS = ("alpha", "beta", "seg_len", "c_fixed", "tip_force", "tip_moment", "offset", "rfac",
+             "zmat", "ysq", "theta0", "prec0", "tikhonov", "rho")  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -143,10 +143,10 @@ class _Parameters(NamedTuple):
     c_fixed: Any
     tipF: Any
     tipM: Any
-    offset: Any  # (3, n_int) a reference point per interval (m): the misfit is taken from it
-    gram: Any  # (d + 1, (d + 1) n_int): sum over an interval's markers of mask w w^T
-    cross: Any  # (d + 1, 3 n_int): sum over an interval's markers of mask w (y - offset)^T
-    ysq: Any  # sum over the markers of mask |y - offset|^2 (m^2)
+    offset: Any  # (3, n_int) a reference point per interval (m): the mean of its markers
+    rfac: Any  # (d + 1, (d + 1) n_int): per interval R of the QR of its markers' weights
+    zmat: Any  # (d + 1, 3 n_int): per interval Q^T (y - offset) of its markers
+    ysq: Any  # the part of the markers no point positions can reach (m^2)
     theta0: Any
     prec0: Any
     lam: Any
@@ -195,8 +195,8 @@ def _nlp_parameters(lay: CollocationLayout, n: int, n_theta: int) -> _Parameters
     tipF = ca.SX.sym("tipF", 3)
     tipM = ca.SX.sym("tipM", 3)
     offset = ca.SX.sym("offset", 3, ni)
-    gram = ca.SX.sym("gram", d1, d1 * ni)
-    cross = ca.SX.sym("cross", d1, 3 * ni)
+    rfac = ca.SX.sym("rfac", d1, d1 * ni)
+    zmat = ca.SX.sym("zmat", d1, 3 * ni)
     ysq = ca.SX.sym("ysq")
     theta0 = ca.SX.sym("theta0", n_theta)
     prec0 = ca.SX.sym("prec0", n_theta, n_theta)
@@ -204,12 +204,12 @@ def _nlp_parameters(lay: CollocationLayout, n: int, n_theta: int) -> _Parameters
     rho = ca.SX.sym("rho")  # (sigma / SIGMA_REF)^2
     p = ca.vertcat(
         alpha, beta, seg_len, c_fixed, tipF, tipM, ca.reshape(offset, -1, 1),
-        ca.reshape(gram, -1, 1), ca.reshape(cross, -1, 1), ysq, theta0,
+        ca.reshape(rfac, -1, 1), ca.reshape(zmat, -1, 1), ysq, theta0,
         ca.reshape(prec0, -1, 1), lam, rho,
     )  # fmt: skip
     sizes = [m, m, lay.n_seg, n, 3, 3, 3 * ni, d1 * d1 * ni, 3 * d1 * ni, 1, n_theta,
              n_theta**2, 1, 1]  # fmt: skip
-    return _Parameters(alpha, beta, seg_len, c_fixed, tipF, tipM, offset, gram, cross, ysq,
+    return _Parameters(alpha, beta, seg_len, c_fixed, tipF, tipM, offset, rfac, zmat, ysq,
                        theta0, prec0, lam, rho, p, sizes)  # fmt: skip
 
 
@@ -292,18 +292,16 @@ def _theta_si(v: _Variables, mu: Any, options: InverseOptions) -> Any:
 
 def _objective(lay: CollocationLayout, v: _Variables, prm: _Parameters, stage: Any,
                theta_si: Any) -> Any:  # fmt: skip
-    """The objective of every marker layout: the misfit from each interval's sufficient
-    statistics plus the Tikhonov and prior terms.
+    """The objective of every marker layout: the misfit from each interval's markers, folded
+    into at most ``d + 1`` residuals, plus the Tikhonov and prior terms.
 
-    With ``p_r`` an interval's point positions and ``o`` its reference point, the markers
-    ``y_k = sum_r w_rk p_r`` of the interval (``sum_r w_rk = 1``) have the misfit ``sum_k m_k |
-    sum_r w_rk (p_r - o) - (y_k - o)|^2 = sum_rr' G_rr' (p_r - o).(p_r' - o) - 2 sum_r (p_r -
-    o).C_r + sum_k m_k |y_k - o|^2`` with ``G = sum_k m_k w_k w_k^T`` and ``C = sum_k m_k w_k (y_k
-    - o)^T`` (parameters); ``o``, the mean of the interval's markers, keeps the terms of
-    interval size, not robot size. They cancel to the misfit with a rounding error of about
-    1e-10 (objective units, ``SIGMA_REF`` = 0.1 mm): nothing at a misfit of the 0.1 mm noise,
-    but at micrometre weighting near a noise-free optimum it is no longer negligible (noise-free
-    N = 3 cold starts: 13 / 20 successes instead of 16; docs/benchmarks.md).
+    An interval's markers ``y_k = sum_r w_rk p_r`` (``p_r`` its points, ``sum_r w_rk = 1``)
+    have the misfit ``|A (P - o)^T - Y|^2`` (rows ``sqrt(m_k) w_k^T`` and ``sqrt(m_k) (y_k -
+    o)^T``, ``o`` the markers' mean). With ``A = Q R`` (QR, ``R`` at most ``(d + 1) x (d + 1)``)
+    that is ``|R (P - o)^T - Q^T Y|^2 + |(I - Q Q^T) Y|^2``: ``d + 1`` residuals of the points
+    whatever the number of markers (``R`` and ``Q^T Y`` are parameters, the last term a
+    constant), so one NLP serves every layout, and each residual is formed directly, as small
+    as the misfit (no large terms cancelling).
 
     The objective is multiplied by ``rho = (sigma / SIGMA_REF)^2``: the misfit is always scaled
     by ``SIGMA_REF``, so Ipopt sees the same numbers whatever the noise level, and the noise
@@ -313,9 +311,9 @@ def _objective(lay: CollocationLayout, v: _Variables, prm: _Parameters, stage: A
     misfit = prm.ysq
     for iv in range(lay.n_int):
         Pr = stage[:, iv * d1 : (iv + 1) * d1] - ca.repmat(prm.offset[:, iv], 1, d1)  # (3, d+1)
-        G = prm.gram[:, iv * d1 : (iv + 1) * d1]
-        C = prm.cross[:, 3 * iv : 3 * (iv + 1)]  # (d+1, 3)
-        misfit += ca.trace(Pr @ G @ Pr.T) - 2 * ca.trace(Pr @ C)
+        R = prm.rfac[:, iv * d1 : (iv + 1) * d1]
+        Z = prm.zmat[:, 3 * iv : 3 * (iv + 1)]  # (d+1, 3)
+        misfit += ca.sumsqr(R @ Pr.T - Z)
     amps = ca.sumsqr(v.ax) + ca.sumsqr(v.ay)
     dtheta = theta_si - prm.theta0
     prior = ca.dot(dtheta, prm.prec0 @ dtheta)
@@ -504,7 +502,7 @@ class InverseProblem:
     ) -> np.ndarray:
         """The NLP parameter vector (``markers (K, 3)`` m, NaN-free where ``mask (K,)`` is 1;
         ``marker_noise``: sigma in m). Per interval: the mean of its markers as the reference
-        point, the Gram matrix of their Lagrange weights and their weighted sum (see
+        point and the QR factors that fold its markers into ``d + 1`` residuals (see
         :func:`_objective`)."""
         pl = self.model.param_layout
         lay = self.model.layout
@@ -520,23 +518,26 @@ class InverseProblem:
         m = np.asarray(mask, dtype=float)
         iv, W = layout.intervals, layout.weights
         offset = np.zeros((3, lay.n_int))
-        gram = np.zeros((d1, d1 * lay.n_int))
-        cross = np.zeros((d1, 3 * lay.n_int))
+        rfac = np.zeros((d1, d1 * lay.n_int))
+        zmat = np.zeros((d1, 3 * lay.n_int))
+        ysq = 0.0
         for j in np.unique(iv):
             k = np.flatnonzero((iv == j) & (m > 0))
             if k.size == 0:
                 continue
             o = y[k].mean(axis=0)
-            Wk = W[:, k] * m[k]  # (d+1, k)
+            sq = np.sqrt(m[k])[:, None]
+            A, Y = sq * W[:, k].T, sq * (y[k] - o)  # (k, d+1), (k, 3)
+            Q, R = np.linalg.qr(A)  # reduced: (k, r), (r, d+1), r = min(k, d+1)
+            QY = Q.T @ Y
             offset[:, j] = o
-            gram[:, d1 * j : d1 * (j + 1)] = Wk @ W[:, k].T
-            cross[:, 3 * j : 3 * (j + 1)] = Wk @ (y[k] - o)
-        rel = y - offset.T[iv]
-        ysq = float(np.sum(m[:, None] * rel**2))
+            rfac[: R.shape[0], d1 * j : d1 * (j + 1)] = R
+            zmat[: R.shape[0], 3 * j : 3 * (j + 1)] = QY
+            ysq += float(np.sum((Y - Q @ QY) ** 2))
         parts = [
             colloc_params[pl.alpha], colloc_params[pl.beta], colloc_params[pl.seg_len],
             np.full(self.n, c), tf, tm, offset.reshape(-1, order="F"),
-            gram.reshape(-1, order="F"), cross.reshape(-1, order="F"), [ysq], theta0,
+            rfac.reshape(-1, order="F"), zmat.reshape(-1, order="F"), [ysq], theta0,
             prec0.reshape(-1, order="F"), [tikhonov], [(marker_noise / SIGMA_REF) ** 2],
         ]  # fmt: skip
         return np.concatenate([np.asarray(v, dtype=float).ravel() for v in parts])
@@ -632,7 +633,7 @@ class InverseProblem:
 
     def param_block(self, p: np.ndarray, name: str) -> np.ndarray:
         """The block ``name`` of the NLP parameter vector ``p`` (see :meth:`pack`), flat: one of
-        ``alpha, beta, seg_len, c_fixed, tip_force, tip_moment, offset, gram, cross, ysq,
+        ``alpha, beta, seg_len, c_fixed, tip_force, tip_moment, offset, rfac, zmat, ysq,
         theta0, prec0, tikhonov, rho``."""
         k = _P_BLOCKS.index(name)
         sizes = np.cumsum([0] + self._p_sizes)
