@@ -95,6 +95,24 @@ def test_one_nlp_serves_every_marker_layout() -> None:
         assert np.all(np.isfinite(est.f_body_std))
 
 
+def test_the_folded_misfit_is_the_markers_chi_square() -> None:
+    """The objective the NLP reports is the marker chi-square itself (the interval terms and
+    their constant), with a missing marker and more markers in an interval than its d + 1
+    points (the constant is the part no point positions reach): it is what the BIC and the
+    hybrid's posterior comparison read."""
+    opts = InverseOptions(marker_noise=1e-4, tikhonov=0.0)
+    s = ROBOT.length(Q) * np.arange(1, 31) / 30
+    assert np.bincount(get_problem(ROBOT, Q, 1, s, opts)[1].intervals).max() > 6
+    y = solve_collocation(ROBOT, Q, LOADS).position(s)
+    y = y + np.random.default_rng(3).normal(scale=1e-4, size=y.shape)
+    y[5] = np.nan
+    est = estimate_loads(ROBOT, Q, y, 1, s_markers=s, options=opts)
+    used = ~np.isnan(y).any(axis=1)
+    chi2 = float(np.sum((est.markers_model[used] - y[used]) ** 2)) / 1e-4**2
+    assert est.objective == pytest.approx(chi2, rel=1e-6)
+    assert est.objective == pytest.approx(used.sum() * (est.residual / 1e-4) ** 2, rel=1e-6)
+
+
 def test_response_cache_evicts_beyond_its_size(monkeypatch: pytest.MonkeyPatch) -> None:
     clear_caches()
     monkeypatch.setattr(RESPONSE_CACHE, "maxsize", 1)

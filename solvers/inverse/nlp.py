@@ -76,6 +76,12 @@ class MarkerLayout:
     intervals: np.ndarray
     weights: np.ndarray
 
+    def points(self, degree: int) -> np.ndarray:
+        """``(K, degree + 1)``: every marker's interval points as columns of the stacked
+        interval points (``_stage_positions``)."""
+        d1 = degree + 1
+        return self.intervals[:, None] * d1 + np.arange(d1)[None, :]
+
 
 @dataclass
 class IpoptResult:
@@ -615,10 +621,8 @@ class InverseProblem:
         rows, marker by marker) with respect to the SI load parameters (ax, [ay], mu, [c]), the
         states following the loads through the model equations (implicit function theorem)."""
         dP, dtheta_si = (np.asarray(v) for v in self._laplace_fn(x, p))
-        d1 = self.model.layout.degree + 1
-        n_cols = dP.shape[0] // 3
-        dP = dP.reshape(n_cols, 3, -1)  # (points, 3, n_theta), column-major stack of (3, cols)
-        idx = layout.intervals[:, None] * d1 + np.arange(d1)[None, :]  # (K, d+1)
+        dP = dP.reshape(dP.shape[0] // 3, 3, -1)  # (points, 3, n_theta): the (3, cols) stacked
+        idx = layout.points(self.model.layout.degree)  # (K, d+1)
         J = np.einsum("rk,krct->kct", layout.weights, dP[idx])  # (K, 3, n_theta)
         sigma = SIGMA_REF * math.sqrt(float(p[-1]))
         J = J * (np.sqrt(np.asarray(mask, dtype=float))[:, None, None] / sigma)
@@ -627,8 +631,7 @@ class InverseProblem:
     def model_markers(self, x: np.ndarray, p: np.ndarray, layout: MarkerLayout) -> np.ndarray:
         """The model's markers (m), shape (K, 3), at the decision vector ``x``."""
         stage = np.asarray(self._stage_fn(x, p))  # (3, (d+1) n_int)
-        d1 = self.model.layout.degree + 1
-        idx = layout.intervals[:, None] * d1 + np.arange(d1)[None, :]  # (K, d+1)
+        idx = layout.points(self.model.layout.degree)  # (K, d+1)
         return np.einsum("rk,ckr->kc", layout.weights, stage[:, idx])
 
     def param_block(self, p: np.ndarray, name: str) -> np.ndarray:

@@ -62,7 +62,7 @@ class InverseOptions:
     constr_viol_tol : float
         Ipopt's ``constr_viol_tol``: the largest violation of the (dimensionless) model
         equations at a solution, whatever ``ipopt_tol`` (a loose optimality tolerance must not
-        loosen the shape).
+        loosen the shape; at most 1e-3).
     max_iter : int
         Ipopt's ``max_iter``.
     max_time_s : float
@@ -79,7 +79,7 @@ class InverseOptions:
         Significance level of the marker chi-square above which the Laplace covariance is
         scaled by ``chi^2 / dof`` (``solvers.inverse.misfit_inflation``); 0 switches it off.
     band_samples : int
-        Draws of the sampled band (>= 64; 256: 0.3-0.6 ms for N = 1-3).
+        Draws of the sampled band (64-65536; 256: 0.3-0.6 ms for N = 1-3).
     hessian : {"exact", "gauss-newton"}
         Ipopt's Hessian: the exact Hessian of the Lagrangian (default), or the objective's own
         (Gauss-Newton: positive semidefinite, exact only at a zero-residual fit, so with noisy
@@ -162,10 +162,16 @@ class InverseOptions:
         if (
             isinstance(self.band_samples, bool)
             or not isinstance(self.band_samples, int)
-            or self.band_samples < 64
+            or not 64 <= self.band_samples <= 65536
         ):
             raise ConfigurationError(
-                f"InverseOptions.band_samples must be an int >= 64, got {self.band_samples!r}"
+                f"InverseOptions.band_samples must be an int in [64, 65536], "
+                f"got {self.band_samples!r}"
+            )
+        if self.constr_viol_tol > 1e-3:
+            raise ConfigurationError(
+                "InverseOptions.constr_viol_tol must be <= 1e-3 (the model equations, "
+                f"dimensionless), got {self.constr_viol_tol!r}"
             )
         if not isinstance(self.max_iter, int) or self.max_iter < 1:
             raise ConfigurationError(f"InverseOptions.max_iter must be >= 1, got {self.max_iter!r}")

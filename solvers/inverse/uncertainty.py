@@ -124,10 +124,10 @@ def sampled_profile_band(loads: GaussianLoads, cov: np.ndarray, s: np.ndarray,
     """One-sigma band (n, 2) N/m of the body-frame profile, the Laplace posterior propagated
     through the profile without linearising it.
 
-    ``opts.band_samples`` load vectors are drawn from ``N(theta_hat, cov)`` restricted to the
-    NLP's bounds (``|a| <= amplitude_max``, ``mu / S`` in ``mu_bounds``, ``c`` in ``c_bounds``,
-    ``S = s[-1]``; draws outside are rejected, and when fewer than a quarter of four rounds of
-    draws fall inside, the rest are clipped to the bounds). At every profile point the
+    ``n = opts.band_samples`` load vectors are drawn from ``N(theta_hat, cov)`` restricted to
+    the NLP's bounds (``|a| <= amplitude_max``, ``mu / S`` in ``mu_bounds``, ``c`` in
+    ``c_bounds``, ``S = s[-1]``): of ``4 n`` draws the first ``n`` inside are kept, and when
+    fewer fall inside, draws outside clipped to the bounds make up the rest. At every profile point the
     deviations ``d = |f(theta_j) - f(theta_hat)|`` have a 68.3 % point ``q1`` and a 95.4 % point
     ``q2``; the band is ``sqrt(q1 q2 / 2)``, the sigma of the normal law that matches both in
     the log (for a normal posterior ``q1 = q2 / 2 = sigma``: the linearised band). Where the
