@@ -98,6 +98,14 @@ def main() -> None:
     )
     parser.add_argument("--peaks", type=int, nargs="+", default=[1, 2, 3])
     parser.add_argument(
+        "--estimate-offset",
+        action=argparse.BooleanOptionalAction,
+        default=False,
+        help="estimate a marker offset (InverseOptions."
+        "estimate_offset; default off: the figures of issue #4, markers "
+        "registered exactly)",
+    )
+    parser.add_argument(
         "--mesh", choices=("inverse", "forward"), default="inverse",
         help="NLP mesh: the inverse default (solvers.inverse.inverse_mesh) or the forward model's",
     )  # fmt: skip
@@ -118,7 +126,8 @@ def main() -> None:
     # the goal's 1 um
     noise = 1e-6
     mesh = {} if args.mesh == "inverse" else {"collocation": CollocationOptions()}
-    opts = InverseOptions(marker_noise=noise, fit_tolerance=1e-6, **mesh)
+    opts = InverseOptions(marker_noise=noise, fit_tolerance=1e-6,
+                          estimate_offset=args.estimate_offset, **mesh)  # fmt: skip
     from solvers.baseline import BaselineOptions, estimate_baseline
 
     baseline = (estimate_baseline, BaselineOptions(marker_noise=noise))

@@ -183,13 +183,16 @@ def resultant_crb(robot: ce.Robot, q: ce.Configuration, loads: ce.GaussianLoads,
     """Cramer-Rao bound on the RMS resultant-force error (N) from the markers alone.
 
     ``sqrt(trace(G I^-1 G^T))`` with ``I`` the markers' Fisher information on the load
-    parameters (``solvers.inverse.marker_information``, noise ``NOISE``, N and c known) and ``G``
+    parameters (``solvers.inverse.marker_information``, noise ``NOISE``, N, c and the
+    registration known) and ``G``
     the Jacobian of the world-frame resultant at the true shape's frames: the smallest RMS error
     any unbiased estimate from these markers can have.
     """
     from solvers.inverse import InverseOptions, marker_information
 
-    info = marker_information(robot, q, loads, s_markers, InverseOptions(marker_noise=NOISE))
+    # the bound with the registration known (no marker offset estimated): the tighter one
+    info = marker_information(robot, q, loads, s_markers,
+                              InverseOptions(marker_noise=NOISE, estimate_offset=False))  # fmt: skip
     R = ce.solve_shape(robot, q, loads).frames(s_grid)[:, :, :2]  # (n, 3, 2)
     dF = np.einsum("nid,ndp->nip", R, loads.profile_jacobian(s_grid))  # world profile / theta
     J_F = resultant_force(s_grid, np.moveaxis(dF, 2, 0)).T  # (3, 3N)
@@ -210,8 +213,11 @@ def run_n(
     est: ce.Estimator,
     baseline_n: int,
     log: Callable[[str], None],
+    estimate_offset: bool = False,
 ) -> dict[str, Record]:
-    """Every mode on every sample of ``ds``; returns one :class:`Record` per row of the table."""
+    """Every mode on every sample of ``ds``; returns one :class:`Record` per row of the table
+    (``estimate_offset``: the optimisations estimate a marker offset,
+    ``EstimatorOptions.estimate_offset``)."""
     ddca_fast = est.with_mode("ddca")
     ddca_fit = ce.Estimator(
         est.robot,
@@ -219,10 +225,12 @@ def run_n(
         model=est.model,
         options=ce.EstimatorOptions(ddca_frames="fit", n_loads=n_peaks),
     )
-    hybrid = ce.Estimator(est.robot, "hybrid", model=est.model, n_loads=n_peaks)
-    ipopt = ce.Estimator(est.robot, "ipopt", n_loads=n_peaks)
-    hybrid_free = ce.Estimator(est.robot, "hybrid", model=est.model)  # N from the DDCA profile
-    ipopt_free = ce.Estimator(est.robot, "ipopt")  # N by BIC over 1..3
+    opt = ce.EstimatorOptions(estimate_offset=estimate_offset)
+    opt_n = ce.EstimatorOptions(estimate_offset=estimate_offset, n_loads=n_peaks)
+    hybrid = ce.Estimator(est.robot, "hybrid", model=est.model, options=opt_n)
+    ipopt = ce.Estimator(est.robot, "ipopt", options=opt_n)
+    hybrid_free = ce.Estimator(est.robot, "hybrid", model=est.model, options=opt)  # N from DDCA
+    ipopt_free = ce.Estimator(est.robot, "ipopt", options=opt)  # N by BIC over 1..3
     names = ("truth", "ddca", "ddca new q", "hybrid", "ipopt", "hybrid (N chosen)",
              "ipopt (N chosen)", "baseline", "markers CRB")  # fmt: skip
     recs = {k: Record() for k in names}
@@ -552,6 +560,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--data", default=None, help="dataset folder to keep/reuse (default tmp)")
     parser.add_argument("--workers", type=int, default=1, help="dataset generation processes")
     parser.add_argument("--out", default=None, help="write the tables as markdown")
+    parser.add_argument(
+        "--estimate-offset",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="hybrid and ipopt estimate a marker offset (EstimatorOptions.estimate_offset)",
+    )
     args = parser.parse_args(argv)
     peaks = [int(v) for v in args.peaks.split(",")]
     sets = args.sets.split(",")
@@ -573,7 +587,8 @@ def main(argv: list[str] | None = None) -> int:
         f"(shared), python {platform.python_version()}, numpy {np.__version__}, one BLAS thread",
         "# model: Estimator.pretrained('paper_2tube'); hybrid/ipopt/baseline given the true N; "
         "'(N chosen)': N not given (hybrid: from the DDCA profile; ipopt: BIC over 1..3); "
-        f"baseline on the first {args.baseline_n} samples per N of the d1 set",
+        f"baseline on the first {args.baseline_n} samples per N of the d1 set; marker offset "
+        f"{'estimated' if args.estimate_offset else 'not estimated'} by hybrid and ipopt",
         "# DDCA accuracy with ddca_frames='fit' (world frames of the fitted mixture's forward "
         "solve); DDCA latency on the default ddca_frames='unloaded' path",
         "# profile err: mean over samples of |f - f_true| (world frame, N/m), mean and p95 over "
@@ -596,7 +611,9 @@ def main(argv: list[str] | None = None) -> int:
                 ds = dataset(name, N, args.n, args.seed + N - 1, folder, args.workers)
                 log(f"{name} N = {N}: {len(ds)} samples ready in {time.perf_counter() - t0:.1f} s")
                 base_n = args.baseline_n if name == "d1" else 0
-                recs = all_recs[(name, N)] = run_n(name, N, ds, est, base_n, log)
+                recs = all_recs[(name, N)] = run_n(
+                    name, N, ds, est, base_n, log, args.estimate_offset
+                )
                 rows = table_rows(recs)
                 why = failure_summary(recs)
                 sel = selection_rows(recs, N)

@@ -223,6 +223,13 @@ def add_estimate(sub: argparse._SubParsersAction) -> None:
         default=None,
         help="number of Gaussian loads (default: from the DDCA peaks / by BIC)",
     )
+    p.add_argument(
+        "--estimate-offset",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="hybrid/ipopt: estimate one translation of every marker with the loads (a "
+        "registration error of the tracker's frame; default on)",
+    )
     p.add_argument("--out", default=None, metavar="FILE.npz", help="write the full result")
     p.set_defaults(func=_run_estimate, outputs=lambda args: [("--out", args.out, "file")])
 
@@ -231,7 +238,8 @@ def _estimator(args: argparse.Namespace) -> Estimator:
     import ctcr_est as ce
 
     robot = ce.load_robot(args.robot) if args.robot else None
-    opts = ce.EstimatorOptions(n_loads=args.n_loads, ddca_frames="fit")
+    opts = ce.EstimatorOptions(n_loads=args.n_loads, ddca_frames="fit",
+                               estimate_offset=args.estimate_offset)  # fmt: skip
     if args.checkpoint:
         return ce.Estimator.load(args.checkpoint, robot=robot, mode=args.mode, options=opts)
     if args.pretrained:
@@ -296,6 +304,15 @@ def _run_estimate(args: argparse.Namespace) -> int:
         ("time (ms)", f"{r.elapsed_s * 1e3:.1f} (a first call: includes building the solvers)"),
         ("converged", f"{r.converged} ({r.status}, {r.iterations} iterations)"),
     ]  # fmt: skip
+    if r.marker_offset is not None:
+        d = r.marker_offset * 1e3
+        rows.append(
+            (
+                "marker offset (mm)",
+                f"{d[0]:+.3f}, {d[1]:+.3f}, {d[2]:+.3f} (|d| = "
+                f"{np.linalg.norm(d):.3f}; the markers' registration error, estimated)",
+            )
+        )
     if r.resultant_cov is not None:
         sd = np.sqrt(np.clip(np.diag(r.resultant_cov), 0.0, None))
         rows.append(("resultant std (N)", f"{sd[0]:.5f}, {sd[1]:.5f}, {sd[2]:.5f}"))

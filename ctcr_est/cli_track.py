@@ -47,6 +47,13 @@ def add_track(sub: Any) -> None:
         "--pretrained", default="paper_2tube", help="shipped model (default paper_2tube)"
     )
     p.add_argument("--mode", default="ddca", choices=["ddca", "hybrid"], help="per-frame estimator")
+    p.add_argument(
+        "--estimate-offset",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="hybrid/ipopt: estimate one translation of every marker with the loads (a "
+        "registration error of the tracker's frame; default on)",
+    )
     p.add_argument("--alpha", help="tube rotations A1,A2,... (rad), constant over the recording")
     p.add_argument(
         "--beta", help="tube translations B1,B2,... (m, <= 0), constant over the recording"
@@ -560,9 +567,10 @@ def _live_columns(labels: tuple[str, ...], wanted: list[str] | None, K: int | No
 def _estimator(args: argparse.Namespace) -> Any:
     import ctcr_est as ce
 
+    opts = ce.EstimatorOptions(estimate_offset=args.estimate_offset)
     if args.checkpoint:
-        return ce.Estimator.load(args.checkpoint, mode=args.mode)
-    return ce.Estimator.pretrained(args.pretrained, mode=args.mode)
+        return ce.Estimator.load(args.checkpoint, mode=args.mode, options=opts)
+    return ce.Estimator.pretrained(args.pretrained, mode=args.mode, options=opts)
 
 
 def _force_rows(tracked: Any) -> list[tuple[str, str]]:

@@ -98,7 +98,12 @@ class ForceEstimate:
         prior terms (the posterior's -2 log density up to a constant; ipopt, hybrid; NaN
         otherwise). Compares solutions of one problem.
     n_free : int
-        Free load parameters of the optimisation (0 for learned estimates).
+        Free parameters the optimisation fitted to the markers: the load parameters, plus 3
+        for an estimated marker offset (0 for learned estimates).
+    marker_offset : ndarray, shape (3,), optional
+        The marker offset the optimisation estimated with the loads (m, base frame; the
+        markers are the model's plus it), with ``InverseOptions.estimate_offset`` /
+        ``EstimatorOptions.estimate_offset``; None otherwise.
     extra : dict
         Method-specific diagnostics.
     """
@@ -130,6 +135,7 @@ class ForceEstimate:
     fits: bool = False
     objective: float = float("nan")
     n_free: int = 0
+    marker_offset: np.ndarray | None = None
 
     @property
     def resultant(self) -> np.ndarray:
@@ -153,7 +159,7 @@ class ForceEstimate:
             "resultant": self.resultant,
             "centroid": np.array(self.centroid),
         }
-        for name in ("f_body_std", "covariance", "markers_model", "resultant_cov"):
+        for name in ("f_body_std", "covariance", "markers_model", "resultant_cov", "marker_offset"):
             value = getattr(self, name)
             if value is not None:
                 arrays[name] = value

@@ -73,6 +73,10 @@ class EstimatorOptions:
         How a DDCA estimate gets its world-frame profile and marker residual: the frames of the
         unloaded robot at ``q`` (fast, cached per ``q``; residual NaN) or a forward solve of the
         fitted mixture (a few ms; gives the marker residual).
+    estimate_offset : bool
+        The optimisation (``"ipopt"``, ``"hybrid"``) estimates a marker offset with the loads:
+        one translation of every marker, a registration error of the tracker's frame
+        (``InverseOptions.estimate_offset``; reported as ``ForceEstimate.marker_offset``).
     max_time_s : float
         Wall-time budget (s) of one optimisation estimate (``"ipopt"``: every start and N;
         ``"hybrid"``: every Ipopt solve of the refinement). Spent, :meth:`Estimator.estimate`
@@ -95,6 +99,7 @@ class EstimatorOptions:
     prior_drop_scale: float = 1e4
     c: float = 1000.0
     ddca_frames: str = "unloaded"
+    estimate_offset: bool = True
     max_time_s: float = 20.0
 
     def __post_init__(self) -> None:
@@ -136,6 +141,10 @@ class EstimatorOptions:
         if not (isinstance(self.prior_conflict, (int, float)) and 0.0 <= self.prior_conflict < 1.0):
             raise ConfigurationError(
                 f"prior_conflict must be a significance level in [0, 1), got {self.prior_conflict!r}"
+            )
+        if not isinstance(self.estimate_offset, bool):
+            raise ConfigurationError(
+                f"estimate_offset must be True or False, got {self.estimate_offset!r}"
             )
         if not isinstance(self.hybrid_fusion, bool):
             raise ConfigurationError(

@@ -173,7 +173,9 @@ class HybridRefiner:
         z[seen] = (B @ V[:, seen]).T @ r / np.sqrt(lam[seen])
         z2 = z**2
         perp2 = max(float(r @ r - z2.sum()), 0.0)
-        n_perp = max(r.size - int(seen.sum()), 0)
+        # an estimated marker offset is profiled out of r and J: 3 degrees of freedom fewer
+        n_offset = 3 if self.inverse_options.estimate_offset else 0
+        n_perp = max(r.size - n_offset - int(seen.sum()), 0)
 
         def log_ev_i(k: np.ndarray, tau: np.ndarray | float) -> np.ndarray:
             den = tau + k * lam

@@ -184,3 +184,23 @@ def test_bad_input_exit_codes_name_the_field(
     assert main(argv + extra) == code
     assert needle in capsys.readouterr().err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["m.csv", "m.txt"]  # nothing written
+
+
+def test_the_marker_offset_is_printed_and_can_be_switched_off(tmp_path, capsys, markers):
+    path = tmp_path / "m.npz"
+    shift = np.array([4e-4, 0.0, -3e-4])
+    np.savez(path, markers=markers + shift)
+    argv = ["estimate", "--robot", "paper_2tube", "--markers", str(path), *ARGS]
+    argv += ["--mode", "ipopt", "--n-loads", "1"]
+    assert main(argv) == 0
+    text = capsys.readouterr().out
+    printed = [float(v) for v in value(text, "marker offset (mm)").split("(")[0].split(",")]
+    np.testing.assert_allclose(printed, shift * 1e3, atol=2e-3)  # noise-free: the shift
+    mu_mm = float(value(text, "load 1").split("s =")[1].split("mm")[0])
+    assert abs(mu_mm - MU * 1e3) < 1.0
+    residual = float(value(text, "residual (mm)"))
+    main([*argv, "--no-estimate-offset"])
+    text = capsys.readouterr().out
+    assert "marker offset" not in text
+    # the shift is then a misfit the loads cannot explain
+    assert float(value(text, "residual (mm)")) > 10 * residual

@@ -110,15 +110,40 @@ def test_a_contradicted_prior_is_weakened_or_dropped_and_the_markers_win(shipped
     assert err <= 1.5 * profile_error(ipopt.f_body, f_true) + 0.02
 
 
+# with the marker offset not estimated a registration offset is a misfit no load explains
+FIXED_REGISTRATION = ce.EstimatorOptions(n_loads=1, estimate_offset=False)
+
+
 def test_markers_no_load_explains_inflate_the_noise_not_the_forces(shipped):
     loads = ce.GaussianLoads((0.5,), (0.0,), (0.55 * S,), (1000.0,))
     y = _markers(loads, seed=3)
-    hybrid = ce.Estimator(ROBOT, "hybrid", model=shipped.model, n_loads=1)
+    hybrid = ce.Estimator(ROBOT, "hybrid", model=shipped.model, options=FIXED_REGISTRATION)
     plain = hybrid.estimate(y, Q)
     shifted = hybrid.estimate(y + np.array([5e-4, 0.0, 0.0]), Q)  # a registration offset
     assert shifted.marker_noise > 1.5 * plain.marker_noise
     assert shifted.prior == "kept" and shifted.uncertainty == "fused"  # the prior is not blamed
     assert shifted.f_body_std.mean() > 1.3 * plain.f_body_std.mean()  # the band widens
+
+
+def test_an_estimated_marker_offset_explains_a_registration_offset(shipped):
+    loads = ce.GaussianLoads((0.5,), (0.0,), (0.55 * S,), (1000.0,))
+    y = _markers(loads, seed=3)
+    hybrid = ce.Estimator(ROBOT, "hybrid", model=shipped.model, n_loads=1)  # the default
+    plain = hybrid.estimate(y, Q)
+    shifted = hybrid.estimate(y + np.array([5e-4, 0.0, 0.0]), Q)
+    assert shifted.marker_noise == plain.marker_noise == hybrid.options.marker_noise
+    assert shifted.prior == "kept" and shifted.converged
+    # the learned prior saw the shifted markers (its loads moved a little): the offset is found
+    # to within the noise, not exactly as by Ipopt alone (test_marker_offset.py)
+    np.testing.assert_allclose(shifted.marker_offset - plain.marker_offset, [5e-4, 0.0, 0.0],
+                               atol=1e-4)  # fmt: skip
+    # ... and its forces are closer to the truth than with the registration taken as given
+    # (still short of Ipopt's, which is exactly invariant to the shift: the learned prior is
+    # computed from the shifted markers; docs/hybrid.md, "The marker offset")
+    fixed = ce.Estimator(ROBOT, "hybrid", model=shipped.model, options=FIXED_REGISTRATION)
+    shifted_fixed = fixed.estimate(y + np.array([5e-4, 0.0, 0.0]), Q)
+    f_true = loads.profile(plain.s)
+    assert profile_error(shifted.f_body, f_true) < 0.8 * profile_error(shifted_fixed.f_body, f_true)
 
 
 def test_the_resultant_covariance_matches_the_spread_over_noise():
@@ -188,7 +213,7 @@ def test_fusion_combines_the_map_and_the_learned_profile_by_precision(shipped):
 def _hybrid_with_a_weakened_prior(shipped, monkeypatch, tau=None):
     """A hybrid whose evidence check always weakens the prior 50x (``tau``: the marker noise
     scale, default the check's own)."""
-    hybrid = ce.Estimator(ROBOT, "hybrid", model=shipped.model, n_loads=1)
+    hybrid = ce.Estimator(ROBOT, "hybrid", model=shipped.model, options=FIXED_REGISTRATION)
     refiner = hybrid._refiner
     real = refiner.prior_weight
 

@@ -155,7 +155,9 @@ def test_marker_information_matches_finite_differences_of_shooting_markers():
     S = ROBOT.length(q)
     s_m = S * np.arange(1, 13) / 12
     sigma = 1e-4
-    info = marker_information(ROBOT, q, loads, s_m, InverseOptions(marker_noise=sigma))
+    info = marker_information(ROBOT, q, loads, s_m,
+                              InverseOptions(marker_noise=sigma, estimate_offset=False))  # fmt: skip
+    info_offset = marker_information(ROBOT, q, loads, s_m, InverseOptions(marker_noise=sigma))
     theta = np.array([loads.ax[0], loads.ay[0], loads.mu[0]])
     steps = np.array([2e-3, 2e-3, 2e-4])  # N/m, N/m, m
     cols = []
@@ -172,6 +174,13 @@ def test_marker_information_matches_finite_differences_of_shooting_markers():
     assert info.shape == (3, 3)
     scale = np.sqrt(np.outer(np.diag(ref), np.diag(ref)))
     assert np.max(np.abs(info - ref) / scale) < 2e-3
+    # with the marker offset unknown: the information of the loads' part no offset explains
+    J3 = J.reshape(12, 3, 3)
+    Jp = (J3 - J3.mean(axis=0, keepdims=True)).reshape(36, 3)
+    ref_p = Jp.T @ Jp
+    scale_p = np.sqrt(np.outer(np.diag(ref_p), np.diag(ref_p)))
+    assert np.max(np.abs(info_offset - ref_p) / scale_p) < 2e-3
+    assert np.all(np.diag(info_offset) < np.diag(info))
     with pytest.raises(ce.CtcrError, match="s_markers"):
         marker_information(ROBOT, q, loads, [0.0, 2 * S])
 

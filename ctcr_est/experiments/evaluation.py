@@ -129,8 +129,9 @@ def hybrid_test_error(
         options=EstimatorOptions(
             n_loads=n_loads, marker_noise=sigma, max_loads=max(3, n_loads), prior_scale=scale
         ),
+        # the seed paper's optimisation: markers as given (no marker offset estimated)
         inverse_options=InverseOptions(marker_noise=sigma, directions=directions, ipopt_tol=1e-6,
-                                       max_iter=50),
+                                       max_iter=50, estimate_offset=False),
     )  # fmt: skip
     per, times, fallbacks = [], [], 0
     for i in range(len(ds.q)):

@@ -56,6 +56,10 @@ C_REF = 1000.0
 amplitudes and ``mu / S``; in 1/m^2 its gradient is a thousand times smaller than theirs and
 Ipopt stopped short of it)."""
 
+OFFSET_REF = 1e-3
+"""m: an estimated marker offset (``InverseOptions.estimate_offset``) is the decision variable
+``delta / OFFSET_REF`` (millimetres, of order 1 like the other unknowns)."""
+
 # the blocks of the NLP parameter vector, in order (see InverseProblem.pack)
 _P_BLOCKS = ("alpha", "beta", "seg_len", "c_fixed", "tip_force", "tip_moment", "offset", "rfac",
              "zmat", "ysq", "theta0", "prec0", "tikhonov", "rho")  # fmt: skip
@@ -104,7 +108,8 @@ class IpoptResult:
     iterations : int
         Ipopt iterations.
     markers_model : ndarray, shape (K, 3)
-        The model's markers (m).
+        The model's markers (m), shifted by the estimated marker offset (if estimated): what
+        the measured markers are compared with.
     params : ndarray
         The NLP parameter vector it solved.
     layout : MarkerLayout
@@ -128,10 +133,12 @@ class IpoptResult:
 
 class _Variables(NamedTuple):
     """The decision variables (SX): collocation unknowns ``w``, interval-end positions ``P``
-    (3, n_int) in units of ``Ls``, the load blocks and ``x = (w, P, theta)``."""
+    (3, n_int) in units of ``Ls``, the marker offset ``dv`` (mm, when estimated), the load
+    blocks and ``x = (w, P, [dv], theta)``."""
 
     w: Any
     P: Any
+    dv: Any  # delta / OFFSET_REF (3,), or None when not estimated
     ax: Any
     ay: Any
     mub: Any  # mu / S
@@ -171,7 +178,7 @@ def _interval_ends(lay: CollocationLayout) -> np.ndarray:
 
 
 def _decision_variables(lay: CollocationLayout, n: int, options: InverseOptions) -> _Variables:
-    """``x = (w, P, theta)``: positions (units of Ls) are unknowns at the interval ends only; the
+    """``x = (w, P, [dv], theta)``: positions (units of Ls) are unknowns at the interval ends only; the
     stage positions inside an interval are explicit quadrature expressions of its start and its
     tangents, which keeps the KKT system smaller with the same (local) sparsity."""
     w = ca.SX.sym("w", lay.nw)
@@ -184,8 +191,9 @@ def _decision_variables(lay: CollocationLayout, n: int, options: InverseOptions)
     if cv is not None:
         theta_parts.append(cv)
     theta = ca.vertcat(*theta_parts)
-    x = ca.vertcat(w, ca.reshape(P, -1, 1), theta)
-    return _Variables(w, P, ax, ay, mub, cv, theta, x)
+    dv = ca.SX.sym("offset_mm", 3) if options.estimate_offset else None
+    x = ca.vertcat(w, ca.reshape(P, -1, 1), *([dv] if dv is not None else []), theta)
+    return _Variables(w, P, dv, ax, ay, mub, cv, theta, x)
 
 
 def _nlp_parameters(lay: CollocationLayout, n: int, n_theta: int) -> _Parameters:
@@ -309,6 +317,9 @@ def _objective(lay: CollocationLayout, v: _Variables, prm: _Parameters, stage: A
     constant), so one NLP serves every layout, and each residual is formed directly, as small
     as the misfit (no large terms cancelling).
 
+    An estimated marker offset ``delta`` (``InverseOptions.estimate_offset``: the markers are
+    ``y_k = sum_r w_rk p_r + delta``) shifts every point by ``delta`` (the weights sum to 1).
+
     The objective is multiplied by ``rho = (sigma / SIGMA_REF)^2``: the misfit is always scaled
     by ``SIGMA_REF``, so Ipopt sees the same numbers whatever the noise level, and the noise
     level is a parameter, not part of the built NLP.
@@ -316,7 +327,8 @@ def _objective(lay: CollocationLayout, v: _Variables, prm: _Parameters, stage: A
     d1 = lay.degree + 1
     misfit = prm.ysq
     for iv in range(lay.n_int):
-        Pr = stage[:, iv * d1 : (iv + 1) * d1] - ca.repmat(prm.offset[:, iv], 1, d1)  # (3, d+1)
+        ref = prm.offset[:, iv] if v.dv is None else prm.offset[:, iv] - OFFSET_REF * v.dv
+        Pr = stage[:, iv * d1 : (iv + 1) * d1] - ca.repmat(ref, 1, d1)  # (3, d+1)
         R = prm.rfac[:, iv * d1 : (iv + 1) * d1]
         Z = prm.zmat[:, 3 * iv : 3 * (iv + 1)]  # (d+1, 3)
         misfit += ca.sumsqr(R @ Pr.T - Z)
@@ -400,9 +412,13 @@ def _variable_bounds(
     n_x: int, off: int, n: int, options: InverseOptions
 ) -> tuple[np.ndarray, np.ndarray]:
     """Bounds of ``x``: free states, ``|a| <= amplitude_max``, ``mu / S`` in ``mu_bounds``,
-    ``c`` in ``c_bounds`` when estimated (``off``: where theta starts)."""
+    ``c`` in ``c_bounds`` when estimated, every marker-offset component within ``offset_max``
+    (``off``: where theta starts; the offset's 3 entries just before it)."""
     lbx = -np.inf * np.ones(n_x)
     ubx = np.inf * np.ones(n_x)
+    if options.estimate_offset:
+        lbx[off - 3 : off] = -options.offset_max / OFFSET_REF
+        ubx[off - 3 : off] = options.offset_max / OFFSET_REF
     a_max = options.amplitude_max
     n_amp = n * (2 if options.directions == "d1d2" else 1)
     lbx[off : off + n_amp] = -a_max
@@ -451,7 +467,10 @@ class InverseProblem:
         self._warm_solver: Any = None
         self._stage_fn = ca.Function("stage_positions", [v.x, prm.p], [stage])
         self._laplace_fn = _laplace_function(g, v, prm, stage, theta_si)
-        self.theta_offset = self.nw + self.nP
+        self.n_offset = 3 if options.estimate_offset else 0
+        self.theta_offset = self.nw + self.nP + self.n_offset
+        self.n_free = self.n_theta + self.n_offset
+        """Free parameters the markers fit: the load parameters and the marker offset."""
         self.lbx, self.ubx = _variable_bounds(int(v.x.numel()), self.theta_offset, n, options)
         self.n_g = int(g.numel())
         self.build_s = time.perf_counter() - t0
@@ -548,13 +567,25 @@ class InverseProblem:
         ]  # fmt: skip
         return np.concatenate([np.asarray(v, dtype=float).ravel() for v in parts])
 
-    def initial_x(self, w: np.ndarray, params_colloc: np.ndarray, theta: np.ndarray) -> np.ndarray:
-        """Decision vector from collocation unknowns ``w`` and a theta block."""
+    def initial_x(self, w: np.ndarray, params_colloc: np.ndarray, theta: np.ndarray,
+                  offset: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
+        """Decision vector from collocation unknowns ``w``, a theta block and (when estimated)
+        a marker offset ``(3,)`` m (default zero)."""
         sol = CollocationSolution(
             w, params_colloc, self.model.s_points(params_colloc), 0.0, 0, 0, "", 0.0
         )
         P = self.model.point_positions(sol)[self._end_points] / self.Ls  # (n_int, 3)
-        return np.concatenate([w, P.T.reshape(-1, order="F"), theta])
+        dv = np.zeros(self.n_offset)
+        if self.n_offset and offset is not None:
+            dv = np.asarray(offset, dtype=float).reshape(3) / OFFSET_REF
+        return np.concatenate([w, P.T.reshape(-1, order="F"), dv, theta])
+
+    def marker_offset(self, x: np.ndarray) -> np.ndarray | None:
+        """The estimated marker offset ``(3,)`` m at the decision vector ``x`` (None when not
+        estimated)."""
+        if not self.n_offset:
+            return None
+        return OFFSET_REF * np.asarray(x[self.theta_offset - 3 : self.theta_offset], dtype=float)
 
     # ------------------------------------------------------------------ solving
     @property
@@ -629,10 +660,32 @@ class InverseProblem:
         return J.reshape(3 * len(layout.intervals), -1) / dtheta_si.ravel()[None, :]
 
     def model_markers(self, x: np.ndarray, p: np.ndarray, layout: MarkerLayout) -> np.ndarray:
-        """The model's markers (m), shape (K, 3), at the decision vector ``x``."""
+        """The model's markers (m), shape (K, 3), at the decision vector ``x``, shifted by the
+        estimated marker offset (if estimated)."""
         stage = np.asarray(self._stage_fn(x, p))  # (3, (d+1) n_int)
         idx = layout.points(self.model.layout.degree)  # (K, d+1)
-        return np.einsum("rk,ckr->kc", layout.weights, stage[:, idx])
+        mk = np.einsum("rk,ckr->kc", layout.weights, stage[:, idx])
+        delta = self.marker_offset(x)
+        return mk if delta is None else mk + delta[None, :]
+
+    def profile_offset(self, M: np.ndarray, mask: np.ndarray) -> np.ndarray:
+        """Weighted marker residuals or their Jacobian ``M (3 K, ...)`` (marker by marker) with
+        the marker offset profiled out, when it is estimated: the part no offset explains
+        (per coordinate, the mean over the used markers subtracted from the used rows). The
+        Gauss-Newton covariance of the loads from the profiled Jacobian is the load block of
+        the joint one (the Schur complement); without an estimated offset ``M`` itself.
+
+        The offset's Jacobian is ``u_k I_3 / sigma`` per marker (``u = sqrt(mask)``), so the
+        projection removes ``u (u^T M_c) / (u^T u)`` from each coordinate ``c``."""
+        if not self.n_offset:
+            return M
+        u = np.sqrt(np.asarray(mask, dtype=float))
+        out = np.array(M, dtype=float, copy=True).reshape((u.size, 3) + M.shape[1:])
+        uu = float(u @ u)
+        if uu > 0:
+            coef = np.tensordot(u, out, axes=(0, 0)) / uu  # (3, ...)
+            out -= u.reshape((-1,) + (1,) * (out.ndim - 1)) * coef[None]
+        return out.reshape(M.shape)
 
     def param_block(self, p: np.ndarray, name: str) -> np.ndarray:
         """The block ``name`` of the NLP parameter vector ``p`` (see :meth:`pack`), flat: one of

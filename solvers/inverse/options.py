@@ -53,6 +53,16 @@ class InverseOptions:
         Make ``c`` a decision variable within ``c_bounds``.
     c_bounds : (float, float)
         Bounds on ``c`` (1/m^2) when estimated.
+    estimate_offset : bool
+        Estimate a marker offset ``delta`` (m, base frame) with the loads: one translation of
+        every marker (a registration error of the tracker's frame; a load cannot move the
+        clamped base, so it is told apart from the markers' deflection). Reported as
+        ``ForceEstimate.marker_offset``; the band and covariance are those with the offset
+        unknown. Default True: on validation data (docs/hybrid.md, "The marker offset") a
+        0.5 mm offset costs Ipopt 3-4 x its Cramer-Rao bound without it and nothing with it,
+        for 4-8 % larger errors on markers without one.
+    offset_max : float
+        Bound on every component of an estimated marker offset (m, at most 0.05).
     directions : {"d1d2", "d1"}
         Estimate both body components, or ``ax`` only (``ay = 0``).
     ipopt_tol : float
@@ -103,6 +113,8 @@ class InverseOptions:
     c: float = 1000.0
     estimate_c: bool = False
     c_bounds: tuple[float, float] = (100.0, 1e5)
+    estimate_offset: bool = True
+    offset_max: float = 5e-3
     directions: str = "d1d2"
     ipopt_tol: float = 1e-6
     constr_viol_tol: float = 1e-6
@@ -127,8 +139,16 @@ class InverseOptions:
                 raise ConfigurationError(f"InverseOptions.{name} must be > 0, got {value!r}")
 
         for name in ("marker_noise", "amplitude_max", "c", "ipopt_tol", "constr_viol_tol",
-                     "fit_factor", "max_time_s"):  # fmt: skip
+                     "fit_factor", "max_time_s", "offset_max"):  # fmt: skip
             positive(name)
+        if self.offset_max > 0.05:
+            raise ConfigurationError(
+                f"InverseOptions.offset_max must be <= 0.05 m, got {self.offset_max!r}"
+            )
+        if not isinstance(self.estimate_offset, bool):
+            raise ConfigurationError(
+                f"InverseOptions.estimate_offset must be a bool, got {self.estimate_offset!r}"
+            )
         if not (math.isfinite(self.tikhonov) and self.tikhonov >= 0):
             raise ConfigurationError(f"InverseOptions.tikhonov must be >= 0, got {self.tikhonov!r}")
         lo, hi = self.mu_bounds
@@ -188,6 +208,8 @@ class InverseOptions:
             self.mu_bounds,
             self.estimate_c,
             self.c_bounds,
+            self.estimate_offset,
+            self.offset_max,
             self.directions,
             self.ipopt_tol,
             self.constr_viol_tol,

@@ -101,9 +101,14 @@ def linear_response_guess(
     p0, D, w0 = unloaded_response(robot, q, s, mus, options.c, options.collocation)
     used = mask > 0
     Dm = D[used].reshape(-1, 2 * n_grid)
-    r = (y[used] - p0[used]).reshape(-1)
+    r = y[used] - p0[used]
     if options.directions == "d1":
         Dm = D[used][:, :, 0, :].reshape(-1, n_grid)
+    if options.estimate_offset:  # profile the marker offset out: the markers' mean shape
+        r = r - r.mean(axis=0)
+        D3 = Dm.reshape(r.shape[0], 3, -1)
+        Dm = (D3 - D3.mean(axis=0, keepdims=True)).reshape(Dm.shape)
+    r = r.reshape(-1)
     # regularisation: noise-level ridge relative to the dictionary's scale
     scale = np.linalg.norm(Dm, ord=2)
     lam = (1e-3 * scale) ** 2

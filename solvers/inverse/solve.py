@@ -105,7 +105,8 @@ def estimate_loads(
                                 start)  # fmt: skip
     if not isinstance(n_loads, int) or isinstance(n_loads, bool) or n_loads < 1:
         raise ConfigurationError(f"n_loads must be an integer >= 1, got {n_loads!r}")
-    check_markers_suffice(y, s, mask, n_loads, opts.directions, opts.marker_noise)
+    check_markers_suffice(y, s, mask, n_loads, opts.directions, opts.marker_noise,
+                          n_nuisance=3 if opts.estimate_offset else 0)  # fmt: skip
     prob, layout, params0 = get_problem(robot, q, n_loads, s, opts)
     prior_p = _prior_precision(prior, prob)
     p = prob.pack(params0, y, mask, layout, prior_p, opts.c, opts.tikhonov, opts.marker_noise)
@@ -155,7 +156,8 @@ def _estimate_best_n(robot: Robot, q: Configuration, markers: Any, s_markers: An
 
 
 def check_markers_suffice(y: np.ndarray, s: np.ndarray, used: np.ndarray, n_loads: int,
-                          directions: str, marker_noise: float) -> None:  # fmt: skip
+                          directions: str, marker_noise: float, *,
+                          n_nuisance: int = 0) -> None:  # fmt: skip
     """Raise :class:`MeasurementError` when the usable markers are too few for ``n_loads``
     Gaussians, or one lies farther from the base than its arc length (no shape reaches it).
 
@@ -172,14 +174,18 @@ def check_markers_suffice(y: np.ndarray, s: np.ndarray, used: np.ndarray, n_load
         Load parameters per Gaussian: 3 or 2.
     marker_noise : float
         Marker noise sigma (m), part of the reach slack ``5 sigma + 1 mm``.
+    n_nuisance : int
+        Other parameters the markers must carry (3 for an estimated marker offset).
     """
     used = np.asarray(used) > 0
     n_used = int(used.sum())
     per_load = 3 if directions == "d1d2" else 2
-    if 3 * n_used < per_load * n_loads + 1 or n_used < 2:
+    need = per_load * n_loads + n_nuisance + 1
+    if 3 * n_used < need or n_used < 2:
+        extra = " and a marker offset" if n_nuisance else ""
         raise MeasurementError(
-            f"only {n_used} usable markers (of {len(y)}): {n_loads} Gaussian load(s) need at least "
-            f"{max(2, (per_load * n_loads + 1 + 2) // 3)}"
+            f"only {n_used} usable markers (of {len(y)}): {n_loads} Gaussian load(s){extra} need "
+            f"at least {max(2, (need + 2) // 3)}"
         )
     reach = np.linalg.norm(np.nan_to_num(y), axis=1)
     far = used & (reach > s + 5 * marker_noise + 1e-3)
@@ -306,6 +312,11 @@ def _solve_from(prob: InverseProblem, robot: Robot, q: Configuration, g: Gaussia
     else:
         params = model.pack_params(q, g)
     x0 = prob.initial_x(w, params, prob.theta_from_loads(g, S))
+    if prob.n_offset:  # the offset starts at its least-squares value for the guess's shape
+        used = mask > 0
+        delta0 = np.mean(y[used] - prob.model_markers(x0, p, layout)[used], axis=0)
+        lim = 0.999 * opts.offset_max
+        x0 = prob.initial_x(w, params, prob.theta_from_loads(g, S), np.clip(delta0, -lim, lim))
     res = prob.solve(x0, p, S, opts.c, y, mask, layout, warm=warm)
     return res
 
@@ -332,7 +343,7 @@ def _make_estimate(prob: InverseProblem, robot: Robot, q: Configuration, best: I
             n_blocks = prob.n_theta // prob.n
             perm = np.concatenate([b * prob.n + order for b in range(n_blocks)])
             cov = cov_unsorted[np.ix_(perm, perm)] * misfit_inflation(
-                best.rms, n_seen, prob.n_theta, opts
+                best.rms, n_seen, prob.n_free, opts
             )
             band = profile_band(loads, cov, s_grid, opts)
             res_cov = resultant_covariance(loads, cov, s_grid, R, opts)
@@ -360,7 +371,8 @@ def _make_estimate(prob: InverseProblem, robot: Robot, q: Configuration, best: I
         ipopt_success=bool(best.success),
         fits=bool(best.rms <= fit_tol_of(opts)),
         objective=chi2,
-        n_free=prob.n_theta,
+        n_free=prob.n_free,
+        marker_offset=prob.marker_offset(best.x),
         extra={"starts": tried, "nlp_build_s": prob.build_s},
     )
 

@@ -38,8 +38,12 @@ __all__ = [
 def laplace_covariance(prob: InverseProblem, solved: IpoptResult) -> np.ndarray:
     """Gauss-Newton covariance of the SI load parameters (ax, [ay], mu, [c]) at a solution of
     ``prob``: ``(J^T J + Sigma_0^-1 + lambda I_amplitudes)^-1`` (a pseudo-inverse when
-    singular), ``J`` from :meth:`InverseProblem.residual_jacobian`."""
-    J_si = prob.residual_jacobian(solved.x, solved.params, solved.layout, solved.mask)
+    singular), ``J`` from :meth:`InverseProblem.residual_jacobian` with an estimated marker
+    offset profiled out (:meth:`InverseProblem.profile_offset`: the loads' block of the joint
+    covariance)."""
+    J_si = prob.profile_offset(
+        prob.residual_jacobian(solved.x, solved.params, solved.layout, solved.mask), solved.mask
+    )
     p = solved.params
     prec0 = prob.param_block(p, "prec0").reshape(prob.n_theta, prob.n_theta, order="F")
     lam = float(
@@ -236,6 +240,9 @@ def marker_information(
     ``J^T J`` with ``J`` the Jacobian of the marker positions divided by the marker noise
     ``options.marker_noise`` (independent, isotropic, Gaussian), with respect to
     ``(ax_1..N, [ay_1..N], mu_1..N)`` (``c`` fixed at ``loads.c``; ``options.c`` is ignored).
+    With ``options.estimate_offset`` (the default) the marker offset is a nuisance: the
+    information on the loads with it unknown (``J`` with the offset profiled out, smaller);
+    ``estimate_offset=False`` gives the bound for exactly registered markers.
     Its inverse is the Cramer-Rao bound on the covariance of any unbiased estimate of the
     loads from these markers alone (no prior, no penalty): the best the optimisation can do.
 
@@ -272,7 +279,7 @@ def marker_information(
     y = prob.model.positions(sol, s)
     ones = np.ones(len(s))
     p = prob.pack(params0, y, ones, layout, None, opts.c, 0.0, opts.marker_noise)
-    J = prob.residual_jacobian(x, p, layout, ones)
+    J = prob.profile_offset(prob.residual_jacobian(x, p, layout, ones), ones)
     return J.T @ J
 
 
@@ -310,6 +317,10 @@ def marker_linearisation(
     J : ndarray, shape (3K, n_theta)
         ``d r / d theta`` with respect to the SI load parameters ``(ax, [ay], mu)`` (the states
         follow the loads through the model equations).
+
+    With ``options.estimate_offset`` both have the marker offset profiled out (its least-
+    squares value at these loads removed, :meth:`InverseProblem.profile_offset`): the
+    linearised model of the loads with the offset unknown, ``3 K_used - 3`` degrees of freedom.
     """
     opts = options or InverseOptions()
     S = robot.length(q)
@@ -323,4 +334,5 @@ def marker_linearisation(
     p = prob.pack(params0, y, mask, layout, None, opts.c, 0.0, opts.marker_noise)
     model_markers = prob.model_markers(x, p, layout)
     r = ((model_markers - np.nan_to_num(y)) * mask[:, None] / opts.marker_noise).reshape(-1)
-    return r, prob.residual_jacobian(x, p, layout, mask)
+    J = prob.residual_jacobian(x, p, layout, mask)
+    return prob.profile_offset(r, mask), prob.profile_offset(J, mask)
