@@ -98,11 +98,10 @@ def main() -> None:
     )
     parser.add_argument("--peaks", type=int, nargs="+", default=[1, 2, 3])
     parser.add_argument(
-        "--estimate-offset",
-        action=argparse.BooleanOptionalAction,
-        default=False,
-        help="estimate a marker offset (InverseOptions."
-        "estimate_offset; default off: the figures of issue #4, markers "
+        "--marker-offset",
+        choices=("estimate", "select", "none"),
+        default="none",
+        help="InverseOptions.marker_offset (default none: the figures of issue #4, markers "
         "registered exactly)",
     )
     parser.add_argument(
@@ -127,7 +126,7 @@ def main() -> None:
     noise = 1e-6
     mesh = {} if args.mesh == "inverse" else {"collocation": CollocationOptions()}
     opts = InverseOptions(marker_noise=noise, fit_tolerance=1e-6,
-                          estimate_offset=args.estimate_offset, **mesh)  # fmt: skip
+                          marker_offset=args.marker_offset, **mesh)  # fmt: skip
     from solvers.baseline import BaselineOptions, estimate_baseline
 
     baseline = (estimate_baseline, BaselineOptions(marker_noise=noise))

@@ -192,7 +192,7 @@ def resultant_crb(robot: ce.Robot, q: ce.Configuration, loads: ce.GaussianLoads,
 
     # the bound with the registration known (no marker offset estimated): the tighter one
     info = marker_information(robot, q, loads, s_markers,
-                              InverseOptions(marker_noise=NOISE, estimate_offset=False))  # fmt: skip
+                              InverseOptions(marker_noise=NOISE, marker_offset="none"))  # fmt: skip
     R = ce.solve_shape(robot, q, loads).frames(s_grid)[:, :, :2]  # (n, 3, 2)
     dF = np.einsum("nid,ndp->nip", R, loads.profile_jacobian(s_grid))  # world profile / theta
     J_F = resultant_force(s_grid, np.moveaxis(dF, 2, 0)).T  # (3, 3N)
@@ -213,11 +213,10 @@ def run_n(
     est: ce.Estimator,
     baseline_n: int,
     log: Callable[[str], None],
-    estimate_offset: bool = False,
+    marker_offset: str = "auto",
 ) -> dict[str, Record]:
     """Every mode on every sample of ``ds``; returns one :class:`Record` per row of the table
-    (``estimate_offset``: the optimisations estimate a marker offset,
-    ``EstimatorOptions.estimate_offset``)."""
+    (``marker_offset``: ``EstimatorOptions.marker_offset`` of the optimisations)."""
     ddca_fast = est.with_mode("ddca")
     ddca_fit = ce.Estimator(
         est.robot,
@@ -225,8 +224,8 @@ def run_n(
         model=est.model,
         options=ce.EstimatorOptions(ddca_frames="fit", n_loads=n_peaks),
     )
-    opt = ce.EstimatorOptions(estimate_offset=estimate_offset)
-    opt_n = ce.EstimatorOptions(estimate_offset=estimate_offset, n_loads=n_peaks)
+    opt = ce.EstimatorOptions(marker_offset=marker_offset)
+    opt_n = ce.EstimatorOptions(marker_offset=marker_offset, n_loads=n_peaks)
     hybrid = ce.Estimator(est.robot, "hybrid", model=est.model, options=opt_n)
     ipopt = ce.Estimator(est.robot, "ipopt", options=opt_n)
     hybrid_free = ce.Estimator(est.robot, "hybrid", model=est.model, options=opt)  # N from DDCA
@@ -561,10 +560,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--workers", type=int, default=1, help="dataset generation processes")
     parser.add_argument("--out", default=None, help="write the tables as markdown")
     parser.add_argument(
-        "--estimate-offset",
-        action=argparse.BooleanOptionalAction,
-        default=True,
-        help="hybrid and ipopt estimate a marker offset (EstimatorOptions.estimate_offset)",
+        "--marker-offset",
+        choices=("auto", "estimate", "select", "none"),
+        default="auto",
+        help="EstimatorOptions.marker_offset of hybrid and ipopt (default auto)",
     )
     args = parser.parse_args(argv)
     peaks = [int(v) for v in args.peaks.split(",")]
@@ -588,7 +587,7 @@ def main(argv: list[str] | None = None) -> int:
         "# model: Estimator.pretrained('paper_2tube'); hybrid/ipopt/baseline given the true N; "
         "'(N chosen)': N not given (hybrid: from the DDCA profile; ipopt: BIC over 1..3); "
         f"baseline on the first {args.baseline_n} samples per N of the d1 set; marker offset "
-        f"{'estimated' if args.estimate_offset else 'not estimated'} by hybrid and ipopt",
+        f"marker_offset={args.marker_offset!r} (hybrid and ipopt)",
         "# DDCA accuracy with ddca_frames='fit' (world frames of the fitted mixture's forward "
         "solve); DDCA latency on the default ddca_frames='unloaded' path",
         "# profile err: mean over samples of |f - f_true| (world frame, N/m), mean and p95 over "
@@ -612,7 +611,7 @@ def main(argv: list[str] | None = None) -> int:
                 log(f"{name} N = {N}: {len(ds)} samples ready in {time.perf_counter() - t0:.1f} s")
                 base_n = args.baseline_n if name == "d1" else 0
                 recs = all_recs[(name, N)] = run_n(
-                    name, N, ds, est, base_n, log, args.estimate_offset
+                    name, N, ds, est, base_n, log, args.marker_offset
                 )
                 rows = table_rows(recs)
                 why = failure_summary(recs)

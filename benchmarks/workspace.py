@@ -104,16 +104,18 @@ def dataset(N: int, n: int, seed: int, folder: Path | None, workers: int) -> ce.
 
 
 def run_n(N: int, ds: ce.Dataset, est: ce.Estimator, old: ce.Estimator | None,
-          methods: tuple[str, ...], log: Any) -> dict[str, Any]:  # fmt: skip
-    """Every method on every sample of ``ds``."""
+          methods: tuple[str, ...], log: Any, marker_offset: str = "auto") -> dict[str, Any]:  # fmt: skip
+    """Every method on every sample of ``ds`` (``marker_offset``: ``EstimatorOptions.
+    marker_offset`` of hybrid and ipopt)."""
     from ctcr_est.kinematics import UnloadedKinematics
 
     robot = est.robot
     recs = {m: new_record() for m in methods}
     ddca_fit = ce.Estimator(robot, "ddca", model=est.model,
                             options=ce.EstimatorOptions(ddca_frames="fit", n_loads=N))  # fmt: skip
-    hybrid = ce.Estimator(robot, "hybrid", model=est.model, n_loads=N)
-    ipopt = ce.Estimator(robot, "ipopt", n_loads=N)
+    opt = ce.EstimatorOptions(n_loads=N, marker_offset=marker_offset)
+    hybrid = ce.Estimator(robot, "hybrid", model=est.model, options=opt)
+    ipopt = ce.Estimator(robot, "ipopt", options=opt)
     kin = UnloadedKinematics(robot, cache_size=4)
     per_sample: dict[str, list[Any]] = {"max_deflection_mm": [], "n_missing": [],
                                         "cover1": [], "cover2": [], "sigma": [],
@@ -346,6 +348,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", default=None, help="write the raw per-sample figures here")
     parser.add_argument("--merge", nargs="+", default=None, help="join --json files, report")
     parser.add_argument("--out", default=None, help="write the markdown report")
+    parser.add_argument(
+        "--marker-offset",
+        choices=("auto", "estimate", "select", "none"),
+        default="auto",
+        help="EstimatorOptions.marker_offset of hybrid and ipopt (default auto)",
+    )
     args = parser.parse_args(argv)
 
     def log(msg: str) -> None:
@@ -361,7 +369,8 @@ def main(argv: list[str] | None = None) -> int:
         f"{platform.python_version()}, numpy {np.__version__}, torch {torch.__version__}, one "
         "BLAS/torch thread",
         "profile err: mean over the profile of |f - f_true| (world frame, N/m); resultant and "
-        "centroid errors of the world-frame profile; hybrid and ipopt given the true N",
+        "centroid errors of the world-frame profile; hybrid and ipopt given the true N; "
+        f"marker_offset={args.marker_offset!r}",
     ]
     all_res: dict[int, dict[str, Any]] = {}
     if args.merge:
@@ -390,7 +399,7 @@ def main(argv: list[str] | None = None) -> int:
             ds = dataset(N, args.n, args.seed + N, Path(args.data) if args.data else None,
                          args.workers)  # fmt: skip
             log(f"N = {N}: {len(ds)} samples ready in {time.perf_counter() - t0:.1f} s")
-            all_res[N] = run_n(N, ds, est, old, methods, log)
+            all_res[N] = run_n(N, ds, est, old, methods, log, args.marker_offset)
         if args.json:
             Path(args.json).write_text(json.dumps({"header": header, "results": all_res}))
     text = report(all_res, header)

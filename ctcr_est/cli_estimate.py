@@ -224,11 +224,12 @@ def add_estimate(sub: argparse._SubParsersAction) -> None:
         help="number of Gaussian loads (default: from the DDCA peaks / by BIC)",
     )
     p.add_argument(
-        "--estimate-offset",
-        action=argparse.BooleanOptionalAction,
-        default=True,
-        help="hybrid/ipopt: estimate one translation of every marker with the loads (a "
-        "registration error of the tracker's frame; default on)",
+        "--marker-offset",
+        choices=("auto", "estimate", "select", "none"),
+        default="auto",
+        help="hybrid/ipopt: fit one translation of every marker with the loads (a registration "
+        "error of the tracker's frame): always (estimate), by BIC (select), never (none); auto "
+        "(default): estimate for hybrid, select for ipopt",
     )
     p.add_argument("--out", default=None, metavar="FILE.npz", help="write the full result")
     p.set_defaults(func=_run_estimate, outputs=lambda args: [("--out", args.out, "file")])
@@ -239,7 +240,7 @@ def _estimator(args: argparse.Namespace) -> Estimator:
 
     robot = ce.load_robot(args.robot) if args.robot else None
     opts = ce.EstimatorOptions(n_loads=args.n_loads, ddca_frames="fit",
-                               estimate_offset=args.estimate_offset)  # fmt: skip
+                               marker_offset=args.marker_offset)  # fmt: skip
     if args.checkpoint:
         return ce.Estimator.load(args.checkpoint, robot=robot, mode=args.mode, options=opts)
     if args.pretrained:

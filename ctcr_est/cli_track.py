@@ -48,11 +48,12 @@ def add_track(sub: Any) -> None:
     )
     p.add_argument("--mode", default="ddca", choices=["ddca", "hybrid"], help="per-frame estimator")
     p.add_argument(
-        "--estimate-offset",
-        action=argparse.BooleanOptionalAction,
-        default=True,
-        help="hybrid/ipopt: estimate one translation of every marker with the loads (a "
-        "registration error of the tracker's frame; default on)",
+        "--marker-offset",
+        choices=("auto", "estimate", "select", "none"),
+        default="auto",
+        help="hybrid/ipopt: fit one translation of every marker with the loads (a registration "
+        "error of the tracker's frame): always (estimate), by BIC (select), never (none); auto "
+        "(default): estimate for hybrid, select for ipopt",
     )
     p.add_argument("--alpha", help="tube rotations A1,A2,... (rad), constant over the recording")
     p.add_argument(
@@ -567,7 +568,7 @@ def _live_columns(labels: tuple[str, ...], wanted: list[str] | None, K: int | No
 def _estimator(args: argparse.Namespace) -> Any:
     import ctcr_est as ce
 
-    opts = ce.EstimatorOptions(estimate_offset=args.estimate_offset)
+    opts = ce.EstimatorOptions(marker_offset=args.marker_offset)
     if args.checkpoint:
         return ce.Estimator.load(args.checkpoint, mode=args.mode, options=opts)
     return ce.Estimator.pretrained(args.pretrained, mode=args.mode, options=opts)

@@ -177,13 +177,14 @@ class Estimator:
         return cls.load(path, robot=load_robot(name), mode=mode, **kwargs)
 
     def with_mode(self, mode: str) -> Estimator:
-        """The same estimator (same model and caches) in another mode."""
+        """The same estimator (same model and caches) in another mode; given inverse options
+        carry over, defaults are the new mode's (``default_inverse_options``)."""
         other = Estimator(
             self.robot,
             mode,
             model=self.model,
             options=self.options,
-            inverse_options=self.inverse_options,
+            inverse_options=self.inverse_options if self._custom_inverse else None,
         )
         other._unloaded_cache = self._unloaded_cache
         other._at_q = self._at_q

@@ -7,7 +7,10 @@ from dataclasses import dataclass
 
 from .errors import ConfigurationError
 
-__all__ = ["EstimatorOptions"]
+__all__ = ["MARKER_OFFSET_CHOICES", "EstimatorOptions"]
+
+MARKER_OFFSET_CHOICES = ("auto", "estimate", "select", "none")
+"""The values of ``EstimatorOptions.marker_offset``."""
 
 
 @dataclass(frozen=True)
@@ -73,10 +76,13 @@ class EstimatorOptions:
         How a DDCA estimate gets its world-frame profile and marker residual: the frames of the
         unloaded robot at ``q`` (fast, cached per ``q``; residual NaN) or a forward solve of the
         fitted mixture (a few ms; gives the marker residual).
-    estimate_offset : bool
-        The optimisation (``"ipopt"``, ``"hybrid"``) estimates a marker offset with the loads:
-        one translation of every marker, a registration error of the tracker's frame
-        (``InverseOptions.estimate_offset``; reported as ``ForceEstimate.marker_offset``).
+    marker_offset : {"auto", "estimate", "select", "none"}
+        Whether the optimisation fits a marker offset with the loads: one translation of every
+        marker, a registration error of the tracker's frame (``InverseOptions.marker_offset``;
+        reported as ``ForceEstimate.marker_offset``). ``"auto"`` (default): ``"estimate"`` in
+        the hybrid mode (its learned prior tells the offset from a load near the base),
+        ``"select"`` in the ipopt mode (with and without it, by BIC). See docs/hybrid.md, "The
+        marker offset".
     max_time_s : float
         Wall-time budget (s) of one optimisation estimate (``"ipopt"``: every start and N;
         ``"hybrid"``: every Ipopt solve of the refinement). Spent, :meth:`Estimator.estimate`
@@ -99,7 +105,7 @@ class EstimatorOptions:
     prior_drop_scale: float = 1e4
     c: float = 1000.0
     ddca_frames: str = "unloaded"
-    estimate_offset: bool = True
+    marker_offset: str = "auto"
     max_time_s: float = 20.0
 
     def __post_init__(self) -> None:
@@ -142,9 +148,9 @@ class EstimatorOptions:
             raise ConfigurationError(
                 f"prior_conflict must be a significance level in [0, 1), got {self.prior_conflict!r}"
             )
-        if not isinstance(self.estimate_offset, bool):
+        if self.marker_offset not in MARKER_OFFSET_CHOICES:
             raise ConfigurationError(
-                f"estimate_offset must be True or False, got {self.estimate_offset!r}"
+                f"marker_offset must be one of {MARKER_OFFSET_CHOICES}, got {self.marker_offset!r}"
             )
         if not isinstance(self.hybrid_fusion, bool):
             raise ConfigurationError(
@@ -166,6 +172,13 @@ class EstimatorOptions:
             raise ConfigurationError(
                 f"ddca_frames must be 'unloaded' or 'fit', got {self.ddca_frames!r}"
             )
+
+    def marker_offset_for(self, mode: str) -> str:
+        """``InverseOptions.marker_offset`` for the estimator mode ``mode`` (``"auto"``
+        resolved: ``"estimate"`` for the hybrid, ``"select"`` for ipopt)."""
+        if self.marker_offset != "auto":
+            return self.marker_offset
+        return "estimate" if mode == "hybrid" else "select"
 
     def prior_scale_for(self, n_loads: int) -> float:
         """The prior covariance factor for ``n_loads`` Gaussians (see ``prior_scale``)."""

@@ -128,7 +128,7 @@ def default_inverse_options(opts: EstimatorOptions, mode: str) -> Any:
         ipopt_tol=1e-4 if mode == "hybrid" else 1e-6,
         max_iter=50 if mode == "hybrid" else 200,
         max_time_s=opts.max_time_s,
-        estimate_offset=opts.estimate_offset,
+        marker_offset=opts.marker_offset_for(mode),
     )
 
 

@@ -280,7 +280,9 @@ class HybridRefiner:
         The DDCA mixture is the start; a start that does not fit the markers gets a second
         one: the cold (linear-response) start, and with N free one more Gaussian (the DDCA
         profile may hide a peak). Same N: the lower posterior objective wins (marker chi^2 plus
-        the prior's -2 log density); N + 1: only a lower residual. A weakened or dropped prior
+        the prior's -2 log density); N + 1: only a lower residual. With N free and a start that
+        fits, fewer Gaussians are tried while the markers' BIC prefers them
+        (:meth:`_fewer_loads`). A weakened or dropped prior
         whose fit still misses the markers at their stated noise (:meth:`fits_at_noise`; the
         misfit is then the model's, e.g. a registration offset, not the prior's), or that put
         opposing loads at the amplitude bound (markers that cannot separate the loads), is
@@ -323,6 +325,8 @@ class HybridRefiner:
             est2 = solve(mix2, None, mix2.n)
             if est2.ipopt_success and est2.residual < est.residual:
                 est = attempts.best = est2
+        elif o.n_loads is None and fit.loads.n > 1:
+            est = attempts.best = self._fewer_loads(ddca, est, y, solve)
         if weight.path != "kept" and (
             self.at_amplitude_bound(est)
             or est.residual > fit_tol_of(self.inverse_options)
@@ -333,6 +337,33 @@ class HybridRefiner:
             prior = (mean, scale * cov1)
             est = attempts.best = solve(fit.loads, fit.w, fit.loads.n)
         return weight, est, attempts, opts
+
+    def _fewer_loads(self, ddca: ForceEstimate, est: ForceEstimate, y: np.ndarray,
+                     solve: Callable[[GaussianLoads | None, Any, int], ForceEstimate],
+                     ) -> ForceEstimate:  # fmt: skip
+        """With N free: fewer Gaussians than the learned profile's peaks, while the markers'
+        BIC prefers them (:meth:`marker_bic`; each from the learned profile's mixture with one
+        component less, its prior mapped from that mixture). A learned profile may show peaks
+        the markers do not need (a registration offset read as a load near the base, a
+        spurious side lobe); the markers decide, as the ipopt mode's BIC over N does."""
+        o = self.options
+        best = est
+        while best.loads is not None and best.loads.n > 1:
+            mix = fit_mixture(ddca.s, ddca.f_body, best.loads.n - 1, c=o.c,
+                              max_loads=o.max_loads, S=float(ddca.s[-1]))  # fmt: skip
+            fewer = solve(mix, None, mix.n)
+            if not (fewer.ipopt_success and self.marker_bic(fewer, y) < self.marker_bic(best, y)):
+                break
+            best = fewer
+        return best
+
+    def marker_bic(self, est: ForceEstimate, y: np.ndarray) -> float:
+        """BIC of ``est`` from the markers ``y (K, 3)`` alone: ``K_seen rms^2 / sigma^2 +
+        n_free ln(3 K_seen)`` at the stated noise ``sigma`` (the prior not counted: fits with
+        different N have different priors)."""
+        seen = int((~np.isnan(y).any(axis=1)).sum())
+        chi2 = seen * (est.residual / self.inverse_options.marker_noise) ** 2
+        return chi2 + int(est.n_free) * math.log(3 * max(seen, 1))
 
     def fuse(self, ddca: ForceEstimate, est: ForceEstimate, fit: MixtureFit) -> dict[str, Any]:
         """The MAP profile and the learned one combined point by point by their precisions.

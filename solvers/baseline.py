@@ -186,7 +186,7 @@ class BaselineOptions:
             c=self.c,
             directions=self.directions,
             fit_factor=self.fit_factor,
-            estimate_offset=False,  # the baseline fits the markers as given
+            marker_offset="none",  # the baseline fits the markers as given
         )
 
 

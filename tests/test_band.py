@@ -143,7 +143,7 @@ def test_estimate_with_a_registration_offset_gets_the_inflated_band() -> None:
     noisy = clean + np.random.default_rng(0).normal(scale=1e-4, size=clean.shape)
     shifted = noisy + np.array([4e-4, -3e-4, 0.0])  # 0.5 mm: no load explains it
     # the band scales with the covariance; the offset not estimated, so the misfit stays
-    linear = dataclasses.replace(OPTS, band="linear", estimate_offset=False)
+    linear = dataclasses.replace(OPTS, band="linear", marker_offset="none")
     plain = dataclasses.replace(linear, misfit_level=0.0)
     fits = estimate_loads(robot, q, noisy, 1, s_markers=s_m, options=linear)
     fits_plain = estimate_loads(robot, q, noisy, 1, s_markers=s_m, options=plain)

@@ -199,7 +199,7 @@ def test_the_marker_offset_is_printed_and_can_be_switched_off(tmp_path, capsys, 
     mu_mm = float(value(text, "load 1").split("s =")[1].split("mm")[0])
     assert abs(mu_mm - MU * 1e3) < 1.0
     residual = float(value(text, "residual (mm)"))
-    main([*argv, "--no-estimate-offset"])
+    main([*argv, "--marker-offset", "none"])
     text = capsys.readouterr().out
     assert "marker offset" not in text
     # the shift is then a misfit the loads cannot explain

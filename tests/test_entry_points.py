@@ -230,7 +230,7 @@ def test_single_tube_robot_inverse_problem(rod: ce.Robot) -> None:
     truth = ce.GaussianLoads(ax=[20.0], ay=[-30.0], mu=[0.4], c=[30.0])
     shape = ce.solve_shape(rod, q, truth)
     markers = shape.position(np.linspace(0.0, 1.0, 13)[1:])
-    opts = InverseOptions(c=30.0, amplitude_max=100.0, estimate_offset=False)
+    opts = InverseOptions(c=30.0, amplitude_max=100.0, marker_offset="none")
     est = estimate_loads(rod, q, markers, 1, options=opts)
     assert est.converged
     assert est.loads is not None
@@ -238,7 +238,7 @@ def test_single_tube_robot_inverse_problem(rod: ce.Robot) -> None:
     assert abs(est.loads.ay[0] + 30.0) < 1.5
     # with the marker offset estimated the load is less well identified (sigma_mu 5 cm), so
     # the amplitude penalty's bias grows (mu 0.414); without the penalty it is exact
-    with_offset = dataclasses.replace(opts, estimate_offset=True, tikhonov=0.0)
+    with_offset = dataclasses.replace(opts, marker_offset="estimate", tikhonov=0.0)
     est = estimate_loads(rod, q, markers, 1, options=with_offset)
     assert est.converged and est.loads is not None and est.marker_offset is not None
     assert abs(est.loads.mu[0] - 0.4) < 1e-4

@@ -13,7 +13,7 @@ from scipy.stats import chi2
 import ctcr_est as ce
 from ctcr_est.hybrid import PriorWeight
 from ctcr_est.metrics import profile_error
-from solvers.inverse import InverseOptions, fit_tol_of, marker_linearisation
+from solvers.inverse import InverseOptions, estimate_loads, fit_tol_of, marker_linearisation
 
 ROBOT = ce.load_robot("paper_2tube")
 Q = ce.Configuration((0.3, 0.9), (0.0, 0.0))
@@ -111,7 +111,7 @@ def test_a_contradicted_prior_is_weakened_or_dropped_and_the_markers_win(shipped
 
 
 # with the marker offset not estimated a registration offset is a misfit no load explains
-FIXED_REGISTRATION = ce.EstimatorOptions(n_loads=1, estimate_offset=False)
+FIXED_REGISTRATION = ce.EstimatorOptions(n_loads=1, marker_offset="none")
 
 
 def test_markers_no_load_explains_inflate_the_noise_not_the_forces(shipped):
@@ -307,3 +307,36 @@ def _est_stub() -> ce.ForceEstimate:
     s = np.linspace(0.0, S, 50)
     return ce.ForceEstimate(s=s, f_body=np.zeros((50, 2)), f_world=np.zeros((50, 3)), loads=None,
                             mode="hybrid", converged=True, residual=0.0, elapsed_s=0.0, status="")  # fmt: skip
+
+
+def _refine_with_learned_profile(shipped, y, learned):
+    """The N-free hybrid refining a learned estimate of ``y`` whose profile is ``learned (50,
+    2)`` (N/m)."""
+    import time
+
+    hybrid = ce.Estimator(ROBOT, "hybrid", model=shipped.model)  # N free
+    ddca = dataclasses.replace(hybrid.with_mode("ddca").estimate(y, Q), f_body=learned)
+    fit = hybrid._forward_fit(learned, Q, ddca.s, y, S_MARKERS)
+    return fit, hybrid._refiner.refine(ddca, fit, y, Q, S_MARKERS, time.perf_counter())
+
+
+def test_with_n_free_a_peak_the_markers_do_not_need_is_dropped(shipped):
+    loads = ce.GaussianLoads((0.5,), (0.0,), (0.7 * S,), (1000.0,))
+    y = _markers(loads, seed=11)
+    s = np.linspace(0.0, S, 50)
+    bump = ce.GaussianLoads((0.4,), (0.0,), (0.2 * S,), (1000.0,)).profile(s)
+    fit, r = _refine_with_learned_profile(shipped, y, loads.profile(s) + bump)
+    assert fit.loads.n == 2  # the learned profile shows two peaks
+    assert r.converged and r.loads.n == 1 and r.extra["starts_hybrid"] >= 2
+    assert abs(r.loads.mu[0] - 0.7 * S) < 0.01
+
+
+def test_with_n_free_two_loads_the_markers_see_are_kept(shipped):
+    loads = ce.GaussianLoads((0.8, -0.8), (0.0, 0.0), (0.45 * S, 0.85 * S), (1000.0, 1000.0))
+    y = _markers(loads, seed=12)
+    fit, r = _refine_with_learned_profile(shipped, y, loads.profile(np.linspace(0.0, S, 50)))
+    assert fit.loads.n == 2
+    assert r.converged and r.loads.n == 2
+    refiner = ce.Estimator(ROBOT, "hybrid", model=shipped.model)._refiner
+    one = estimate_loads(ROBOT, Q, y, 1, s_markers=S_MARKERS, options=refiner.inverse_options)
+    assert refiner.marker_bic(r, y) < refiner.marker_bic(one, y)

@@ -156,7 +156,7 @@ def test_marker_information_matches_finite_differences_of_shooting_markers():
     s_m = S * np.arange(1, 13) / 12
     sigma = 1e-4
     info = marker_information(ROBOT, q, loads, s_m,
-                              InverseOptions(marker_noise=sigma, estimate_offset=False))  # fmt: skip
+                              InverseOptions(marker_noise=sigma, marker_offset="none"))  # fmt: skip
     info_offset = marker_information(ROBOT, q, loads, s_m, InverseOptions(marker_noise=sigma))
     theta = np.array([loads.ax[0], loads.ay[0], loads.mu[0]])
     steps = np.array([2e-3, 2e-3, 2e-4])  # N/m, N/m, m

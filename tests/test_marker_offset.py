@@ -54,7 +54,7 @@ def test_the_offset_is_recovered_and_not_fitted_with_loads() -> None:
     assert profile_error(est.f_body, loads.profile(est.s)) <= 0.01 * amp
     # without it the loads take the shift: a misfit and a wrong profile
     plain = estimate_loads(ROBOT, q, y + SHIFT, 1, s_markers=s_m,
-                           options=dataclasses.replace(opts, estimate_offset=False))  # fmt: skip
+                           options=dataclasses.replace(opts, marker_offset="none"))  # fmt: skip
     assert plain.marker_offset is None and plain.n_free == 3
     assert plain.residual > 50 * est.residual
     assert profile_error(plain.f_body, loads.profile(plain.s)) > 0.05 * amp
@@ -99,7 +99,7 @@ def test_the_linearisation_has_the_offset_profiled_out() -> None:
     np.testing.assert_allclose(r, r0, atol=1e-6)  # the shift is no residual
     np.testing.assert_allclose(J, J0, atol=1e-9)
     np.testing.assert_allclose(r.reshape(12, 3).sum(axis=0), 0.0, atol=1e-9)
-    fixed = InverseOptions(estimate_offset=False)
+    fixed = InverseOptions(marker_offset="none")
     r1, _ = marker_linearisation(ROBOT, q, loads, y + SHIFT, s_m, options=fixed)
     r2, _ = marker_linearisation(ROBOT, q, loads, y, s_m, options=fixed)
     np.testing.assert_allclose((r2 - r1).reshape(12, 3), np.tile(SHIFT / 1e-4, (12, 1)),
@@ -114,7 +114,7 @@ def test_estimator_modes_report_the_offset() -> None:
         r = ddca.with_mode(mode).estimate(y + SHIFT, q)
         assert r.marker_offset is not None and r.marker_offset.shape == (3,)
         np.testing.assert_allclose(r.marker_offset, SHIFT, atol=1.5e-4)  # within the noise
-    off = ce.Estimator(ROBOT, "ipopt", options=ce.EstimatorOptions(estimate_offset=False))
+    off = ce.Estimator(ROBOT, "ipopt", options=ce.EstimatorOptions(marker_offset="none"))
     assert off.estimate(y, q).marker_offset is None
 
 
@@ -128,21 +128,49 @@ def test_saved_estimates_keep_the_offset(tmp_path) -> None:
 
 @pytest.mark.parametrize("field, value", [("offset_max", 0.0), ("offset_max", 0.1),
                                           ("offset_max", float("nan")),
-                                          ("estimate_offset", 1)])  # fmt: skip
+                                          ("marker_offset", "yes"),
+                                          ("marker_offset", True)])  # fmt: skip
 def test_offset_options_are_checked(field: str, value: object) -> None:
     with pytest.raises(ConfigurationError, match=field):
         InverseOptions(**{field: value})
 
 
 def test_estimator_offset_option_is_checked() -> None:
-    with pytest.raises(ConfigurationError, match="estimate_offset"):
-        ce.EstimatorOptions(estimate_offset="yes")  # type: ignore[arg-type]
+    with pytest.raises(ConfigurationError, match="marker_offset"):
+        ce.EstimatorOptions(marker_offset="yes")
+
+
+def test_auto_is_estimate_for_the_hybrid_and_select_for_ipopt() -> None:
+    ddca = ce.Estimator.pretrained("paper_2tube", mode="ddca")
+    assert ddca.with_mode("hybrid").inverse_options.marker_offset == "estimate"
+    assert ce.Estimator(ROBOT, "ipopt").inverse_options.marker_offset == "select"
+    fixed = ce.EstimatorOptions(marker_offset="none")
+    assert ce.Estimator(ROBOT, "ipopt", options=fixed).inverse_options.marker_offset == "none"
+
+
+def test_select_keeps_the_offset_only_where_the_markers_call_for_it() -> None:
+    opts = InverseOptions(marker_offset="select")
+    kept, dropped = 0, 0
+    for index in range(3):
+        q, loads, s_m, y = _case(index)
+        shifted = estimate_loads(ROBOT, q, y + SHIFT, 1, s_markers=s_m, options=opts)
+        bic = shifted.extra["offset_bic"]
+        assert bic["estimate"] < bic["none"] and shifted.marker_offset is not None
+        np.testing.assert_allclose(shifted.marker_offset, SHIFT, atol=1.5e-4)  # the noise
+        plain = estimate_loads(ROBOT, q, y, 1, s_markers=s_m, options=opts)
+        bic = plain.extra["offset_bic"]
+        chose_none = plain.marker_offset is None
+        assert chose_none == (bic["none"] <= bic["estimate"])
+        assert plain.n_free == (3 if chose_none else 6)
+        kept += 1
+        dropped += chose_none
+    assert dropped >= 2  # registered markers: the 3 parameters rarely pay for themselves
 
 
 def test_too_few_markers_for_the_loads_and_the_offset() -> None:
     q, loads, s_m, y = _case(0)
     y3 = np.array(y)
     y3[3:] = np.nan  # 3 markers: 9 coordinates for 3 + 3 (N = 2, d1d2) + 3 offset + 1
-    estimate_loads(ROBOT, q, y3, 2, s_markers=s_m, options=InverseOptions(estimate_offset=False))
+    estimate_loads(ROBOT, q, y3, 2, s_markers=s_m, options=InverseOptions(marker_offset="none"))
     with pytest.raises(MeasurementError, match="marker offset"):
         estimate_loads(ROBOT, q, y3, 2, s_markers=s_m)

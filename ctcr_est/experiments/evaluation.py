@@ -131,7 +131,7 @@ def hybrid_test_error(
         ),
         # the seed paper's optimisation: markers as given (no marker offset estimated)
         inverse_options=InverseOptions(marker_noise=sigma, directions=directions, ipopt_tol=1e-6,
-                                       max_iter=50, estimate_offset=False),
+                                       max_iter=50, marker_offset="none"),
     )  # fmt: skip
     per, times, fallbacks = [], [], 0
     for i in range(len(ds.q)):

@@ -14,10 +14,14 @@ from ctcr_est.estimate import N_PROFILE
 
 from ..collocation import CollocationOptions
 
-__all__ = ["SIGMA_REF", "InverseOptions", "fit_tol_of", "inverse_mesh", "profile_grid"]
+__all__ = ["MARKER_OFFSET", "SIGMA_REF", "InverseOptions", "fit_tol_of", "inverse_mesh",
+           "profile_grid"]  # fmt: skip
 
 SIGMA_REF = 1e-4
 """m: the marker-noise scale of the NLP's objective (see :class:`InverseProblem`)."""
+
+MARKER_OFFSET = ("estimate", "select", "none")
+"""The values of ``InverseOptions.marker_offset``."""
 
 
 def inverse_mesh() -> CollocationOptions:
@@ -53,14 +57,15 @@ class InverseOptions:
         Make ``c`` a decision variable within ``c_bounds``.
     c_bounds : (float, float)
         Bounds on ``c`` (1/m^2) when estimated.
-    estimate_offset : bool
-        Estimate a marker offset ``delta`` (m, base frame) with the loads: one translation of
-        every marker (a registration error of the tracker's frame; a load cannot move the
-        clamped base, so it is told apart from the markers' deflection). Reported as
-        ``ForceEstimate.marker_offset``; the band and covariance are those with the offset
-        unknown. Default True: on validation data (docs/hybrid.md, "The marker offset") a
-        0.5 mm offset costs Ipopt 3-4 x its Cramer-Rao bound without it and nothing with it,
-        for 4-8 % larger errors on markers without one.
+    marker_offset : {"estimate", "select", "none"}
+        A marker offset ``delta`` (m, base frame): one translation of every marker, a
+        registration error of the tracker's frame (a load cannot move the clamped base, so it is
+        told apart from the deflection, though for a load near the base only weakly).
+        ``"estimate"`` (default): fitted with the loads, reported as
+        ``ForceEstimate.marker_offset``, the band and covariance those with it unknown (a fit
+        is then exactly invariant to a shift of every marker). ``"select"``: fitted with and
+        without it, the smaller BIC kept (``extra["offset_bic"]``; twice the solves). ``"none"``:
+        the markers as given. See docs/hybrid.md, "The marker offset".
     offset_max : float
         Bound on every component of an estimated marker offset (m, at most 0.05).
     directions : {"d1d2", "d1"}
@@ -113,7 +118,7 @@ class InverseOptions:
     c: float = 1000.0
     estimate_c: bool = False
     c_bounds: tuple[float, float] = (100.0, 1e5)
-    estimate_offset: bool = True
+    marker_offset: str = "estimate"
     offset_max: float = 5e-3
     directions: str = "d1d2"
     ipopt_tol: float = 1e-6
@@ -145,9 +150,10 @@ class InverseOptions:
             raise ConfigurationError(
                 f"InverseOptions.offset_max must be <= 0.05 m, got {self.offset_max!r}"
             )
-        if not isinstance(self.estimate_offset, bool):
+        if self.marker_offset not in MARKER_OFFSET:
             raise ConfigurationError(
-                f"InverseOptions.estimate_offset must be a bool, got {self.estimate_offset!r}"
+                f"InverseOptions.marker_offset must be one of {MARKER_OFFSET}, "
+                f"got {self.marker_offset!r}"
             )
         if not (math.isfinite(self.tikhonov) and self.tikhonov >= 0):
             raise ConfigurationError(f"InverseOptions.tikhonov must be >= 0, got {self.tikhonov!r}")
@@ -201,6 +207,12 @@ class InverseOptions:
             raise ConfigurationError("the inverse problem supports the 'radau' scheme only")
 
     @property
+    def estimate_offset(self) -> bool:
+        """Whether the NLP has the marker offset as unknowns (``marker_offset="estimate"``;
+        ``"select"`` solves both NLPs, see :func:`solvers.inverse.estimate_loads`)."""
+        return self.marker_offset == "estimate"
+
+    @property
     def build_key(self) -> tuple[Any, ...]:
         """The fields fixed in a built NLP."""
         return (
@@ -208,7 +220,7 @@ class InverseOptions:
             self.mu_bounds,
             self.estimate_c,
             self.c_bounds,
-            self.estimate_offset,
+            self.marker_offset,
             self.offset_max,
             self.directions,
             self.ipopt_tol,

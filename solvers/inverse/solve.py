@@ -105,6 +105,9 @@ def estimate_loads(
                                 start)  # fmt: skip
     if not isinstance(n_loads, int) or isinstance(n_loads, bool) or n_loads < 1:
         raise ConfigurationError(f"n_loads must be an integer >= 1, got {n_loads!r}")
+    if opts.marker_offset == "select":
+        return _select_offset(robot, q, markers, n_loads, s_markers, guess, warm, prior, opts,
+                              multistart, deadline, start, n_used)  # fmt: skip
     check_markers_suffice(y, s, mask, n_loads, opts.directions, opts.marker_noise,
                           n_nuisance=3 if opts.estimate_offset else 0)  # fmt: skip
     prob, layout, params0 = get_problem(robot, q, n_loads, s, opts)
@@ -152,6 +155,45 @@ def _estimate_best_n(robot: Robot, q: Configuration, markers: Any, s_markers: An
         candidates.append((bic, n, est))
     bic, n, best = min(candidates, key=lambda t: t[0])
     best.extra["bic"] = {c[1]: c[0] for c in candidates}
+    return _replace_elapsed(best, time.perf_counter() - start)
+
+
+def _select_offset(robot: Robot, q: Configuration, markers: Any, n_loads: int, s_markers: Any,
+                   guess: GaussianLoads | None, warm: np.ndarray | None,
+                   prior: tuple[np.ndarray, np.ndarray] | None, opts: InverseOptions,
+                   multistart: bool, deadline: float, start: float,
+                   n_used: int) -> ForceEstimate:  # fmt: skip
+    """``marker_offset="select"``: the fit with the marker offset (the caller's starts), then
+    the one without it from that fit's loads (a warm start), the smaller BIC ``chi^2 + k ln(3
+    K_used)`` kept (both in ``extra["offset_bic"]``). The offset costs 3 parameters, so it is
+    kept only where it explains the markers clearly better (a registration error), not where it
+    trades with a load near the base. Too few markers for the offset: the fit without it."""
+    kw: dict[str, Any] = {"s_markers": s_markers, "prior": prior, "_deadline": deadline}
+    shifted_opts = dataclasses.replace(opts, marker_offset="estimate")
+    plain_opts = dataclasses.replace(opts, marker_offset="none")
+    try:
+        shifted = estimate_loads(robot, q, markers, n_loads, guess=guess, warm=warm,
+                                 options=shifted_opts, multistart=multistart, **kw)  # fmt: skip
+    except MeasurementError:  # too few markers for the offset (or none usable: raised again)
+        return estimate_loads(robot, q, markers, n_loads, guess=guess, warm=warm,
+                              options=plain_opts, multistart=multistart, **kw)  # fmt: skip
+    try:
+        plain = estimate_loads(robot, q, markers, n_loads, guess=shifted.loads, options=plain_opts,
+                               multistart=False, **kw)  # fmt: skip
+    except SolverError as err:
+        if err.status == "time_budget":
+            raise
+        plain = None
+    bic = {"estimate": shifted.objective + shifted.n_free * math.log(3 * n_used)}
+    best = shifted
+    if plain is not None:
+        bic["none"] = plain.objective + plain.n_free * math.log(3 * n_used)
+        if plain.ipopt_success and (bic["none"] <= bic["estimate"] or not shifted.ipopt_success):
+            best = plain
+    best.extra["offset_bic"] = bic
+    best.extra["starts"] = shifted.extra.get("starts", 0) + (
+        plain.extra.get("starts", 0) if plain is not None else 0
+    )
     return _replace_elapsed(best, time.perf_counter() - start)
 
 
