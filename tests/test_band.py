@@ -108,7 +108,7 @@ def test_a_covariance_of_the_wrong_size_is_refused() -> None:
 BAD_OPTIONS = [("band", "quantile"), ("band_samples", 10), ("band_samples", True),
                ("band_samples", 512.0), ("misfit_level", 1.0), ("misfit_level", -0.1),
                ("misfit_level", float("nan")), ("misfit_level", True), ("constr_viol_tol", 0.0),
-               ("constr_viol_tol", 1.0), ("band_samples", 10**9)]  # fmt: skip
+               ("constr_viol_tol", 1.0), ("band_samples", 10**9), ("ipopt_tol", 1.0)]  # fmt: skip
 
 
 @pytest.mark.parametrize("field, value", BAD_OPTIONS)

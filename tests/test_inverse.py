@@ -242,3 +242,13 @@ def test_a_failed_laplace_covariance_keeps_the_estimate_without_a_band(monkeypat
     assert est.converged and est.residual <= 1e-6  # the fit itself is kept
     assert est.f_body_std is None and est.resultant_cov is None
     assert "Laplace covariance failed: Singular matrix" in caplog.text
+
+
+def test_markers_at_1e300_are_refused_by_name_without_a_numpy_warning():
+    import warnings
+
+    q, _, _, y = _case(1, 0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # an overflow warning would be an error here
+        with pytest.raises(MeasurementError, match=r"markers\[0\].*1e\+300 m or more"):
+            estimate_loads(ROBOT, q, np.ones_like(y) * 1e300, 1)

@@ -73,7 +73,7 @@ class InverseOptions:
     ipopt_tol : float
         Ipopt's ``tol`` on the dimensionless NLP (misfit in units of ``SIGMA_REF``); the default
         gives the marker residual and errors of 1e-8 (docs/benchmarks.md, "Design notes:
-        solvers").
+        solvers"); at most 0.1.
     constr_viol_tol : float
         Ipopt's ``constr_viol_tol``: the largest violation of the (dimensionless) model
         equations at a solution, whatever ``ipopt_tol`` (a loose optimality tolerance must not
@@ -193,6 +193,11 @@ class InverseOptions:
             raise ConfigurationError(
                 f"InverseOptions.band_samples must be an int in [64, 65536], "
                 f"got {self.band_samples!r}"
+            )
+        if self.ipopt_tol > 0.1:
+            raise ConfigurationError(
+                "InverseOptions.ipopt_tol must be <= 0.1 (an optimality error in marker sigmas; "
+                f"a loose one returns the start as the answer), got {self.ipopt_tol!r}"
             )
         if self.constr_viol_tol > 1e-3:
             raise ConfigurationError(

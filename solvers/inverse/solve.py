@@ -229,12 +229,16 @@ def check_markers_suffice(y: np.ndarray, s: np.ndarray, used: np.ndarray, n_load
             f"only {n_used} usable markers (of {len(y)}): {n_loads} Gaussian load(s){extra} need "
             f"at least {max(2, (need + 2) // 3)}"
         )
-    reach = np.linalg.norm(np.nan_to_num(y), axis=1)
+    with np.errstate(over="ignore"):  # a marker at 1e300 m: inf, refused below by name
+        reach = np.linalg.norm(np.nan_to_num(y), axis=1)
     far = used & (reach > s + 5 * marker_noise + 1e-3)
     if far.any():
         k = int(np.flatnonzero(far)[0])
+        dist = (
+            f"{reach[k]:.4f} m" if np.isfinite(reach[k]) else f"{np.abs(y[k]).max():.4g} m or more"
+        )
         raise MeasurementError(
-            f"markers[{k}] = {y[k].tolist()} m is {reach[k]:.4f} m from the base but sits at arc "
+            f"markers[{k}] = {y[k].tolist()} m is {dist} from the base but sits at arc "
             f"length {s[k]:.4f} m: no shape of the robot reaches it (check units and registration)"
         )
 
