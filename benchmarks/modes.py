@@ -60,6 +60,7 @@ from typing import Any  # noqa: E402
 import numpy as np  # noqa: E402
 
 import ctcr_est as ce  # noqa: E402
+from ctcr_est.cli_common import add_marker_offset  # noqa: E402
 from ctcr_est.metrics import force_centroid, profile_error, resultant_force  # noqa: E402
 
 NOISE = 1e-4  # m
@@ -559,12 +560,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--data", default=None, help="dataset folder to keep/reuse (default tmp)")
     parser.add_argument("--workers", type=int, default=1, help="dataset generation processes")
     parser.add_argument("--out", default=None, help="write the tables as markdown")
-    parser.add_argument(
-        "--marker-offset",
-        choices=("auto", "estimate", "select", "none"),
-        default="auto",
-        help="EstimatorOptions.marker_offset of hybrid and ipopt (default auto)",
-    )
+    add_marker_offset(parser)  # EstimatorOptions.marker_offset of hybrid and ipopt
     args = parser.parse_args(argv)
     peaks = [int(v) for v in args.peaks.split(",")]
     sets = args.sets.split(",")

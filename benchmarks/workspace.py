@@ -55,6 +55,7 @@ import numpy as np  # noqa: E402
 from modes import fmt, mean, pct  # noqa: E402
 
 import ctcr_est as ce  # noqa: E402
+from ctcr_est.cli_common import add_marker_offset  # noqa: E402
 from ctcr_est.metrics import force_centroid, profile_error, resultant_force  # noqa: E402
 
 NOISE = 1e-4  # m
@@ -348,12 +349,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", default=None, help="write the raw per-sample figures here")
     parser.add_argument("--merge", nargs="+", default=None, help="join --json files, report")
     parser.add_argument("--out", default=None, help="write the markdown report")
-    parser.add_argument(
-        "--marker-offset",
-        choices=("auto", "estimate", "select", "none"),
-        default="auto",
-        help="EstimatorOptions.marker_offset of hybrid and ipopt (default auto)",
-    )
+    add_marker_offset(parser)  # EstimatorOptions.marker_offset of hybrid and ipopt
     args = parser.parse_args(argv)
 
     def log(msg: str) -> None:

@@ -3,10 +3,23 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any
 
 from .errors import ConfigurationError
 
-__all__ = ["format_table", "parse_floats"]
+__all__ = ["add_marker_offset", "format_table", "parse_floats"]
+
+
+def add_marker_offset(p: Any) -> None:
+    """``--marker-offset`` (``EstimatorOptions.marker_offset``) on the parser ``p``."""
+    p.add_argument(
+        "--marker-offset",
+        choices=("auto", "estimate", "select", "none"),
+        default="auto",
+        help="hybrid/ipopt: fit one translation of every marker with the loads (a registration "
+        "error of the tracker's frame): always (estimate), by BIC (select), never (none); auto "
+        "(default): estimate for hybrid, select for ipopt",
+    )
 
 
 def parse_floats(text: str, name: str, count: int | None = None) -> tuple[float, ...]:

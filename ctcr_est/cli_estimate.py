@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .cli_common import format_table, parse_floats
+from .cli_common import add_marker_offset, format_table, parse_floats
 from .errors import ConfigurationError, DataFileError
 
 if TYPE_CHECKING:
@@ -223,14 +223,7 @@ def add_estimate(sub: argparse._SubParsersAction) -> None:
         default=None,
         help="number of Gaussian loads (default: from the DDCA peaks / by BIC)",
     )
-    p.add_argument(
-        "--marker-offset",
-        choices=("auto", "estimate", "select", "none"),
-        default="auto",
-        help="hybrid/ipopt: fit one translation of every marker with the loads (a registration "
-        "error of the tracker's frame): always (estimate), by BIC (select), never (none); auto "
-        "(default): estimate for hybrid, select for ipopt",
-    )
+    add_marker_offset(p)
     p.add_argument("--out", default=None, metavar="FILE.npz", help="write the full result")
     p.set_defaults(func=_run_estimate, outputs=lambda args: [("--out", args.out, "file")])
 

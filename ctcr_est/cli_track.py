@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from .cli_common import format_table, parse_floats
+from .cli_common import add_marker_offset, format_table, parse_floats
 from .errors import ConfigurationError, MeasurementError
 
 __all__ = ["add_bench", "add_demo", "add_track"]
@@ -47,14 +47,7 @@ def add_track(sub: Any) -> None:
         "--pretrained", default="paper_2tube", help="shipped model (default paper_2tube)"
     )
     p.add_argument("--mode", default="ddca", choices=["ddca", "hybrid"], help="per-frame estimator")
-    p.add_argument(
-        "--marker-offset",
-        choices=("auto", "estimate", "select", "none"),
-        default="auto",
-        help="hybrid/ipopt: fit one translation of every marker with the loads (a registration "
-        "error of the tracker's frame): always (estimate), by BIC (select), never (none); auto "
-        "(default): estimate for hybrid, select for ipopt",
-    )
+    add_marker_offset(p)
     p.add_argument("--alpha", help="tube rotations A1,A2,... (rad), constant over the recording")
     p.add_argument(
         "--beta", help="tube translations B1,B2,... (m, <= 0), constant over the recording"

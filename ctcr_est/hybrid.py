@@ -147,8 +147,9 @@ class HybridRefiner:
         ``N(theta_0, L V diag(k) V^T L^T)`` makes the markers ``N(p(theta_0), sigma^2 (tau I +
         B V diag(k) V^T B^T))``. Their log evidence separates: ``-1/2 [sum_i z_i^2 / (tau + k_i
         lambda_i) + log(tau + k_i lambda_i) + |r_perp|^2 / tau + (n - p) log tau]``, ``r_perp``
-        the residual no load change can explain (a registration offset, a load shape the
-        mixture lacks). Each ``k_i`` has its optimum ``(z_i^2 - tau) / lambda_i`` (within
+        the residual no load change can explain (a load shape the mixture lacks; a registration
+        offset, unless the marker offset is estimated: then it is profiled out of ``r`` and
+        ``J``, ``n`` reduced by 3). Each ``k_i`` has its optimum ``(z_i^2 - tau) / lambda_i`` (within
         ``[prior_scale_min, prior_drop_scale]``), ``tau >= 1`` is then maximised on a grid. A
         direction whose likelihood ratio against the default ``k_0 = prior_scale`` exceeds
         the chi^2(1) point at ``prior_conflict / p`` (``p`` seen directions) is weakened to its
@@ -284,7 +285,8 @@ class HybridRefiner:
         fits, fewer Gaussians are tried while the markers' BIC prefers them
         (:meth:`_fewer_loads`). A weakened or dropped prior
         whose fit still misses the markers at their stated noise (:meth:`fits_at_noise`; the
-        misfit is then the model's, e.g. a registration offset, not the prior's), or that put
+        misfit is then the model's, e.g. a contact the mixture cannot shape, or a registration
+        offset when the marker offset is not estimated, not the prior's), or that put
         opposing loads at the amplitude bound (markers that cannot separate the loads), is
         overruled: the learned prior at its default weight decides.
         """
@@ -398,8 +400,9 @@ class HybridRefiner:
         (``InverseOptions.marker_noise``, not the inflated one): its misfit ``K_seen rms^2 /
         sigma^2`` below the chi^2(3 K_seen - n_free) point at ``prior_conflict``, the level of
         the conflict test. A fit of a weakened prior that absorbs a registration offset with
-        loads sits above it (on validation offset data, 1.5 x the noise level where a fit at
-        the noise has 1.0), below ``fit_factor * sigma`` (3 x)."""
+        loads (the marker offset not estimated) sits above it (on validation offset data,
+        1.5 x the noise level where a fit at the noise has 1.0), below ``fit_factor * sigma``
+        (3 x)."""
         seen = int((~np.isnan(y).any(axis=1)).sum())
         return not misfit_rejects_noise(est.residual, seen, int(est.n_free or 0),
                                         self.inverse_options.marker_noise,

@@ -174,3 +174,8 @@ def test_too_few_markers_for_the_loads_and_the_offset() -> None:
     estimate_loads(ROBOT, q, y3, 2, s_markers=s_m, options=InverseOptions(marker_offset="none"))
     with pytest.raises(MeasurementError, match="marker offset"):
         estimate_loads(ROBOT, q, y3, 2, s_markers=s_m)
+    # "select" falls back to the fit without the offset
+    est = estimate_loads(
+        ROBOT, q, y3, 2, s_markers=s_m, options=InverseOptions(marker_offset="select")
+    )
+    assert est.marker_offset is None and est.n_free == 6

@@ -167,14 +167,19 @@ def _select_offset(robot: Robot, q: Configuration, markers: Any, n_loads: int, s
     the one without it from that fit's loads (a warm start), the smaller BIC ``chi^2 + k ln(3
     K_used)`` kept (both in ``extra["offset_bic"]``). The offset costs 3 parameters, so it is
     kept only where it explains the markers clearly better (a registration error), not where it
-    trades with a load near the base. Too few markers for the offset: the fit without it."""
+    trades with a load near the base. Too few markers for the offset, or no fit with it: the fit
+    without it."""
     kw: dict[str, Any] = {"s_markers": s_markers, "prior": prior, "_deadline": deadline}
     shifted_opts = dataclasses.replace(opts, marker_offset="estimate")
     plain_opts = dataclasses.replace(opts, marker_offset="none")
     try:
         shifted = estimate_loads(robot, q, markers, n_loads, guess=guess, warm=warm,
                                  options=shifted_opts, multistart=multistart, **kw)  # fmt: skip
-    except MeasurementError:  # too few markers for the offset (or none usable: raised again)
+    except (MeasurementError, SolverError) as err:
+        # too few markers for the offset, or every start failed with it: the fit without it
+        # (whose own errors, e.g. no usable markers at all, are raised)
+        if isinstance(err, SolverError) and err.status == "time_budget":
+            raise
         return estimate_loads(robot, q, markers, n_loads, guess=guess, warm=warm,
                               options=plain_opts, multistart=multistart, **kw)  # fmt: skip
     try:

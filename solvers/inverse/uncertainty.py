@@ -240,9 +240,9 @@ def marker_information(
     ``J^T J`` with ``J`` the Jacobian of the marker positions divided by the marker noise
     ``options.marker_noise`` (independent, isotropic, Gaussian), with respect to
     ``(ax_1..N, [ay_1..N], mu_1..N)`` (``c`` fixed at ``loads.c``; ``options.c`` is ignored).
-    With ``options.estimate_offset`` (the default) the marker offset is a nuisance: the
-    information on the loads with it unknown (``J`` with the offset profiled out, smaller);
-    ``estimate_offset=False`` gives the bound for exactly registered markers.
+    With ``options.marker_offset = "estimate"`` (the default) the marker offset is a nuisance:
+    the information on the loads with it unknown (``J`` with the offset profiled out, smaller);
+    ``"none"`` (or ``"select"``) gives the bound for exactly registered markers.
     Its inverse is the Cramer-Rao bound on the covariance of any unbiased estimate of the
     loads from these markers alone (no prior, no penalty): the best the optimisation can do.
 
@@ -318,7 +318,7 @@ def marker_linearisation(
         ``d r / d theta`` with respect to the SI load parameters ``(ax, [ay], mu)`` (the states
         follow the loads through the model equations).
 
-    With ``options.estimate_offset`` both have the marker offset profiled out (its least-
+    With ``options.marker_offset = "estimate"`` both have the marker offset profiled out (its least-
     squares value at these loads removed, :meth:`InverseProblem.profile_offset`): the
     linearised model of the loads with the offset unknown, ``3 K_used - 3`` degrees of freedom.
     """
