@@ -18,7 +18,9 @@ from solvers.inverse import InverseOptions, estimate_loads, get_problem
 ROBOT = ce.load_robot("paper_2tube")
 # noise-free markers: the model error (~0.3 um) is the noise; sigma = 1 um weights the misfit
 # against the Tikhonov penalty accordingly
-NOISE_FREE = InverseOptions(marker_noise=1e-6, fit_tolerance=1e-6)
+# the markers registered exactly (as in benchmarks/inverse_speed.py, the figures of issue #4);
+# the marker offset has its own tests (test_marker_offset.py)
+NOISE_FREE = InverseOptions(marker_noise=1e-6, fit_tolerance=1e-6, marker_offset="none")
 
 
 def _case(n_peaks: int, index: int):
@@ -157,7 +159,8 @@ def test_marker_information_matches_finite_differences_of_shooting_markers():
     sigma = 1e-4
     info = marker_information(ROBOT, q, loads, s_m,
                               InverseOptions(marker_noise=sigma, marker_offset="none"))  # fmt: skip
-    info_offset = marker_information(ROBOT, q, loads, s_m, InverseOptions(marker_noise=sigma))
+    info_offset = marker_information(ROBOT, q, loads, s_m,
+                                     InverseOptions(marker_noise=sigma, marker_offset="estimate"))  # fmt: skip
     theta = np.array([loads.ax[0], loads.ay[0], loads.mu[0]])
     steps = np.array([2e-3, 2e-3, 2e-4])  # N/m, N/m, m
     cols = []

@@ -18,6 +18,7 @@ from solvers.inverse import InverseOptions, estimate_loads, get_problem, marker_
 
 ROBOT = ce.load_robot("paper_2tube")
 SHIFT = np.array([3e-4, -4e-4, 1.5e-4])  # m, about 0.5 mm
+ESTIMATE = InverseOptions(marker_offset="estimate")
 
 
 def _case(index: int, noise: float = 1e-4, n_peaks: int = 1):
@@ -32,8 +33,8 @@ def _case(index: int, noise: float = 1e-4, n_peaks: int = 1):
 @pytest.mark.parametrize("index", [0, 1])
 def test_a_shifted_frame_gives_the_same_loads_and_the_shift(index: int) -> None:
     q, loads, s_m, y = _case(index)
-    a = estimate_loads(ROBOT, q, y, 1, s_markers=s_m)
-    b = estimate_loads(ROBOT, q, y + SHIFT, 1, s_markers=s_m)
+    a = estimate_loads(ROBOT, q, y, 1, s_markers=s_m, options=ESTIMATE)
+    b = estimate_loads(ROBOT, q, y + SHIFT, 1, s_markers=s_m, options=ESTIMATE)
     assert a.converged and b.converged
     assert a.marker_offset is not None and b.marker_offset is not None
     np.testing.assert_allclose(b.marker_offset - a.marker_offset, SHIFT, atol=2e-7)
@@ -46,7 +47,7 @@ def test_a_shifted_frame_gives_the_same_loads_and_the_shift(index: int) -> None:
 
 def test_the_offset_is_recovered_and_not_fitted_with_loads() -> None:
     q, loads, s_m, y = _case(2, noise=0.0)
-    opts = InverseOptions(marker_noise=1e-6, fit_tolerance=1e-6)
+    opts = InverseOptions(marker_noise=1e-6, fit_tolerance=1e-6, marker_offset="estimate")
     est = estimate_loads(ROBOT, q, y + SHIFT, 1, s_markers=s_m, options=opts)
     assert est.converged and est.residual <= 1e-6
     np.testing.assert_allclose(est.marker_offset, SHIFT, atol=2e-6)
@@ -66,15 +67,15 @@ def test_missing_markers_are_left_out_of_the_offset() -> None:
     y_missing[[0, 5]] = np.nan
     ref = np.array(y)
     ref[[0, 5]] = np.nan
-    a = estimate_loads(ROBOT, q, ref, 1, s_markers=s_m)
-    b = estimate_loads(ROBOT, q, y_missing, 1, s_markers=s_m)
+    a = estimate_loads(ROBOT, q, ref, 1, s_markers=s_m, options=ESTIMATE)
+    b = estimate_loads(ROBOT, q, y_missing, 1, s_markers=s_m, options=ESTIMATE)
     np.testing.assert_allclose(b.marker_offset - a.marker_offset, SHIFT, atol=2e-7)
     np.testing.assert_allclose(b.f_body, a.f_body, atol=1e-4 * np.abs(a.f_body).max())
 
 
 def test_the_profiled_covariance_is_the_joint_ones_load_block() -> None:
     q, loads, s_m, y = _case(0)
-    prob, _, _ = get_problem(ROBOT, q, 1, s_m, InverseOptions())
+    prob, _, _ = get_problem(ROBOT, q, 1, s_m, ESTIMATE)
     rng = np.random.default_rng(0)
     mask = np.ones(12)
     mask[[2, 9]] = 0.0
@@ -94,8 +95,8 @@ def test_the_profiled_covariance_is_the_joint_ones_load_block() -> None:
 
 def test_the_linearisation_has_the_offset_profiled_out() -> None:
     q, loads, s_m, y = _case(1)
-    r, J = marker_linearisation(ROBOT, q, loads, y + SHIFT, s_m)
-    r0, J0 = marker_linearisation(ROBOT, q, loads, y, s_m)
+    r, J = marker_linearisation(ROBOT, q, loads, y + SHIFT, s_m, options=ESTIMATE)
+    r0, J0 = marker_linearisation(ROBOT, q, loads, y, s_m, options=ESTIMATE)
     np.testing.assert_allclose(r, r0, atol=1e-6)  # the shift is no residual
     np.testing.assert_allclose(J, J0, atol=1e-9)
     np.testing.assert_allclose(r.reshape(12, 3).sum(axis=0), 0.0, atol=1e-9)
@@ -120,7 +121,7 @@ def test_estimator_modes_report_the_offset() -> None:
 
 def test_saved_estimates_keep_the_offset(tmp_path) -> None:
     q, loads, s_m, y = _case(0)
-    est = estimate_loads(ROBOT, q, y + SHIFT, 1, s_markers=s_m)
+    est = estimate_loads(ROBOT, q, y + SHIFT, 1, s_markers=s_m, options=ESTIMATE)
     path = est.save(tmp_path / "est.npz")
     with np.load(path) as f:
         np.testing.assert_array_equal(f["marker_offset"], est.marker_offset)
@@ -149,7 +150,7 @@ def test_auto_is_estimate_for_the_hybrid_and_select_for_ipopt() -> None:
 
 
 def test_select_keeps_the_offset_only_where_the_markers_call_for_it() -> None:
-    opts = InverseOptions(marker_offset="select")
+    opts = InverseOptions()  # the default
     kept, dropped = 0, 0
     for index in range(3):
         q, loads, s_m, y = _case(index)
@@ -173,7 +174,7 @@ def test_too_few_markers_for_the_loads_and_the_offset() -> None:
     y3[3:] = np.nan  # 3 markers: 9 coordinates for 3 + 3 (N = 2, d1d2) + 3 offset + 1
     estimate_loads(ROBOT, q, y3, 2, s_markers=s_m, options=InverseOptions(marker_offset="none"))
     with pytest.raises(MeasurementError, match="marker offset"):
-        estimate_loads(ROBOT, q, y3, 2, s_markers=s_m)
+        estimate_loads(ROBOT, q, y3, 2, s_markers=s_m, options=ESTIMATE)
     # "select" falls back to the fit without the offset
     est = estimate_loads(
         ROBOT, q, y3, 2, s_markers=s_m, options=InverseOptions(marker_offset="select")

@@ -61,11 +61,12 @@ class InverseOptions:
         A marker offset ``delta`` (m, base frame): one translation of every marker, a
         registration error of the tracker's frame (a load cannot move the clamped base, so it is
         told apart from the deflection, though for a load near the base only weakly).
-        ``"estimate"`` (default): fitted with the loads, reported as
-        ``ForceEstimate.marker_offset``, the band and covariance those with it unknown (a fit
-        is then exactly invariant to a shift of every marker). ``"select"``: fitted with and
-        without it, the smaller BIC kept (``extra["offset_bic"]``; twice the solves). ``"none"``:
-        the markers as given. See docs/hybrid.md, "The marker offset".
+        ``"estimate"``: fitted with the loads, reported as ``ForceEstimate.marker_offset``, the
+        band and covariance those with it unknown (a fit is then exactly invariant to a shift
+        of every marker). ``"select"`` (default): fitted with and without it, the smaller BIC
+        kept (``extra["offset_bic"]``; twice the solves: on validation data equal or better
+        than both others on every set). ``"none"``: the markers as given. See docs/hybrid.md,
+        "The marker offset".
     offset_max : float
         Bound on every component of an estimated marker offset (m, at most 0.05).
     directions : {"d1d2", "d1"}
@@ -118,7 +119,7 @@ class InverseOptions:
     c: float = 1000.0
     estimate_c: bool = False
     c_bounds: tuple[float, float] = (100.0, 1e5)
-    marker_offset: str = "estimate"
+    marker_offset: str = "select"
     offset_max: float = 5e-3
     directions: str = "d1d2"
     ipopt_tol: float = 1e-6

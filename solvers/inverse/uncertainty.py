@@ -240,7 +240,7 @@ def marker_information(
     ``J^T J`` with ``J`` the Jacobian of the marker positions divided by the marker noise
     ``options.marker_noise`` (independent, isotropic, Gaussian), with respect to
     ``(ax_1..N, [ay_1..N], mu_1..N)`` (``c`` fixed at ``loads.c``; ``options.c`` is ignored).
-    With ``options.marker_offset = "estimate"`` (the default) the marker offset is a nuisance:
+    With ``options.marker_offset = "estimate"`` the marker offset is a nuisance:
     the information on the loads with it unknown (``J`` with the offset profiled out, smaller);
     ``"none"`` (or ``"select"``) gives the bound for exactly registered markers.
     Its inverse is the Cramer-Rao bound on the covariance of any unbiased estimate of the
