@@ -63,6 +63,7 @@ from .uncertainty import (
     misfit_rejects_noise,
     profile_band,
     resultant_covariance,
+    resultant_jacobian,
     sampled_profile_band,
 )
 
@@ -90,6 +91,7 @@ __all__ = [
     "profile_band",
     "profile_grid",
     "resultant_covariance",
+    "resultant_jacobian",
     "sampled_profile_band",
     "unloaded_response",
 ]

@@ -385,9 +385,10 @@ def _ipopt_options(
 
 def _laplace_function(g: Any, v: _Variables, prm: _Parameters, stage: Any,
                       theta_si: Any) -> Any:  # fmt: skip
-    """``(x, p) -> (dP / d theta, d theta_si / d theta)``: the Jacobian of every interval point's
-    position (m, the columns of :func:`_stage_positions` stacked) with respect to ``theta``, the
-    states following through the model.
+    """``(x, p) -> (dP / d theta, d theta_si / d theta, d(w, P) / d theta)``: the Jacobian of
+    every interval point's position (m, the columns of :func:`_stage_positions` stacked) with
+    respect to ``theta``, the states following through the model, and that of the states
+    themselves (the frames' sensitivity, :meth:`InverseProblem.frame_sensitivity`).
 
     The states (w, P) are implicit functions of theta, so ``dP/dtheta = P_t - P_x G_x^-1
     G_t``; the sparse solve runs inside CasADi (QR with the symbolic analysis done here, once).
@@ -404,8 +405,10 @@ def _laplace_function(g: Any, v: _Variables, prm: _Parameters, stage: Any,
     )  # fmt: skip
     x_mx, p_mx = ca.MX.sym("x", v.x.sparsity()), ca.MX.sym("p", prm.p.sparsity())
     Gx, Gt, Rx, Rt, Tt = sens(x_mx, p_mx)
-    J_mx = Rt - ca.mtimes(Rx, ca.solve(Gx, ca.densify(Gt), "qr"))
-    return ca.Function("laplace_jacobian", [x_mx, p_mx], [ca.densify(J_mx), ca.densify(Tt)])
+    dX = -ca.solve(Gx, ca.densify(Gt), "qr")
+    J_mx = Rt + ca.mtimes(Rx, dX)
+    return ca.Function("laplace_jacobian", [x_mx, p_mx],
+                       [ca.densify(J_mx), ca.densify(Tt), ca.densify(dX)])  # fmt: skip
 
 
 def _variable_bounds(
@@ -467,6 +470,7 @@ class InverseProblem:
         self._warm_solver: Any = None
         self._stage_fn = ca.Function("stage_positions", [v.x, prm.p], [stage])
         self._laplace_fn = _laplace_function(g, v, prm, stage, theta_si)
+        self._last_sens: tuple[tuple[bytes, bytes], tuple[np.ndarray, ...]] | None = None
         self.n_offset = 3 if options.estimate_offset else 0
         self.theta_offset = self.nw + self.nP + self.n_offset
         self.n_free = self.n_theta + self.n_offset
@@ -651,13 +655,45 @@ class InverseProblem:
         """Jacobian of the weighted marker residuals ``sqrt(mask) (y_model - y) / sigma`` (3 K
         rows, marker by marker) with respect to the SI load parameters (ax, [ay], mu, [c]), the
         states following the loads through the model equations (implicit function theorem)."""
-        dP, dtheta_si = (np.asarray(v) for v in self._laplace_fn(x, p))
+        dP, dtheta_si, _ = self._sensitivities(x, p)
         dP = dP.reshape(dP.shape[0] // 3, 3, -1)  # (points, 3, n_theta): the (3, cols) stacked
         idx = layout.points(self.model.layout.degree)  # (K, d+1)
         J = np.einsum("rk,krct->kct", layout.weights, dP[idx])  # (K, 3, n_theta)
         sigma = SIGMA_REF * math.sqrt(float(p[-1]))
         J = J * (np.sqrt(np.asarray(mask, dtype=float))[:, None, None] / sigma)
         return J.reshape(3 * len(layout.intervals), -1) / dtheta_si.ravel()[None, :]
+
+    def _sensitivities(self, x: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, ...]:
+        """The Laplace function's outputs at ``(x, p)`` (:func:`_laplace_function`); the last
+        call's kept, since the covariance and the frames' sensitivity of one estimate share
+        them."""
+        key = (np.asarray(x, dtype=float).tobytes(), np.asarray(p, dtype=float).tobytes())
+        last = self._last_sens  # one read: another thread may replace it meanwhile
+        if last is None or last[0] != key:
+            last = (key, tuple(np.asarray(v) for v in self._laplace_fn(x, p)))
+            self._last_sens = last
+        return last[1]
+
+    def frame_sensitivity(self, x: np.ndarray, p: np.ndarray) -> np.ndarray:
+        """How every point's frame turns with the SI load parameters at ``x``: ``dphi
+        (n_points, 3, n_theta)``, ``dphi[j, :, t]`` the body-frame rotation vector of point
+        ``j``'s frame per unit of parameter ``t`` (``R_j (I + [dphi]x)``; zero at the base,
+        whose frame is fixed), the states following the loads through the model."""
+        _, dtheta_si, dX = self._sensitivities(x, p)
+        dX = dX / dtheta_si.ravel()[None, :]  # per SI parameter
+        lay = self.model.layout
+        idx = lay.state_index[:, lay.slices["quat"]]  # (n_points, 4), -1 where fixed
+        free = np.all(idx >= 0, axis=1)
+        dphi = np.zeros((idx.shape[0], 3, dX.shape[1]))
+        q = x[idx[free]]  # (n_free, 4)
+        dq = dX[idx[free]]  # (n_free, 4, n_theta)
+        qn = np.linalg.norm(q, axis=1)
+        w, v = q[:, 0] / qn, q[:, 1:] / qn[:, None]
+        dw, dv = dq[:, 0, :] / qn[:, None], dq[:, 1:, :] / qn[:, None, None]
+        # 2 vec(conj(q) (x) dq) for the unit q: R(q + dq) = R(q) (I + [dphi]x)
+        dphi[free] = 2.0 * (w[:, None, None] * dv - v[:, :, None] * dw[:, None, :]
+                            - np.cross(v[:, :, None], dv, axis=1))  # fmt: skip
+        return dphi
 
     def model_markers(self, x: np.ndarray, p: np.ndarray, layout: MarkerLayout) -> np.ndarray:
         """The model's markers (m), shape (K, 3), at the decision vector ``x``, shifted by the

@@ -397,7 +397,8 @@ def _make_estimate(prob: InverseProblem, robot: Robot, q: Configuration, best: I
                 best.rms, n_seen, prob.n_free, opts
             )
             band = profile_band(loads, cov, s_grid, opts)
-            res_cov = resultant_covariance(loads, cov, s_grid, R, opts)
+            dphi = prob.frame_sensitivity(best.x, best.params)[..., perm]
+            res_cov = resultant_covariance(loads, cov, s_grid, R, opts, (shape.s, dphi))
         except (RuntimeError, ValueError, np.linalg.LinAlgError) as err:
             log.warning("inverse: Laplace covariance failed: %s", err)
     # the NLP's objective is rho = (sigma / SIGMA_REF)^2 times the true one

@@ -31,6 +31,7 @@ __all__ = [
     "misfit_rejects_noise",
     "profile_band",
     "resultant_covariance",
+    "resultant_jacobian",
     "sampled_profile_band",
 ]
 
@@ -217,15 +218,40 @@ def _standard_normal(m: int, p: int) -> np.ndarray:
 
 
 def resultant_covariance(loads: GaussianLoads, cov: np.ndarray, s: np.ndarray, frames: np.ndarray,
-                         opts: InverseOptions) -> np.ndarray:  # fmt: skip
+                         opts: InverseOptions,
+                         turning: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:  # fmt: skip
     """Covariance (3, 3) (N^2) of the world-frame resultant from the parameter covariance
-    (linearised; ``frames (n, 3, 3)`` of the estimate at the profile arc lengths ``s``)."""
+    ``cov`` (linearised: ``G cov G^T``, ``G`` from :func:`resultant_jacobian`)."""
+    G = resultant_jacobian(loads, s, frames, opts, turning)
+    return G @ cov @ G.T
+
+
+def resultant_jacobian(loads: GaussianLoads, s: np.ndarray, frames: np.ndarray,
+                       opts: InverseOptions,
+                       turning: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:  # fmt: skip
+    """``G (3, P)``: the world-frame resultant's derivative with respect to the SI load
+    parameters (``frames (n, 3, 3)`` of the estimate at the profile arc lengths ``s``).
+
+    The resultant ``F = int R(s) f(s) ds`` moves with the profile and with the frames: with
+    ``turning = (s_points (m,), dphi (m, 3, P))`` (:meth:`InverseProblem.frame_sensitivity`:
+    each frame's body-frame rotation per parameter, interpolated linearly to ``s``) the
+    frames' part ``R (dphi x f)`` is included. Without it only the profile's: too narrow
+    across the loads' plane, where the frames' part is all there is (the profile has no
+    tangential component).
+    """
     from ctcr_est.metrics import resultant_force
 
     J = loads.profile_jacobian(s, opts.directions, with_c=opts.estimate_c)  # (n, 2, P)
     dF = np.einsum("kij,kjp->pki", frames[:, :, :2], J)  # (P, n, 3): world profile per theta
-    G = resultant_force(s, dF).T  # (3, P)
-    return G @ cov @ G.T
+    if turning is not None:
+        s_pts, dphi = turning
+        f_b = np.zeros((len(s), 3))
+        f_b[:, :2] = loads.profile(s)
+        d_grid = np.stack([[np.interp(s, s_pts, dphi[:, c, t]) for c in range(3)]
+                           for t in range(dphi.shape[2])])  # (P, 3, n)  # fmt: skip
+        turn = np.cross(np.moveaxis(d_grid, 1, 2), f_b[None, :, :])  # (P, n, 3) body frame
+        dF = dF + np.einsum("kij,pkj->pki", frames, turn)
+    return resultant_force(s, dF).T  # (3, P)
 
 
 def marker_information(
