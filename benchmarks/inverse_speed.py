@@ -27,7 +27,7 @@ import numpy as np  # noqa: E402
 
 import ctcr_est as ce  # noqa: E402
 from ctcr_est.metrics import force_centroid, profile_error, resultant_force  # noqa: E402
-from solvers.inverse import InverseOptions, estimate_loads  # noqa: E402
+from solvers.inverse import MARKER_OFFSET, InverseOptions, estimate_loads  # noqa: E402
 
 
 def _case(robot, n_peaks: int, index: int):
@@ -99,7 +99,7 @@ def main() -> None:
     parser.add_argument("--peaks", type=int, nargs="+", default=[1, 2, 3])
     parser.add_argument(
         "--marker-offset",
-        choices=("estimate", "select", "none"),
+        choices=MARKER_OFFSET,
         default="none",
         help="InverseOptions.marker_offset (default none: the figures of issue #4, markers "
         "registered exactly)",

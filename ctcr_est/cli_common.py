@@ -6,6 +6,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from .errors import ConfigurationError
+from .estimator_options import MARKER_OFFSET_CHOICES
 
 __all__ = ["add_marker_offset", "format_table", "parse_floats"]
 
@@ -14,7 +15,7 @@ def add_marker_offset(p: Any) -> None:
     """``--marker-offset`` (``EstimatorOptions.marker_offset``) on the parser ``p``."""
     p.add_argument(
         "--marker-offset",
-        choices=("auto", "estimate", "select", "none"),
+        choices=MARKER_OFFSET_CHOICES,
         default="auto",
         help="hybrid/ipopt: fit one translation of every marker with the loads (a registration "
         "error of the tracker's frame): always (estimate), by BIC (select), never (none); auto "

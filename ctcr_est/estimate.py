@@ -102,8 +102,8 @@ class ForceEstimate:
         for an estimated marker offset (0 for learned estimates).
     marker_offset : ndarray, shape (3,), optional
         The marker offset the optimisation estimated with the loads (m, base frame; the
-        markers are the model's plus it), with ``InverseOptions.estimate_offset`` /
-        ``EstimatorOptions.estimate_offset``; None otherwise.
+        markers are the model's plus it), see ``EstimatorOptions.marker_offset`` /
+        ``InverseOptions.marker_offset``; None when not estimated (or not kept by "select").
     extra : dict
         Method-specific diagnostics.
     """

@@ -180,3 +180,11 @@ def test_too_few_markers_for_the_loads_and_the_offset() -> None:
         ROBOT, q, y3, 2, s_markers=s_m, options=InverseOptions(marker_offset="select")
     )
     assert est.marker_offset is None and est.n_free == 6
+
+
+def test_select_and_none_share_one_nlp() -> None:
+    q, loads, s_m, y = _case(0)
+    plain = get_problem(ROBOT, q, 1, s_m, InverseOptions(marker_offset="none"))[0]
+    assert get_problem(ROBOT, q, 1, s_m, InverseOptions(marker_offset="select"))[0] is plain
+    shifted = get_problem(ROBOT, q, 1, s_m, ESTIMATE)[0]
+    assert shifted is not plain and shifted.n_offset == 3 and plain.n_offset == 0

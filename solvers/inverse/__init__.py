@@ -46,7 +46,14 @@ covariance, profile band, resultant covariance, marker information and linearisa
 from __future__ import annotations
 
 from .nlp import PROBLEM_CACHE, PROBLEM_CACHE_SIZE, InverseProblem, IpoptResult, get_problem
-from .options import SIGMA_REF, InverseOptions, fit_tol_of, inverse_mesh, profile_grid
+from .options import (
+    MARKER_OFFSET,
+    SIGMA_REF,
+    InverseOptions,
+    fit_tol_of,
+    inverse_mesh,
+    profile_grid,
+)
 from .response import (
     RESPONSE_CACHE,
     RESPONSE_CACHE_SIZE,
@@ -75,6 +82,7 @@ __all__ = [
     "PROBLEM_CACHE_SIZE",
     "RESPONSE_CACHE",
     "RESPONSE_CACHE_SIZE",
+    "MARKER_OFFSET",
     "SIGMA_REF",
     "check_markers_suffice",
     "estimate_loads",

@@ -57,7 +57,7 @@ amplitudes and ``mu / S``; in 1/m^2 its gradient is a thousand times smaller tha
 Ipopt stopped short of it)."""
 
 OFFSET_REF = 1e-3
-"""m: an estimated marker offset (``InverseOptions.estimate_offset``) is the decision variable
+"""m: an estimated marker offset (``InverseOptions.marker_offset``) is the decision variable
 ``delta / OFFSET_REF`` (millimetres, of order 1 like the other unknowns)."""
 
 # the blocks of the NLP parameter vector, in order (see InverseProblem.pack)
@@ -317,7 +317,7 @@ def _objective(lay: CollocationLayout, v: _Variables, prm: _Parameters, stage: A
     constant), so one NLP serves every layout, and each residual is formed directly, as small
     as the misfit (no large terms cancelling).
 
-    An estimated marker offset ``delta`` (``InverseOptions.estimate_offset``: the markers are
+    An estimated marker offset ``delta`` (``InverseOptions.marker_offset``: the markers are
     ``y_k = sum_r w_rk p_r + delta``) shifts every point by ``delta`` (the weights sum to 1).
 
     The objective is multiplied by ``rho = (sigma / SIGMA_REF)^2``: the misfit is always scaled
@@ -713,15 +713,7 @@ class InverseProblem:
 
         The offset's Jacobian is ``u_k I_3 / sigma`` per marker (``u = sqrt(mask)``), so the
         projection removes ``u (u^T M_c) / (u^T u)`` from each coordinate ``c``."""
-        if not self.n_offset:
-            return M
-        u = np.sqrt(np.asarray(mask, dtype=float))
-        out = np.array(M, dtype=float, copy=True).reshape((u.size, 3) + M.shape[1:])
-        uu = float(u @ u)
-        if uu > 0:
-            coef = np.tensordot(u, out, axes=(0, 0)) / uu  # (3, ...)
-            out -= u.reshape((-1,) + (1,) * (out.ndim - 1)) * coef[None]
-        return out.reshape(M.shape)
+        return remove_common_shift(M, mask) if self.n_offset else M
 
     def param_block(self, p: np.ndarray, name: str) -> np.ndarray:
         """The block ``name`` of the NLP parameter vector ``p`` (see :meth:`pack`), flat: one of
@@ -730,6 +722,19 @@ class InverseProblem:
         k = _P_BLOCKS.index(name)
         sizes = np.cumsum([0] + self._p_sizes)
         return p[sizes[k] : sizes[k + 1]]
+
+
+def remove_common_shift(M: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """``M (3 K, ...)`` (marker by marker, rows weighted by ``sqrt(mask)``) without the part a
+    common shift of every marker explains: per coordinate ``c``, ``u (u^T M_c) / (u^T u)``
+    removed, ``u = sqrt(mask)`` (the mean over the used markers, for a 0/1 mask)."""
+    u = np.sqrt(np.asarray(mask, dtype=float))
+    out = np.array(M, dtype=float, copy=True).reshape((u.size, 3) + M.shape[1:])
+    uu = float(u @ u)
+    if uu > 0:
+        coef = np.tensordot(u, out, axes=(0, 0)) / uu  # (3, ...)
+        out -= u.reshape((-1,) + (1,) * (out.ndim - 1)) * coef[None]
+    return out.reshape(M.shape)
 
 
 PROBLEM_CACHE: LRUCache[InverseProblem] = LRUCache(PROBLEM_CACHE_SIZE, "inverse NLPs")

@@ -226,8 +226,8 @@ class InverseOptions:
             self.mu_bounds,
             self.estimate_c,
             self.c_bounds,
-            self.marker_offset,
-            self.offset_max,
+            self.estimate_offset,  # "select" and "none" build the same NLP
+            self.offset_max if self.estimate_offset else None,
             self.directions,
             self.ipopt_tol,
             self.constr_viol_tol,

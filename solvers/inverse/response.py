@@ -16,6 +16,7 @@ from ctcr_est.robot import Robot
 from solvers import LRUCache
 
 from ..collocation import CollocationModel, CollocationOptions, get_model
+from .nlp import remove_common_shift
 from .options import InverseOptions, inverse_mesh
 
 __all__ = [
@@ -104,11 +105,10 @@ def linear_response_guess(
     r = y[used] - p0[used]
     if options.directions == "d1":
         Dm = D[used][:, :, 0, :].reshape(-1, n_grid)
-    if options.estimate_offset:  # profile the marker offset out: the markers' mean shape
-        r = r - r.mean(axis=0)
-        D3 = Dm.reshape(r.shape[0], 3, -1)
-        Dm = (D3 - D3.mean(axis=0, keepdims=True)).reshape(Dm.shape)
     r = r.reshape(-1)
+    if options.estimate_offset:  # profile the marker offset out
+        ones = np.ones(int(used.sum()))
+        r, Dm = remove_common_shift(r, ones), remove_common_shift(Dm, ones)
     # regularisation: noise-level ridge relative to the dictionary's scale
     scale = np.linalg.norm(Dm, ord=2)
     lam = (1e-3 * scale) ** 2
