@@ -3,6 +3,7 @@ clients."""
 
 from __future__ import annotations
 
+import functools
 import signal
 import sys
 from collections.abc import Callable, Iterator
@@ -66,9 +67,10 @@ def process_pool(
     its tasks; left by an exception (Ctrl-C, an error, a consumer that stopped), it cancels the
     queued tasks and ends its workers instead of running every task first."""
     before = child_processes()
-    pool = ProcessPoolExecutor(
-        max_workers=workers, initializer=_quiet_worker, initargs=(initializer, *initargs)
-    )
+    # a partial (picklable: a module-level function and its arguments), not initargs: the
+    # executor's typed signature ties initargs to the initializer's own parameters
+    start = functools.partial(_quiet_worker, initializer, *initargs)
+    pool = ProcessPoolExecutor(max_workers=workers, initializer=start)
     try:
         yield pool
     except BaseException:
