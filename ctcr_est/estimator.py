@@ -85,6 +85,8 @@ from .shape import body_to_world
 if TYPE_CHECKING:
     from learn.models import ForceModel, Predictor
 
+    from .loads import GaussianLoads
+
 __all__ = ["Estimator", "EstimatorOptions", "fit_mixture", "MODES", "PRETRAINED"]
 
 log = logging.getLogger(__name__)
@@ -728,19 +730,35 @@ class Estimator:
             uncertainty=uncertainty_kind(extra, self._profile_std),
         )  # fmt: skip
 
+    def _solve_mixture(self, q: Configuration, mix: GaussianLoads) -> Any:
+        """The forward solve of ``mix`` at ``q`` on the inverse mesh, Newton from the unloaded
+        shape at ``q`` (no continuation from the aligned robot): the one on this mesh when it
+        is cached, else the learned model's (its features solved it; interpolated from its own
+        mesh), which saves the unloaded solve on this mesh at each new q. Raises CtcrError."""
+        from .forward import solve_shape
+
+        if q.alpha + q.beta not in self._unloaded_cache:
+            kin = getattr(self.model, "kinematics", None) if self.model is not None else None
+            nearby = kin.cached(q) if kin is not None else None
+            if nearby is not None:
+                try:
+                    return solve_shape(self.robot, q, mix, warm=nearby, **self._mesh)
+                except CtcrError as err:
+                    log.debug("ddca: mixture solve from the model's unloaded shape failed "
+                              "(%s); again from the unloaded shape on the inverse mesh", err)  # fmt: skip
+        return solve_shape(self.robot, q, mix, warm=self._unloaded(q), **self._mesh)
+
     def _forward_fit(self, f_body: np.ndarray, q: Configuration, s_grid: np.ndarray,
                      y: np.ndarray, s: np.ndarray) -> MixtureFit | None:  # fmt: skip
         """Mixture fit of a profile, its forward solve, marker residual (m) and frames."""
-        from .forward import solve_shape
-
         o = self.options
         noise_var = None
         if self._profile_cov is not None:
             noise_var = np.diag(self._profile_cov).reshape(-1, 2)
         mix = fit_mixture(s_grid, f_body, o.n_loads, c=o.c, max_loads=o.max_loads,
                           threshold=o.peak_threshold, S=float(s_grid[-1]), noise_var=noise_var)  # fmt: skip
-        try:  # warm from the unloaded shape at q (no continuation from the aligned robot)
-            shape = solve_shape(self.robot, q, mix, warm=self._unloaded(q), **self._mesh)
+        try:
+            shape = self._solve_mixture(q, mix)
         except CtcrError as err:
             log.debug("ddca: forward solve of the fitted mixture failed: %s", err)
             return None

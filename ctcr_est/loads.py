@@ -7,6 +7,7 @@ The distributed force per unit length is ``f(s) = R(s) [fx(s), fy(s), 0]`` with
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -46,6 +47,31 @@ class GaussianLoads:
     c: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
+        if not self._plain_floats_valid():
+            self._validate()
+
+    def _plain_floats_valid(self) -> bool:
+        """The common case checked without numpy (a few microseconds instead of ~0.1 ms):
+        four tuples of Python or numpy float64 values, of equal length, finite and within the
+        limits; they are stored as plain floats. False sends anything else, valid or not, to
+        :meth:`_validate`, which normalises it or raises the error naming the field."""
+        fields = (self.ax, self.ay, self.mu, self.c)
+        if not all(type(f) is tuple for f in fields):
+            return False
+        n = len(self.ax)
+        for f in fields:
+            if len(f) != n or not all(isinstance(v, float) and math.isfinite(v) for v in f):
+                return False
+        if not all(0.0 < v <= C_LIMIT for v in self.c):
+            return False
+        if not all(abs(v) <= AMPLITUDE_LIMIT for v in self.ax + self.ay):
+            return False
+        for name, f in zip(("ax", "ay", "mu", "c"), fields, strict=True):
+            object.__setattr__(self, name, tuple(float(v) for v in f))
+        return True
+
+    def _validate(self) -> None:
+        """Every field checked with the error that names it, and stored as a tuple of floats."""
         arrays = {}
         for name in ("ax", "ay", "mu", "c"):
             arrays[name] = finite_vector(f"loads.{name}", getattr(self, name), error=LoadError)

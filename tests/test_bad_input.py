@@ -269,3 +269,34 @@ def test_impossible_solve_raises_solver_error(rod: ce.Robot) -> None:
     assert err.status == "continuation_stalled"
     assert err.iterations >= 1
     assert math.isfinite(err.residual) and err.residual > 1e-9
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "message"),
+    [
+        ("c", 0.0, r"loads\.c\[1\] must lie in \(0, "),
+        ("c", -5.0, r"loads\.c\[1\] must lie in \(0, "),
+        ("ax", 2e9, r"loads\.ax\[1\] = 2000000000\.0 N/m exceeds"),
+        ("ay", -2e9, r"loads\.ay\[1\] = -2000000000\.0 N/m exceeds"),
+        ("mu", NAN, r"loads\.mu\[1\]"),
+        ("ax", INF, r"loads\.ax\[1\]"),
+    ],
+)
+def test_tuples_of_floats_are_checked_too(field: str, value: float, message: str) -> None:
+    """Tuples of floats (the library's own fast path) get the same named errors as lists."""
+    kw: dict[str, tuple[float, ...]] = dict(ax=(0.5, 0.1), ay=(0.0, 0.0), mu=(0.1, 0.05),
+                                            c=(1000.0, 1000.0))  # fmt: skip
+    kw[field] = (kw[field][0], value)
+    with pytest.raises(ce.LoadError, match=message):
+        ce.GaussianLoads(**kw)
+
+
+def test_tuples_of_floats_of_other_lengths() -> None:
+    with pytest.raises(ce.LoadError, match=r"loads\.mu has 1 entries but loads\.ax has 2"):
+        ce.GaussianLoads(ax=(0.5, 0.1), ay=(0.0, 0.0), mu=(0.1,), c=(1000.0, 1000.0))
+
+
+def test_loads_are_stored_as_plain_floats() -> None:
+    g = ce.GaussianLoads(tuple(np.array([0.5])), (np.float64(0.1),), (0.05,), (1000.0,))
+    assert all(type(v) is float for f in (g.ax, g.ay, g.mu, g.c) for v in f)
+    assert g == ce.GaussianLoads([0.5], [0.1], [0.05], [1000.0])

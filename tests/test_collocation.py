@@ -264,3 +264,20 @@ def test_a_solution_satisfies_the_equations_of_its_configuration_past_half_a_tur
     g = ca.Function("g", [eqs.w, eqs.params], [eqs.g])
     assert np.abs(np.asarray(g(sol.w, sol.params))).max() < 1e-8
     assert np.abs(np.asarray(g(sol.w, model.pack_params(q, loads)))).max() < 1e-8
+
+
+@pytest.mark.parametrize("degree", [1, 3, 5])
+def test_lagrange_weights_interpolate_polynomials(degree: int) -> None:
+    """The Lagrange basis is 1 at its own node and 0 at the others, and reproduces every
+    polynomial of the nodes' degree at any point (inside or outside the nodes' span)."""
+    from solvers.collocation.basis import lagrange_weights
+
+    rng = np.random.default_rng(degree)
+    tau = np.sort(rng.uniform(0.0, 1.0, degree + 1))
+    np.testing.assert_allclose(lagrange_weights(tau, tau), np.eye(degree + 1), atol=1e-12)
+    x = np.linspace(-0.2, 1.2, 17)
+    W = lagrange_weights(tau, x)
+    assert W.shape == (17, degree + 1)
+    coef = rng.normal(size=degree + 1)
+    np.testing.assert_allclose(W @ np.polyval(coef, tau), np.polyval(coef, x), atol=1e-10)
+    np.testing.assert_allclose(lagrange_weights(tau, 0.3), lagrange_weights(tau, [0.3]))

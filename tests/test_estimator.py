@@ -185,3 +185,38 @@ def test_the_unloaded_shape_starts_from_the_learned_models_one(ddca):
     assert warm.info.continuation_steps == 1 < cold.info.continuation_steps
     s = ROBOT.length(q) * np.linspace(0.05, 1.0, 20)
     np.testing.assert_allclose(warm.position(s), cold.position(s), atol=1e-9)
+
+
+def test_mixture_solve_starts_from_the_models_unloaded_shape(ddca, monkeypatch):
+    """At a new q the DDCA mixture's forward solve starts from the learned model's unloaded
+    shape (no unloaded solve on the inverse mesh), with the same result as from the unloaded
+    shape on the inverse mesh; when Newton fails from the model's shape, it is solved again
+    from the inverse mesh's."""
+    import ctcr_est.forward as forward
+
+    opts = ce.EstimatorOptions(ddca_frames="fit")
+    q, _, y = _frame(index=3)
+    key = q.alpha + q.beta
+    # the default layout's features come from the model's kinematics table (no shape solved):
+    # the model's unloaded shape at q exists once its kinematics solved it (any other layout)
+    nearby = ddca.model.kinematics.shape(q)
+    direct = ce.Estimator(ROBOT, "ddca", model=ddca.model, options=opts)
+    a = direct.estimate(y, q)
+    assert key not in direct._unloaded_cache and np.isfinite(a.residual)
+    exact = ce.Estimator(ROBOT, "ddca", model=ddca.model, options=opts)
+    exact._unloaded(q)  # the unloaded shape on the inverse mesh cached first
+    b = exact.estimate(y, q)
+    np.testing.assert_allclose(a.residual, b.residual, rtol=1e-8)
+    np.testing.assert_allclose(a.loads.to_vector(), b.loads.to_vector(), rtol=1e-12)
+    solve = forward.solve_shape
+
+    def failing_from_nearby(*args, **kw):
+        if kw.get("warm") is nearby:
+            raise ce.SolverError("no convergence")
+        return solve(*args, **kw)
+
+    monkeypatch.setattr(forward, "solve_shape", failing_from_nearby)
+    again = ce.Estimator(ROBOT, "ddca", model=ddca.model, options=opts)
+    c = again.estimate(y, q)
+    assert key in again._unloaded_cache  # solved from the inverse mesh's unloaded shape
+    np.testing.assert_allclose(c.residual, b.residual, rtol=1e-8)

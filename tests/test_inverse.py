@@ -255,3 +255,36 @@ def test_markers_at_1e300_are_refused_by_name_without_a_numpy_warning():
         warnings.simplefilter("error")  # an overflow warning would be an error here
         with pytest.raises(MeasurementError, match=r"markers\[0\].*1e\+300 m or more"):
             estimate_loads(ROBOT, q, np.ones_like(y) * 1e300, 1)
+
+
+@pytest.mark.parametrize("n_markers", [12, 60])
+def test_folded_misfit_equals_the_markers_misfit(paper_2tube: ce.Robot, n_markers: int) -> None:
+    """The NLP's misfit, each interval's markers folded into at most d + 1 residuals (QR when
+    an interval holds more markers than that, the markers themselves when not), equals the
+    sum of the used markers' squared distances to the model's markers, missing ones left out."""
+    import casadi as ca
+
+    from solvers.inverse.options import SIGMA_REF
+
+    q = ce.Configuration(alpha=(0.3, -0.4), beta=(-0.03, -0.01))
+    S = paper_2tube.length(q)
+    s_m = S * np.arange(1, n_markers + 1) / n_markers
+    opts = InverseOptions(marker_offset="none")
+    prob, layout, params0 = get_problem(paper_2tube, q, 1, s_m, opts)
+    counts = np.bincount(layout.intervals)
+    d1 = prob.model.layout.degree + 1
+    assert (counts > d1).any() == (n_markers == 60)  # both paths: QR only with 60 markers
+    loads = ce.GaussianLoads((0.5,), (-0.3,), (0.5 * S,), (1000.0,))
+    sol = prob.model.solve(q, loads)
+    x = prob.initial_x(sol.w, sol.params, prob.theta_from_loads(loads, S))
+    rng = np.random.default_rng(3)
+    y = prob.model.positions(sol, s_m) + rng.normal(0.0, 2e-4, (n_markers, 3))
+    mask = np.ones(n_markers)
+    mask[[1, 5, n_markers - 2]] = 0.0
+    y[[1, 5, n_markers - 2]] = np.nan
+    p = prob.pack(params0, y, mask, layout, None, opts.c, 0.0, SIGMA_REF)  # rho = 1
+    f = ca.Function("f", [prob._nlp["x"], prob._nlp["p"]], [prob._nlp["f"]])
+    folded = 2 * SIGMA_REF**2 * float(f(x, p))  # no Tikhonov, no prior: 0.5 misfit / SIGMA_REF^2
+    used = mask > 0
+    direct = np.sum((prob.model_markers(x, p, layout)[used] - y[used]) ** 2)
+    np.testing.assert_allclose(folded, direct, rtol=1e-9)

@@ -36,10 +36,10 @@ def quadrature_matrix(C: np.ndarray) -> np.ndarray:
 
 def lagrange_weights(tau: np.ndarray, x: np.ndarray) -> np.ndarray:
     """Lagrange basis on nodes ``tau`` evaluated at ``x``: shape (len(x), len(tau))."""
-    x = np.asarray(x, dtype=float)[:, None]
-    out = np.ones((x.shape[0], tau.size))
-    for r in range(tau.size):
-        for k in range(tau.size):
-            if k != r:
-                out[:, r] *= (x[:, 0] - tau[k]) / (tau[r] - tau[k])
-    return out
+    x = np.asarray(x, dtype=float).reshape(-1)
+    tau = np.asarray(tau, dtype=float)
+    same = np.eye(tau.size, dtype=bool)
+    denom = np.where(same, 1.0, tau[:, None] - tau[None, :])  # (r, k): tau_r - tau_k
+    # factor [i, r, k] = (x_i - tau_k) / (tau_r - tau_k), 1 where k == r
+    factor = np.where(same[None], 1.0, (x[:, None, None] - tau[None, None, :]) / denom[None])
+    return np.prod(factor, axis=2)

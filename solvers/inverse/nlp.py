@@ -531,8 +531,8 @@ class InverseProblem:
     ) -> np.ndarray:
         """The NLP parameter vector (``markers (K, 3)`` m, NaN-free where ``mask (K,)`` is 1;
         ``marker_noise``: sigma in m). Per interval: the mean of its markers as the reference
-        point and the QR factors that fold its markers into ``d + 1`` residuals (see
-        :func:`_objective`)."""
+        point and the QR factors that fold its markers into ``d + 1`` residuals (an interval with
+        at most ``d + 1`` markers keeps them as they are; see :func:`_objective`)."""
         pl = self.model.param_layout
         lay = self.model.layout
         d1 = lay.degree + 1
@@ -550,19 +550,25 @@ class InverseProblem:
         rfac = np.zeros((d1, d1 * lay.n_int))
         zmat = np.zeros((d1, 3 * lay.n_int))
         ysq = 0.0
-        for j in np.unique(iv):
-            k = np.flatnonzero((iv == j) & (m > 0))
-            if k.size == 0:
-                continue
+        used = np.flatnonzero(m > 0)
+        order = used[np.argsort(iv[used], kind="stable")]
+        ivs = iv[order]
+        cuts = np.flatnonzero(np.diff(ivs)) + 1
+        for k in np.split(order, cuts) if order.size else ():
+            j = int(iv[k[0]])
             o = y[k].mean(axis=0)
             sq = np.sqrt(m[k])[:, None]
             A, Y = sq * W[:, k].T, sq * (y[k] - o)  # (k, d+1), (k, 3)
-            Q, R = np.linalg.qr(A)  # reduced: (k, r), (r, d+1), r = min(k, d+1)
-            QY = Q.T @ Y
+            if k.size <= d1:
+                # no more residuals than rows: A itself folds them (Q = I, nothing left over)
+                R, QY = A, Y
+            else:
+                Q, R = np.linalg.qr(A)  # reduced: (k, d+1), (d+1, d+1)
+                QY = Q.T @ Y
+                ysq += float(np.sum((Y - Q @ QY) ** 2))
             offset[:, j] = o
             rfac[: R.shape[0], d1 * j : d1 * (j + 1)] = R
             zmat[: R.shape[0], 3 * j : 3 * (j + 1)] = QY
-            ysq += float(np.sum((Y - Q @ QY) ** 2))
         parts = [
             colloc_params[pl.alpha], colloc_params[pl.beta], colloc_params[pl.seg_len],
             np.full(self.n, c), tf, tm, offset.reshape(-1, order="F"),
