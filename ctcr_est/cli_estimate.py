@@ -318,6 +318,9 @@ def _run_estimate(args: argparse.Namespace) -> int:
         rows.append(("learned prior", how))
     if r.outside_domain:
         rows.append(("outside training domain", "; ".join(r.outside_domain)))
+    if r.rejected_markers:
+        rows.append(("rejected markers", f"{list(r.rejected_markers)} (farther from their "
+                     "neighbours than the backbone allows: treated as missing)"))  # fmt: skip
     if r.extra.get("extrapolation") and not r.outside_domain:
         rows.append(("warning", "; ".join(r.extra["extrapolation"])))
     if args.out is not None:

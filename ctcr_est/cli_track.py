@@ -807,7 +807,8 @@ def run_demo_command(args: argparse.Namespace) -> int:
     info = result.info
     print(
         f"Simulated {info['frames']} frames at {info['rate_hz']:.0f} Hz of a contact sliding along "
-        f"the paper's 2-tube robot (0.1 mm marker noise, {info['dropped_markers']} dropped markers)."
+        f"the paper's 2-tube robot (0.1 mm marker noise, {info['dropped_markers']} dropped and "
+        f"{info['ghost_markers']} ghost markers)."
     )
     print()
     print(result.table())

@@ -169,6 +169,7 @@ def run_demo(
         "frames": T,
         "rate_hz": rate_hz,
         "dropped_markers": int(np.isnan(traj.positions).any(axis=2).sum()),
+        "ghost_markers": int(np.asarray(truth.ghost).sum()),
         "gated_frames": int(tracked.gated.sum()),
         "missing_frames": int(tracked.missing.sum()),
         "hybrid_fallbacks": hyb.fallbacks,

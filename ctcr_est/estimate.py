@@ -104,6 +104,9 @@ class ForceEstimate:
         The marker offset the optimisation estimated with the loads (m, base frame; the
         markers are the model's plus it), see ``EstimatorOptions.marker_offset`` /
         ``InverseOptions.marker_offset``; None when not estimated (or not kept by "select").
+    rejected_markers : tuple of int
+        Markers the chord test dropped before the estimate (indices; treated as missing): no
+        backbone could carry them (``EstimatorOptions.marker_gate``, :mod:`ctcr_est.outliers`).
     extra : dict
         Method-specific diagnostics.
     """
@@ -136,6 +139,7 @@ class ForceEstimate:
     objective: float = float("nan")
     n_free: int = 0
     marker_offset: np.ndarray | None = None
+    rejected_markers: tuple[int, ...] = ()
 
     @property
     def resultant(self) -> np.ndarray:
@@ -180,6 +184,7 @@ class ForceEstimate:
             "fits": self.fits,
             "objective": _finite_or_none(self.objective),
             "n_free": self.n_free,
+            "rejected_markers": list(self.rejected_markers),
         }
         arrays["info_json"] = np.array(json.dumps(info))
         return atomic_savez(path, **arrays)

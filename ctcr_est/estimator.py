@@ -79,6 +79,7 @@ from .estimator_state import (
     uncertainty_kind,
 )
 from .mixture import MixtureFit, fit_mixture
+from .outliers import TRACKING_VOLUME, chord_outliers
 from .robot import Robot
 from .shape import body_to_world
 
@@ -282,7 +283,9 @@ class Estimator:
 
     def _check(
         self, markers: Any, q: Any, s_markers: Any
-    ) -> tuple[np.ndarray, np.ndarray, ConfigurationState]:
+    ) -> tuple[np.ndarray, np.ndarray, ConfigurationState, tuple[int, ...]]:
+        """The checked markers (outliers set missing), their arc lengths, the q state and the
+        rejected markers' indices."""
         st = self._state(q)
         y = None
         if (
@@ -297,6 +300,11 @@ class Estimator:
             s = st.default_arc_lengths(y.shape[0])
         else:
             y, s = check_markers(markers, s_markers, st.S)
+        try:  # outliers first: a ghost far from the robot is not a unit or order problem
+            y, rejected = self._reject_outliers(y, s)
+        except MeasurementError:
+            check_marker_reach(y, st.S, s_markers=s)  # markers in mm or tip first: say so
+            raise
         # before any solve: markers in mm, a missing registration, markers tip first
         check_marker_reach(y, st.S, s_markers=s)
         K = y.shape[0]
@@ -304,7 +312,7 @@ class Estimator:
             raise MeasurementError(
                 f"markers has {K} rows but the checkpoint was trained with K = {self.model.n_markers}"
             )
-        return y, s, st
+        return y, s, st, rejected
 
     def _training_ranges(self) -> dict[str, Any]:
         """alpha_range and retraction_max of the training data (from the checkpoint's scenario)."""
@@ -408,7 +416,7 @@ class Estimator:
         ForceEstimate
         """
         start = time.perf_counter()
-        y, s, st = self._check(markers, q, s_markers)
+        y, s, st, rejected = self._check(markers, q, s_markers)
         if self.mode == "ipopt":
             from solvers.inverse import estimate_loads
 
@@ -420,6 +428,7 @@ class Estimator:
                 est,
                 elapsed_s=time.perf_counter() - start,
                 uncertainty="laplace" if est.f_body_std is not None else "",
+                rejected_markers=rejected,
             )
         # explicit arc lengths equal to the default layout keep its cached and tabulated path
         default = s_markers is None or bool(
@@ -427,9 +436,30 @@ class Estimator:
         )
         ddca, fit = self._ddca(y, st, s, start, need_fit=self.mode == "hybrid",
                                default_layout=default)  # fmt: skip
-        if self.mode == "ddca":
-            return ddca
-        return self._refiner.refine(ddca, fit, y, st.q, s, start)
+        if self.mode != "ddca":
+            ddca = self._refiner.refine(ddca, fit, y, st.q, s, start)
+        return dataclasses.replace(ddca, rejected_markers=rejected) if rejected else ddca
+
+    def _reject_outliers(self, y: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, tuple[int, ...]]:
+        """``y`` with the markers no backbone can carry set missing (NaN rows; see
+        :mod:`ctcr_est.outliers` and ``EstimatorOptions.marker_gate``) and their indices."""
+        gate = self.options.marker_gate
+        with np.errstate(invalid="ignore"):
+            if gate is None or (np.abs(y) > TRACKING_VOLUME).any():  # refused by the reach check
+                return y, ()
+        rejected = chord_outliers(y, s, gate)
+        if not rejected:
+            return y, ()
+        y = y.copy()
+        y[list(rejected)] = np.nan
+        msg = f"markers {list(rejected)} dropped: farther from their neighbours than the backbone allows"
+        if "outliers" not in self._warned:
+            self._warned.add("outliers")
+            log.warning("%s (a ghost or a swapped label?); treated as missing (warned once; "
+                        "every estimate lists them in rejected_markers)", msg)  # fmt: skip
+        else:
+            log.debug(msg)
+        return y, rejected
 
     def estimate_batch(self, markers: Any, q: Any, s_markers: Any = None) -> list[ForceEstimate]:
         """:meth:`estimate` for ``markers (n, K, 3)`` and ``q (n, 2m)`` (or one q for all).
@@ -454,7 +484,41 @@ class Estimator:
         )
         if not vectorised:
             return [self.estimate(mk[i], qs[i], s_markers) for i in range(n)]
-        return self._ddca_batch(mk, qs)
+        suspect = self._outlier_frames(mk, qs)
+        if not suspect.any():
+            return self._ddca_batch(mk, qs)
+        # the frames with an outlier marker one by one (they report it), the rest vectorised
+        out: list[ForceEstimate | None] = [None] * n
+        rest = np.flatnonzero(~suspect)
+        if rest.size:
+            for i, est in zip(rest.tolist(), self._ddca_batch(mk[rest], [qs[i] for i in rest]),
+                              strict=True):  # fmt: skip
+                out[i] = est
+        for i in np.flatnonzero(suspect).tolist():
+            out[i] = self.estimate(mk[i], qs[i])
+        return cast("list[ForceEstimate]", out)
+
+    def _outlier_frames(self, mk: np.ndarray, qs: list[Any]) -> np.ndarray:
+        """Frames ``(n,)`` of a batch with an outlier marker (:func:`chord_outliers`, run on
+        the frames where a consecutive pair fails or a marker is missing); all False when the
+        gate is off."""
+        n, K = mk.shape[0], mk.shape[1]
+        gate = self.options.marker_gate
+        with np.errstate(invalid="ignore"):
+            if gate is None or (np.abs(mk) > TRACKING_VOLUME).any():  # the batch refuses it
+                return np.zeros(n, dtype=bool)
+        S = np.array([self._state(qi).S for qi in qs])
+        s = S[:, None] * np.arange(1, K + 1)[None, :] / K  # the default layout, (n, K)
+        with np.errstate(invalid="ignore"):
+            chord = np.sqrt(np.sum(np.diff(mk, axis=1) ** 2, axis=2))
+            check = ~(chord <= np.diff(s, axis=1) + gate)  # NaN (a missing marker): checked
+        suspect = np.zeros(n, dtype=bool)
+        for i in np.flatnonzero(check.any(axis=1)).tolist():
+            try:
+                suspect[i] = bool(chord_outliers(mk[i], s[i], gate))
+            except CtcrError:
+                suspect[i] = True  # its own estimate raises the error
+        return suspect
 
     # ------------------------------------------------------------------ internals
     def _batch_configurations(self, q: Any, n: int) -> list[Any]:

@@ -83,6 +83,12 @@ class EstimatorOptions:
         the hybrid mode (its learned prior tells the offset from a load near the base),
         ``"select"`` in the ipopt mode (with and without it, by BIC). See docs/hybrid.md, "The
         marker offset".
+    marker_gate : float, optional
+        Slack (m) of the chord test that drops outlier markers before any estimate: a marker
+        farther from its neighbour than their arc-length difference plus this cannot lie on
+        the backbone (a tracker's ghost, a swapped label) and is treated as missing (reported
+        in ``ForceEstimate.rejected_markers``; :mod:`ctcr_est.outliers`). Default 10 mm
+        (marker mounting, noise); None keeps every marker.
     max_time_s : float
         Wall-time budget (s) of one optimisation estimate (``"ipopt"``: every start and N;
         ``"hybrid"``: every Ipopt solve of the refinement). Spent, :meth:`Estimator.estimate`
@@ -107,6 +113,7 @@ class EstimatorOptions:
     ddca_frames: str = "unloaded"
     marker_offset: str = "auto"
     max_time_s: float = 20.0
+    marker_gate: float | None = 0.01
 
     def __post_init__(self) -> None:
         if self.n_loads is not None and (not isinstance(self.n_loads, int) or self.n_loads < 1):
@@ -167,6 +174,15 @@ class EstimatorOptions:
         ):
             raise ConfigurationError(
                 f"prior_scale_min must be None or > 0, got {self.prior_scale_min!r}"
+            )
+        if self.marker_gate is not None and not (
+            isinstance(self.marker_gate, (int, float))
+            and not isinstance(self.marker_gate, bool)
+            and math.isfinite(self.marker_gate)
+            and self.marker_gate >= 0
+        ):
+            raise ConfigurationError(
+                f"marker_gate must be None or a length >= 0 (m), got {self.marker_gate!r}"
             )
         if self.ddca_frames not in ("unloaded", "fit"):
             raise ConfigurationError(

@@ -1,0 +1,96 @@
+"""Outlier markers no backbone can carry (ghosts, swapped labels), found before any estimate.
+
+The backbone is inextensible: two of its points at arc lengths ``s_j < s_k`` lie at most
+``s_k - s_j`` apart (a chord is never longer than its arc), whatever the loads and the
+configuration, and whatever a common registration error of the markers. A tracked marker
+that is farther from its neighbour than their arc-length difference plus a slack (marker
+mounting, arc-length errors, noise) is not on the robot: an optical tracker's ghost, a
+reflection, a label swapped with another marker. Such a marker is treated as missing (its
+row set to NaN) instead of pulling every estimate mode to a wrong answer.
+
+The test looks at consecutive seen markers (a few microseconds a frame); where a pair fails,
+every pair of seen markers is checked and the marker in the most failing pairs (ties: the
+larger excess, then the one farther from the base, at the origin, than its arc length) is
+dropped, again until every consecutive pair passes. A ghost fails against
+nearly every other marker, a good marker only against the ghost. When more than half of the
+seen markers would have to go, the markers as a whole contradict the arc lengths (``s_markers``
+or the units wrong) and that is an error.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .errors import MeasurementError
+
+__all__ = ["TRACKING_VOLUME", "chord_outliers"]
+
+TRACKING_VOLUME = 10.0
+"""A coordinate beyond this (m) is not a tracker's ghost but corrupt data or a unit error: the
+estimator leaves it to the reach check, which refuses the frame naming it."""
+
+
+def chord_outliers(markers: np.ndarray, s_markers: np.ndarray, slack: float) -> tuple[int, ...]:
+    """Indices of the markers that fail the chord test (see the module docstring).
+
+    Parameters
+    ----------
+    markers : ndarray, shape (K, 3)
+        Positions (m); NaN rows are missing (never outliers).
+    s_markers : ndarray, shape (K,)
+        Arc lengths (m) of the markers, increasing.
+    slack : float
+        What a chord may exceed its arc by (m) before the pair fails.
+
+    Returns
+    -------
+    tuple of int
+        The outliers, in increasing order; empty for a consistent frame.
+
+    Raises
+    ------
+    MeasurementError
+        More than half of the seen markers fail: the arc lengths or units do not fit the
+        markers at all (the message names the worst pair).
+    """
+    # every frame of a stream: the consecutive markers as given (a missing one compares False)
+    step = markers[1:] - markers[:-1]
+    limit = s_markers[1:] - s_markers[:-1] + slack
+    if (np.einsum("ij,ij->i", step, step) <= limit * limit).all():
+        return ()
+    seen = np.flatnonzero(~np.isnan(markers[:, 0]))
+    if seen.size < 2:
+        return ()
+    p, s = markers[seen], s_markers[seen]
+    step = p[1:] - p[:-1]
+    limit = s[1:] - s[:-1] + slack
+    if (np.einsum("ij,ij->i", step, step) <= limit * limit).all():
+        return ()
+    excess = np.sqrt(np.sum((p[:, None, :] - p[None, :, :]) ** 2, axis=2))
+    excess -= np.abs(s[:, None] - s[None, :]) + slack  # > 0: the pair fails
+    keep = np.ones(seen.size, dtype=bool)
+    dropped: list[int] = []
+    while True:
+        idx = np.flatnonzero(keep)
+        consecutive = excess[idx[:-1], idx[1:]] > 0
+        if not consecutive.any():
+            break
+        if 2 * (len(dropped) + 1) > seen.size:
+            j = int(np.argmax(excess[idx[:-1], idx[1:]]))
+            a, b = int(seen[idx[j]]), int(seen[idx[j + 1]])
+            gap = excess[idx[j], idx[j + 1]] + abs(s[idx[j + 1]] - s[idx[j]]) + slack
+            raise MeasurementError(
+                f"markers: more than half of the {seen.size} seen markers are farther apart "
+                f"than the backbone allows (markers {a} and {b}: {1e3 * gap:.1f} mm apart, "
+                f"arc lengths {1e3 * s_markers[a]:.1f} and {1e3 * s_markers[b]:.1f} mm); "
+                "check s_markers, the marker order and the units (m)"
+            )
+        sub = np.clip(excess[np.ix_(idx, idx)], 0.0, None)
+        fails = (sub > 0).sum(axis=1)
+        # most failing pairs, then the larger excess, then (two markers failing only with each
+        # other, e.g. at an end) the one farther from the base than its arc length allows
+        beyond = np.sqrt(np.sum(p[idx] ** 2, axis=1)) - s[idx]
+        worst = np.lexsort((beyond, sub.sum(axis=1), fails))[-1]
+        keep[idx[worst]] = False
+        dropped.append(int(seen[idx[worst]]))
+    return tuple(sorted(dropped))
