@@ -414,6 +414,9 @@ class Estimator:
         Returns
         -------
         ForceEstimate
+            Markers no backbone can carry (a ghost, a swapped label: the chord test of
+            ``EstimatorOptions.marker_gate``) were treated as missing; ``rejected_markers``
+            lists them.
         """
         start = time.perf_counter()
         y, s, st, rejected = self._check(markers, q, s_markers)
@@ -444,11 +447,10 @@ class Estimator:
         """``y`` with the markers no backbone can carry set missing (NaN rows; see
         :mod:`ctcr_est.outliers` and ``EstimatorOptions.marker_gate``) and their indices."""
         gate = self.options.marker_gate
-        with np.errstate(invalid="ignore"):
-            if gate is None or (np.abs(y) > TRACKING_VOLUME).any():  # refused by the reach check
-                return y, ()
+        if gate is None:
+            return y, ()
         rejected = chord_outliers(y, s, gate)
-        if not rejected:
+        if not rejected or (np.abs(y) > TRACKING_VOLUME).any():  # the latter: the reach check's
             return y, ()
         y = y.copy()
         y[list(rejected)] = np.nan

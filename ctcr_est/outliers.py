@@ -53,11 +53,31 @@ def chord_outliers(markers: np.ndarray, s_markers: np.ndarray, slack: float) -> 
         More than half of the seen markers fail: the arc lengths or units do not fit the
         markers at all (the message names the worst pair).
     """
-    # every frame of a stream: the consecutive markers as given (a missing one compares False)
-    step = markers[1:] - markers[:-1]
-    limit = s_markers[1:] - s_markers[:-1] + slack
-    if (np.einsum("ij,ij->i", step, step) <= limit * limit).all():
+    if _consecutive_pass(markers, s_markers, slack):
         return ()
+    with np.errstate(over="ignore", invalid="ignore"):  # absurd values: the reach check's
+        return _drop_outliers(markers, s_markers, slack)
+
+
+def _consecutive_pass(markers: np.ndarray, s_markers: np.ndarray, slack: float) -> bool:
+    """Whether every pair of consecutive seen markers passes (missing rows skipped: the pair
+    across them is checked). Plain Python: for a dozen markers several times faster than numpy's
+    per-call overhead, and this runs on every frame of a stream."""
+    prev: tuple[float, float, float, float] | None = None
+    for (x, y, z), sk in zip(markers.tolist(), s_markers.tolist(), strict=True):
+        if x != x:  # NaN: a missing marker
+            continue
+        if prev is not None:
+            dx, dy, dz = x - prev[0], y - prev[1], z - prev[2]
+            limit = sk - prev[3] + slack
+            if dx * dx + dy * dy + dz * dz > limit * limit:  # overflow: inf, no exception
+                return False
+        prev = (x, y, z, sk)
+    return True
+
+
+def _drop_outliers(markers: np.ndarray, s_markers: np.ndarray, slack: float) -> tuple[int, ...]:
+    """:func:`chord_outliers` of a frame whose consecutive markers failed the quick test."""
     seen = np.flatnonzero(~np.isnan(markers[:, 0]))
     if seen.size < 2:
         return ()
