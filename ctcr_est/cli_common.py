@@ -8,7 +8,7 @@ from typing import Any
 from .errors import ConfigurationError
 from .estimator_options import MARKER_OFFSET_CHOICES
 
-__all__ = ["add_marker_offset", "format_table", "parse_floats"]
+__all__ = ["add_marker_gate", "add_marker_offset", "format_table", "parse_floats"]
 
 
 def add_marker_offset(p: Any) -> None:
@@ -20,6 +20,35 @@ def add_marker_offset(p: Any) -> None:
         help="hybrid/ipopt: fit one translation of every marker with the loads (a registration "
         "error of the tracker's frame): always (estimate), by BIC (select), never (none); auto "
         "(default): estimate for hybrid, select for ipopt",
+    )
+
+
+def _marker_gate(text: str) -> float | None:
+    """``--marker-gate``: ``"off"`` or a length in mm, as ``EstimatorOptions.marker_gate`` (m)."""
+    import argparse
+    import math
+
+    if text.strip().lower() == "off":
+        return None
+    try:
+        mm = float(text)
+    except ValueError:
+        mm = math.nan
+    if not (math.isfinite(mm) and mm >= 0):
+        raise argparse.ArgumentTypeError(f"expected a length >= 0 in mm or 'off', got {text!r}")
+    return mm * 1e-3
+
+
+def add_marker_gate(p: Any) -> None:
+    """``--marker-gate`` (``EstimatorOptions.marker_gate``) on the parser ``p``."""
+    p.add_argument(
+        "--marker-gate",
+        type=_marker_gate,
+        default=10e-3,
+        metavar="MM",
+        help="drop a marker farther from its neighbour than their arc-length difference plus "
+        "this many mm (a ghost or a swapped label: no backbone can carry it), treated as "
+        "missing; default 10; 'off' keeps every marker",
     )
 
 

@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .cli_common import add_marker_offset, format_table, parse_floats
+from .cli_common import add_marker_gate, add_marker_offset, format_table, parse_floats
 from .errors import ConfigurationError, DataFileError
 
 if TYPE_CHECKING:
@@ -224,6 +224,7 @@ def add_estimate(sub: argparse._SubParsersAction) -> None:
         help="number of Gaussian loads (default: from the DDCA peaks / by BIC)",
     )
     add_marker_offset(p)
+    add_marker_gate(p)
     p.add_argument("--out", default=None, metavar="FILE.npz", help="write the full result")
     p.set_defaults(func=_run_estimate, outputs=lambda args: [("--out", args.out, "file")])
 
@@ -233,7 +234,7 @@ def _estimator(args: argparse.Namespace) -> Estimator:
 
     robot = ce.load_robot(args.robot) if args.robot else None
     opts = ce.EstimatorOptions(n_loads=args.n_loads, ddca_frames="fit",
-                               marker_offset=args.marker_offset)  # fmt: skip
+                               marker_offset=args.marker_offset, marker_gate=args.marker_gate)  # fmt: skip
     if args.checkpoint:
         return ce.Estimator.load(args.checkpoint, robot=robot, mode=args.mode, options=opts)
     if args.pretrained:

@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from .cli_common import add_marker_offset, format_table, parse_floats
+from .cli_common import add_marker_gate, add_marker_offset, format_table, parse_floats
 from .errors import ConfigurationError, MeasurementError
 
 __all__ = ["add_bench", "add_demo", "add_track"]
@@ -48,6 +48,7 @@ def add_track(sub: Any) -> None:
     )
     p.add_argument("--mode", default="ddca", choices=["ddca", "hybrid"], help="per-frame estimator")
     add_marker_offset(p)
+    add_marker_gate(p)
     p.add_argument("--alpha", help="tube rotations A1,A2,... (rad), constant over the recording")
     p.add_argument(
         "--beta", help="tube translations B1,B2,... (m, <= 0), constant over the recording"
@@ -561,7 +562,7 @@ def _live_columns(labels: tuple[str, ...], wanted: list[str] | None, K: int | No
 def _estimator(args: argparse.Namespace) -> Any:
     import ctcr_est as ce
 
-    opts = ce.EstimatorOptions(marker_offset=args.marker_offset)
+    opts = ce.EstimatorOptions(marker_offset=args.marker_offset, marker_gate=args.marker_gate)
     if args.checkpoint:
         return ce.Estimator.load(args.checkpoint, mode=args.mode, options=opts)
     return ce.Estimator.pretrained(args.pretrained, mode=args.mode, options=opts)
@@ -684,7 +685,13 @@ def _parallel_estimates(args: argparse.Namespace, traj: Any, q: Any) -> Any:
         return None
     from .frames import EstimatorSpec, estimate_frames
 
-    spec = EstimatorSpec(args.checkpoint, args.pretrained, args.mode)
+    spec = EstimatorSpec(
+        args.checkpoint,
+        args.pretrained,
+        args.mode,
+        marker_offset=args.marker_offset,
+        marker_gate=args.marker_gate,
+    )
     q_rows = (
         np.asarray(q)
         if not isinstance(q, ce.Configuration)

@@ -204,3 +204,27 @@ def test_the_marker_offset_is_printed_and_can_be_switched_off(tmp_path, capsys, 
     assert "marker offset" not in text
     # the shift is then a misfit the loads cannot explain
     assert float(value(text, "residual (mm)")) > 10 * residual
+
+
+def test_a_ghost_marker_is_reported_and_the_gate_can_be_switched_off(tmp_path, capsys, markers):
+    path = tmp_path / "m.npz"
+    ghost = markers.copy()
+    ghost[6] += [0.05, 0.05, 0.0]  # 71 mm sideways: no backbone reaches it, the reach check passes
+    np.savez(path, markers=ghost)
+    argv = ["estimate", "--pretrained", "paper_2tube", "--markers", str(path), *ARGS]
+    assert main([*argv, "--mode", "ddca"]) == 0
+    assert value(capsys.readouterr().out, "rejected markers").startswith("[6]")
+    assert main([*argv, "--mode", "ddca", "--marker-gate", "off"]) == 0
+    assert "rejected markers" not in capsys.readouterr().out
+    with pytest.raises(SystemExit) as exit_info:
+        main([*argv, "--marker-gate", "-3"])
+    assert exit_info.value.code == 2
+    assert "expected a length >= 0 in mm or 'off', got '-3'" in capsys.readouterr().err
+
+
+def test_worker_estimators_take_the_marker_options() -> None:
+    from ctcr_est.frames import EstimatorSpec
+
+    est = EstimatorSpec(mode="ddca", marker_offset="none", marker_gate=None).build()
+    assert est.options.marker_gate is None and est.options.marker_offset == "none"
+    assert EstimatorSpec(mode="ddca").build().options.marker_gate == 0.01
