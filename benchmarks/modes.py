@@ -8,7 +8,11 @@ Held-out data sets (``--sets``, default all three), each with N = 1, 2, 3 Gaussi
 * ``d1d2``: the same with loads in any body direction (``directions = "d1d2"``), seeds
   2611..2613;
 * ``offset``: the ``d1`` samples with every marker shifted by 0.5 mm in one random direction
-  per sample (a registration error the model cannot represent).
+  per sample (a registration error the model cannot represent);
+* ``ghost``: the ``d1`` samples with one seen marker per sample replaced by a ghost 5-20 cm
+  from it in a random direction (an optical tracker's ghost, as ``ctcr_est.mocap.simulate``
+  makes them); not in the default ``--sets``. ``--marker-gate`` (mm or ``off``) is
+  ``EstimatorOptions.marker_gate`` of every estimator (default 10 mm: the ghost is dropped).
 
 The model is ``Estimator.pretrained("paper_2tube")`` (trained on the workspace scenario, seeds
 12/13; calibrated on 1012). Hybrid and ipopt are given the true N; the ``(N chosen)`` rows are
@@ -60,19 +64,22 @@ from typing import Any  # noqa: E402
 import numpy as np  # noqa: E402
 
 import ctcr_est as ce  # noqa: E402
-from ctcr_est.cli_common import add_marker_offset  # noqa: E402
+from ctcr_est.cli_common import add_marker_gate, add_marker_offset  # noqa: E402
 from ctcr_est.metrics import force_centroid, profile_error, resultant_force  # noqa: E402
 
 NOISE = 1e-4  # m
 OFFSET = 5e-4  # m: the calibration-offset set's shift of every marker
+GHOST = (0.05, 0.2)  # m: how far the ghost set's ghost lies from its marker (uniform)
 CHI2_3 = (3.527, 8.025)  # chi^2 with 3 degrees of freedom: 68.27 % and 95.45 % points
 SETS = {
     "d1": "scenario 2, loads along d1 (the seed paper's)",
     "d1d2": "scenario 2 with directions = 'd1d2' (loads in any body direction)",
     "offset": f"the d1 samples with every marker shifted by {OFFSET * 1e3:g} mm (one random "
     "direction per sample): a registration error",
+    "ghost": f"the d1 samples with one marker per sample moved {GHOST[0] * 1e2:g}-"
+    f"{GHOST[1] * 1e2:g} cm in a random direction (a tracker's ghost)",
 }
-SEED_STEP = {"d1": 0, "d1d2": 10, "offset": 0}  # offset reuses the d1 samples
+SEED_STEP = {"d1": 0, "d1d2": 10, "offset": 0, "ghost": 0}  # offset, ghost reuse the d1 samples
 
 
 @dataclass
@@ -160,11 +167,18 @@ def dataset(name: str, n_peaks: int, n: int, seed: int, folder: Path, workers: i
 
 
 def measured_markers(name: str, ds: ce.Dataset, n_peaks: int) -> np.ndarray:
-    """The markers the estimators see: the data's, shifted for the offset set."""
+    """The markers the estimators see: the data's, shifted for the offset set, one of them a
+    ghost for the ghost set."""
     y = np.array(ds.markers, dtype=float)
     if name == "offset":
         d = np.random.default_rng(7000 + n_peaks).normal(size=(len(y), 1, 3))
         y = y + OFFSET * d / np.linalg.norm(d, axis=2, keepdims=True)
+    if name == "ghost":
+        rng = np.random.default_rng(7100 + n_peaks)
+        for i in range(len(y)):
+            k = int(rng.choice(np.flatnonzero(~np.isnan(y[i, :, 0]))))
+            d = rng.normal(size=3)
+            y[i, k] += rng.uniform(*GHOST) * d / np.linalg.norm(d)
     return y
 
 
@@ -215,18 +229,22 @@ def run_n(
     baseline_n: int,
     log: Callable[[str], None],
     marker_offset: str = "auto",
+    marker_gate: float | None = 0.01,
 ) -> dict[str, Record]:
     """Every mode on every sample of ``ds``; returns one :class:`Record` per row of the table
-    (``marker_offset``: ``EstimatorOptions.marker_offset`` of the optimisations)."""
-    ddca_fast = est.with_mode("ddca")
+    (``marker_offset``: ``EstimatorOptions.marker_offset`` of the optimisations;
+    ``marker_gate``: ``EstimatorOptions.marker_gate`` of every estimator)."""
+    ddca_fast = ce.Estimator(est.robot, "ddca", model=est.model,
+                             options=ce.EstimatorOptions(marker_gate=marker_gate))  # fmt: skip
     ddca_fit = ce.Estimator(
         est.robot,
         "ddca",
         model=est.model,
-        options=ce.EstimatorOptions(ddca_frames="fit", n_loads=n_peaks),
+        options=ce.EstimatorOptions(ddca_frames="fit", n_loads=n_peaks, marker_gate=marker_gate),
     )
-    opt = ce.EstimatorOptions(marker_offset=marker_offset)
-    opt_n = ce.EstimatorOptions(marker_offset=marker_offset, n_loads=n_peaks)
+    opt = ce.EstimatorOptions(marker_offset=marker_offset, marker_gate=marker_gate)
+    opt_n = ce.EstimatorOptions(marker_offset=marker_offset, n_loads=n_peaks,
+                                marker_gate=marker_gate)  # fmt: skip
     hybrid = ce.Estimator(est.robot, "hybrid", model=est.model, options=opt_n)
     ipopt = ce.Estimator(est.robot, "ipopt", options=opt_n)
     hybrid_free = ce.Estimator(est.robot, "hybrid", model=est.model, options=opt)  # N from DDCA
@@ -237,7 +255,8 @@ def run_n(
     from solvers.baseline import estimate_baseline
 
     markers = measured_markers(set_name, ds, n_peaks)
-    y0, q0, s0 = markers[0], ce.Configuration.from_vector(ds.q[0]), ds.s_markers[0]
+    # the warm-up builds the NLPs: the data's own markers (a ghost may be refused)
+    y0, q0, s0 = ds.markers[0], ce.Configuration.from_vector(ds.q[0]), ds.s_markers[0]
     for e in (hybrid, ipopt, ddca_fit, hybrid_free):  # warm-up: builds the NLPs for this N
         e.estimate(y0, q0, s0)
     q_other = ce.Configuration(alpha=tuple(a + 1e-3 for a in q0.alpha), beta=q0.beta)
@@ -253,12 +272,18 @@ def run_n(
         )
         loads = ce.GaussianLoads(*(tuple(v) for v in np.asarray(ds.loads[i]).T))
         recs["markers CRB"].res.append(resultant_crb(est.robot, q, loads, s, ds.s_grid[i]))
-        _, t_new = timed(ddca_fast.estimate, y, q, s)
-        recs["ddca new q"].lat.append(t_new)
-        _, t_seen = timed(ddca_fast.estimate, y, q, s)
-        r = ddca_fit.estimate(y, q, s)
-        recs["ddca"].add(r, truth, i)
-        recs["ddca"].lat.append(t_seen)
+        try:  # a ghost with the gate off may be refused (the reach check)
+            _, t_new = timed(ddca_fast.estimate, y, q, s)
+            _, t_seen = timed(ddca_fast.estimate, y, q, s)
+            r = ddca_fit.estimate(y, q, s)
+        except ce.CtcrError as err:
+            log(f"  ddca raised on sample {i}: {err}")
+            recs["ddca"].failed.append(True)
+            recs["ddca"].statuses.append(f"raised {type(err).__name__}")
+        else:
+            recs["ddca new q"].lat.append(t_new)
+            recs["ddca"].add(r, truth, i)
+            recs["ddca"].lat.append(t_seen)
         for name, e in (("hybrid", hybrid), ("ipopt", ipopt), ("hybrid (N chosen)", hybrid_free),
                         ("ipopt (N chosen)", ipopt_free)):  # fmt: skip
             try:
@@ -561,6 +586,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--workers", type=int, default=1, help="dataset generation processes")
     parser.add_argument("--out", default=None, help="write the tables as markdown")
     add_marker_offset(parser)  # EstimatorOptions.marker_offset of hybrid and ipopt
+    add_marker_gate(parser)  # EstimatorOptions.marker_gate of every estimator
     args = parser.parse_args(argv)
     peaks = [int(v) for v in args.peaks.split(",")]
     sets = args.sets.split(",")
@@ -583,7 +609,8 @@ def main(argv: list[str] | None = None) -> int:
         "# model: Estimator.pretrained('paper_2tube'); hybrid/ipopt/baseline given the true N; "
         "'(N chosen)': N not given (hybrid: from the DDCA profile; ipopt: BIC over 1..3); "
         f"baseline on the first {args.baseline_n} samples per N of the d1 set; marker offset "
-        f"marker_offset={args.marker_offset!r} (hybrid and ipopt)",
+        f"marker_offset={args.marker_offset!r} (hybrid and ipopt); marker_gate="
+        f"{args.marker_gate!r} m (every estimator)",
         "# DDCA accuracy with ddca_frames='fit' (world frames of the fitted mixture's forward "
         "solve); DDCA latency on the default ddca_frames='unloaded' path",
         "# profile err: mean over samples of |f - f_true| (world frame, N/m), mean and p95 over "
@@ -607,7 +634,7 @@ def main(argv: list[str] | None = None) -> int:
                 log(f"{name} N = {N}: {len(ds)} samples ready in {time.perf_counter() - t0:.1f} s")
                 base_n = args.baseline_n if name == "d1" else 0
                 recs = all_recs[(name, N)] = run_n(
-                    name, N, ds, est, base_n, log, args.marker_offset
+                    name, N, ds, est, base_n, log, args.marker_offset, args.marker_gate
                 )
                 rows = table_rows(recs)
                 why = failure_summary(recs)

@@ -25,6 +25,16 @@ def test_modes_benchmark_reports_efficiency_coverage_and_model_selection(tmp_pat
     import numpy as np
 
     np.testing.assert_allclose(np.linalg.norm(dist, axis=2), 5e-4, rtol=1e-9)
+    # the ghost set moves one seen marker per sample 5-20 cm; the estimators drop it
+    ghost = modes.measured_markers("ghost", ds, 1)
+    moved = np.linalg.norm(np.nan_to_num(ghost - ds.markers), axis=2)
+    assert ((moved > 0).sum(axis=1) == 1).all()
+    assert ((moved.max(axis=1) >= 0.05) & (moved.max(axis=1) <= 0.2)).all()
+    est = __import__("ctcr_est").Estimator.pretrained("paper_2tube", mode="ddca")
+    q = __import__("ctcr_est").Configuration.from_vector(ds.q[0])
+    assert est.estimate(ghost[0], q, ds.s_markers[0]).rejected_markers == (
+        int(np.argmax(moved[0])),
+    )
 
 
 def test_compare_modes_finds_changed_accuracy_and_reports_latency_ratios(tmp_path, capsys):
