@@ -9,9 +9,10 @@ reflection, a label swapped with another marker. Such a marker is treated as mis
 row set to NaN) instead of pulling every estimate mode to a wrong answer.
 
 The test looks at consecutive seen markers (a few microseconds a frame); where a pair fails,
-every pair of seen markers is checked and the marker in the most failing pairs (ties: the
-larger excess, then the one farther from the base, at the origin, than its arc length) is
-dropped, again until every consecutive pair passes. A ghost fails against
+every pair of seen markers is checked and the marker in the most failing pairs is dropped,
+again until every consecutive pair passes. A tie (an end marker and its neighbour failing only
+with each other) goes against the one farther from the line through the two markers nearest
+to it that it passes with: a good marker lies where its neighbours put it, a ghost does not. A ghost fails against
 nearly every other marker, a good marker only against the ghost. When more than half of the
 seen markers would have to go, the markers as a whole contradict the arc lengths (``s_markers``
 or the units wrong) and that is an error.
@@ -105,12 +106,28 @@ def _drop_outliers(markers: np.ndarray, s_markers: np.ndarray, slack: float) -> 
                 f"arc lengths {1e3 * s_markers[a]:.1f} and {1e3 * s_markers[b]:.1f} mm); "
                 "check s_markers, the marker order and the units (m)"
             )
-        sub = np.clip(excess[np.ix_(idx, idx)], 0.0, None)
-        fails = (sub > 0).sum(axis=1)
-        # most failing pairs, then the larger excess, then (two markers failing only with each
-        # other, e.g. at an end) the one farther from the base than its arc length allows
-        beyond = np.sqrt(np.sum(p[idx] ** 2, axis=1)) - s[idx]
-        worst = np.lexsort((beyond, sub.sum(axis=1), fails))[-1]
+        failing = excess[np.ix_(idx, idx)] > 0
+        fails = failing.sum(axis=1)
+        # most failing pairs; ties (two markers failing only with each other, e.g. at an end)
+        # the one farther from where the markers it passes with put it
+        off = _deviation(p[idx], s[idx], failing)
+        worst = np.lexsort((off, fails))[-1]
         keep[idx[worst]] = False
         dropped.append(int(seen[idx[worst]]))
     return tuple(sorted(dropped))
+
+
+def _deviation(p: np.ndarray, s: np.ndarray, failing: np.ndarray) -> np.ndarray:
+    """Per marker ``(n,)``, m: its distance from the line through the two markers nearest
+    to it in arc length among those it passes with (``failing (n, n)``: the pairs that fail),
+    evaluated at its arc length; 0 where fewer than two are left."""
+    n = len(s)
+    out = np.zeros(n)
+    for c in range(n):
+        ok = np.flatnonzero(~failing[c] & (np.arange(n) != c))
+        if ok.size < 2:
+            continue
+        a, b = ok[np.argsort(np.abs(s[ok] - s[c]), kind="stable")[:2]]
+        t = (s[c] - s[a]) / (s[b] - s[a])
+        out[c] = float(np.linalg.norm(p[c] - (p[a] + t * (p[b] - p[a]))))
+    return out

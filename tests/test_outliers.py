@@ -109,3 +109,17 @@ def test_hybrid_and_ipopt_report_the_rejected_marker(frame, tmp_path) -> None:
 def test_bad_gate_is_a_configuration_error(gate) -> None:
     with pytest.raises(ce.ConfigurationError, match="marker_gate must be None or a length"):
         ce.EstimatorOptions(marker_gate=gate)
+
+
+@pytest.mark.parametrize("k", [0, 11])
+def test_an_end_ghost_on_the_backbone_itself_is_the_one_dropped(frame, k: int) -> None:
+    """A ghost of an end marker that lands on the backbone 5 cm inwards fails only against its
+    neighbour, which fails only against it; the neighbour lies where its other neighbours put
+    it, the ghost does not."""
+    q, s, y = frame
+    sc = ce.load_scenario("scenario2").replace(n_peaks=1)
+    _, loads, _ = sc.sample(ROBOT, 905)
+    shape = ce.solve_shape(ROBOT, q, loads)
+    g = y.copy()
+    g[k] = shape.position(np.array([s[k] + (0.05 if k == 0 else -0.05)]))[0]
+    assert chord_outliers(g, s, GATE) == (k,)
