@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import argparse
+import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -25,9 +27,6 @@ def add_marker_offset(p: Any) -> None:
 
 def _marker_gate(text: str) -> float | None:
     """``--marker-gate``: ``"off"`` or a length in mm, as ``EstimatorOptions.marker_gate`` (m)."""
-    import argparse
-    import math
-
     if text.strip().lower() == "off":
         return None
     try:

@@ -506,14 +506,12 @@ class Estimator:
         gate is off."""
         n, K = mk.shape[0], mk.shape[1]
         gate = self.options.marker_gate
-        with np.errstate(invalid="ignore"):
-            if gate is None or (np.abs(mk) > TRACKING_VOLUME).any():  # the batch refuses it
-                return np.zeros(n, dtype=bool)
-        S = np.array([self._state(qi).S for qi in qs])
-        s = S[:, None] * np.arange(1, K + 1)[None, :] / K  # the default layout, (n, K)
-        with np.errstate(invalid="ignore"):
-            chord = np.sqrt(np.sum(np.diff(mk, axis=1) ** 2, axis=2))
-            check = ~(chord <= np.diff(s, axis=1) + gate)  # NaN (a missing marker): checked
+        if gate is None or (np.abs(mk) > TRACKING_VOLUME).any():  # the batch refuses it
+            return np.zeros(n, dtype=bool)
+        s = np.stack([self._state(qi).default_arc_lengths(K) for qi in qs])  # (n, K), cached
+        # the quick test of every frame at once; a NaN (a missing marker) sends the frame on
+        chord = np.sqrt(np.sum(np.diff(mk, axis=1) ** 2, axis=2))
+        check = ~(chord <= np.diff(s, axis=1) + gate)
         suspect = np.zeros(n, dtype=bool)
         for i in np.flatnonzero(check.any(axis=1)).tolist():
             try:
@@ -804,7 +802,7 @@ class Estimator:
         from .forward import solve_shape
 
         if q.alpha + q.beta not in self._unloaded_cache:
-            kin = getattr(self.model, "kinematics", None) if self.model is not None else None
+            kin = getattr(self.model, "kinematics", None)  # None for the ipopt mode's None model
             nearby = kin.cached(q) if kin is not None else None
             if nearby is not None:
                 try:

@@ -10,12 +10,12 @@ row set to NaN) instead of pulling every estimate mode to a wrong answer.
 
 The test looks at consecutive seen markers (a few microseconds a frame); where a pair fails,
 every pair of seen markers is checked and the marker in the most failing pairs is dropped,
-again until every consecutive pair passes. A tie (an end marker and its neighbour failing only
-with each other) goes against the one farther from the line through the two markers nearest
-to it that it passes with: a good marker lies where its neighbours put it, a ghost does not. A ghost fails against
-nearly every other marker, a good marker only against the ghost. When more than half of the
-seen markers would have to go, the markers as a whole contradict the arc lengths (``s_markers``
-or the units wrong) and that is an error.
+again until every consecutive pair passes: a ghost fails against nearly every other marker, a
+good marker only against the ghost. A tie (an end marker and its neighbour failing only with
+each other) goes against the one farther from the line through the two markers nearest to it
+that it passes with: a good marker lies where its neighbours put it, a ghost does not. When
+more than half of the seen markers would have to go, the markers as a whole contradict the
+arc lengths (``s_markers`` or the units wrong) and that is an error.
 """
 
 from __future__ import annotations
@@ -83,10 +83,6 @@ def _drop_outliers(markers: np.ndarray, s_markers: np.ndarray, slack: float) -> 
     if seen.size < 2:
         return ()
     p, s = markers[seen], s_markers[seen]
-    step = p[1:] - p[:-1]
-    limit = s[1:] - s[:-1] + slack
-    if (np.einsum("ij,ij->i", step, step) <= limit * limit).all():
-        return ()
     excess = np.sqrt(np.sum((p[:, None, :] - p[None, :, :]) ** 2, axis=2))
     excess -= np.abs(s[:, None] - s[None, :]) + slack  # > 0: the pair fails
     keep = np.ones(seen.size, dtype=bool)
