@@ -28,11 +28,12 @@ OPTS = InverseOptions()
 
 
 def _posterior_coverage(loads: GaussianLoads, cov: np.ndarray, band: np.ndarray,
-                        opts: InverseOptions, n: int = 4000) -> tuple[float, float]:  # fmt: skip
+                        opts: InverseOptions, n: int = 4000,
+                        oversample: int = 4) -> tuple[float, float]:  # fmt: skip
     """Fractions of profile deviations of fresh posterior draws (inside the NLP's bounds)
     within +-1 and +-2 band, over the points where the profile can move."""
     theta, lo, hi = _theta_box(loads, GRID, opts)
-    draws = np.random.default_rng(1).multivariate_normal(theta, cov, size=4 * n)
+    draws = np.random.default_rng(1).multivariate_normal(theta, cov, size=oversample * n)
     draws = draws[np.all((draws >= lo) & (draws <= hi), axis=1)][:n]
     dev = np.abs(_mixture_profiles(draws, loads, GRID, opts) - loads.profile(GRID)[None])
     moving = band > 1e-9
@@ -74,6 +75,20 @@ def test_draws_outside_the_bounds_do_not_widen_the_band() -> None:
     lin = linear_profile_band(loads, cov, GRID, OPTS)
     assert smp.max() <= OPTS.amplitude_max + 0.5  # |a| <= amplitude_max in every draw
     assert lin.max() > 50.0
+
+
+def test_a_posterior_mostly_outside_the_bounds_gets_the_band_of_its_truncation() -> None:
+    # two overlapping loads whose amplitudes trade (6 % of the Gaussian inside |a| <= 3 N/m,
+    # as cold Ipopt's N = 2 posteriors): the band is that of the posterior restricted to the
+    # bounds, not widened by draws moved onto them (clipped: 85 / 96 %, 1.8x as wide)
+    loads = GaussianLoads((0.5, 0.4), (0.1, 0.0), (0.10, 0.115), (1000.0,) * 2)
+    sd = np.array([8.0, 8.0, 8.0, 8.0, 0.01, 0.01])
+    corr = np.eye(6)
+    corr[0, 1] = corr[1, 0] = corr[2, 3] = corr[3, 2] = -0.99
+    cov = corr * np.outer(sd, sd)
+    band = sampled_profile_band(loads, cov, GRID, OPTS)
+    c1, c2 = _posterior_coverage(loads, cov, band, OPTS, n=4000, oversample=64)
+    assert 0.68 <= c1 <= 0.80 and 0.90 <= c2 <= 0.96, (c1, c2)  # 75.1 / 91.1 %
 
 
 def test_band_is_deterministic_and_follows_the_options() -> None:

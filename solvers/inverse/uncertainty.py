@@ -131,8 +131,8 @@ def sampled_profile_band(loads: GaussianLoads, cov: np.ndarray, s: np.ndarray,
 
     ``n = opts.band_samples`` load vectors are drawn from ``N(theta_hat, cov)`` restricted to
     the NLP's bounds (``|a| <= amplitude_max``, ``mu / S`` in ``mu_bounds``, ``c`` in
-    ``c_bounds``, ``S = s[-1]``): of ``4 n`` draws the first ``n`` inside are kept, and when
-    fewer fall inside, draws outside clipped to the bounds make up the rest. At every profile point the
+    ``c_bounds``, ``S = s[-1]``), by rejection (:func:`_truncated_draws`: the first ``n``
+    inside of ``4 n`` draws, else of ``64 n``). At every profile point the
     deviations ``d = |f(theta_j) - f(theta_hat)|`` have a 68.3 % point ``q1`` and a 95.4 % point
     ``q2``; the band is ``sqrt(q1 q2 / 2)``, the sigma of the normal law that matches both in
     the log (for a normal posterior ``q1 = q2 / 2 = sigma``: the linearised band). Where the
@@ -148,16 +148,50 @@ def sampled_profile_band(loads: GaussianLoads, cov: np.ndarray, s: np.ndarray,
     ev, vecs = np.linalg.eigh(cov)
     factor = vecs * np.sqrt(np.clip(ev, 0.0, None))  # cov = factor factor^T
     n = int(opts.band_samples)
-    draws = theta_hat + _standard_normal(4 * n, p) @ factor.T
-    inside = np.all((draws >= lo) & (draws <= hi), axis=1)
-    kept = draws[inside][:n]
-    if kept.shape[0] < n:  # a posterior mostly outside the bounds: the rest at the bounds
-        extra = np.clip(draws[~inside][: n - kept.shape[0]], lo, hi)
-        kept = np.vstack([kept, extra])
+    kept = _truncated_draws(theta_hat, factor, lo, hi, n)
     f_hat = loads.profile(s)
-    dev = np.abs(_mixture_profiles(kept, loads, s, opts) - f_hat[None])  # (n, len(s), 2)
-    q1, q2 = _quantiles(dev.reshape(n, -1), (0.683, 0.954))
+    dev = np.abs(_mixture_profiles(kept, loads, s, opts) - f_hat[None])  # (m, len(s), 2)
+    q1, q2 = _quantiles(dev.reshape(kept.shape[0], -1), (0.683, 0.954))
     return np.sqrt(q1 * 0.5 * q2).reshape(f_hat.shape)
+
+
+BAND_DRAW_ROUNDS = (4, 64)
+"""Draws of :func:`_truncated_draws` per wanted sample: first ``4 n``, then (only when fewer
+than ``n`` of those fall inside the bounds) ``64 n``, at most :data:`BAND_MAX_DRAWS`."""
+
+BAND_MAX_DRAWS = 2**18
+"""Cap on the second round of :func:`_truncated_draws` (memory: ``band_samples`` may be 65536)."""
+
+
+def _truncated_draws(theta_hat: np.ndarray, factor: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+                     n: int) -> np.ndarray:  # fmt: skip
+    """Up to ``n`` draws ``(m, P)`` of ``N(theta_hat, factor factor^T)`` restricted to the box
+    ``[lo, hi]``, by rejection from the fixed draws of :data:`BAND_SEED`: the first ``n``
+    inside of ``4 n`` draws, else of up to ``64 n`` (1.5 times as many as the first round's
+    rate needs; the posterior of overlapping Gaussians often has
+    0.1-5 % of its mass inside). With fewer than ``n`` inside, those are all there is: a band
+    from fewer draws, not from draws moved onto the bounds (clipping piles the outside mass up
+    at ``|a| = amplitude_max``: on validation data with N = 2, 3 such bands covered the truth at
+    88-98 % for +-1 sigma). Only when fewer than ``n / 8`` fall inside do clipped draws make
+    up ``n / 8``: a posterior that far outside its bounds has no better description here."""
+    p = theta_hat.size
+    first, second = BAND_DRAW_ROUNDS
+    m_max = max(first * n, min(second * n, BAND_MAX_DRAWS))
+    draws = theta_hat + _standard_normal(m_max, p)[: first * n] @ factor.T
+    inside = np.all((draws >= lo) & (draws <= hi), axis=1)
+    n_in = int(inside.sum())
+    if n_in < n and m_max > first * n:  # the second round, as long as the first's rate asks
+        m = min(m_max, int(1.5 * first * n * n / max(n_in, 1)))
+        draws = theta_hat + _standard_normal(m_max, p)[:m] @ factor.T
+        inside = np.all((draws >= lo) & (draws <= hi), axis=1)
+    if int(inside.sum()) >= n:
+        return draws[inside][:n]
+    kept = draws[inside]
+    n_min = max(n // 8, 1)
+    if kept.shape[0] < n_min:
+        extra = np.clip(draws[~inside][: n_min - kept.shape[0]], lo, hi)
+        kept = np.vstack([kept, extra])
+    return kept
 
 
 def _quantiles(x: np.ndarray, levels: tuple[float, ...]) -> list[np.ndarray]:
