@@ -363,6 +363,9 @@ def _ipopt_options(
         # nor MUMPS' own row/column scaling of this scaled KKT system
         "mumps_scaling": 0,
         "mumps_permuting_scaling": 0,
+        # QAMD ordering, not MUMPS' automatic choice: the same solutions (objectives within 1e-9),
+        # 10-15 % faster for N >= 2 on these banded KKT systems (docs/benchmarks.md)
+        "mumps_pivot_order": 6,
         # no residual check / refinement of every KKT solve (the line search still guards
         # the step)
         "fast_step_computation": "yes",
