@@ -79,7 +79,13 @@ class ForceEstimate:
     ipopt_status : str
         Ipopt's return status of the optimisation (ipopt, hybrid, also after a fallback).
     resultant_cov : ndarray, shape (3, 3), optional
-        Laplace covariance of ``resultant`` (N^2), when the optimisation computed one.
+        Laplace covariance of ``resultant`` (N^2), when the optimisation computed one (hybrid
+        with the learned profile fused in: of the fused resultant, see
+        ``ctcr_est.hybrid.HybridRefiner.fuse``).
+    resultant_jacobian : ndarray, shape (3, P), optional
+        Derivative of the load mixture's world-frame resultant (N) with respect to the load
+        parameters of ``covariance`` (SI units), the frames' turning included: the MAP
+        mixture's ``resultant_cov`` is ``G covariance G^T`` (ipopt, hybrid; None otherwise).
     ddca_residual : float
         RMS marker residual (m) of the forward solve of the mixture fitted to the learned
         profile (hybrid, and ddca with ``ddca_frames="fit"``); NaN when not computed.
@@ -134,6 +140,7 @@ class ForceEstimate:
     ipopt_status: str = ""
     marker_noise: float = float("nan")
     resultant_cov: np.ndarray | None = None
+    resultant_jacobian: np.ndarray | None = None
     ipopt_success: bool = False
     fits: bool = False
     objective: float = float("nan")
@@ -163,7 +170,14 @@ class ForceEstimate:
             "resultant": self.resultant,
             "centroid": np.array(self.centroid),
         }
-        for name in ("f_body_std", "covariance", "markers_model", "resultant_cov", "marker_offset"):
+        for name in (
+            "f_body_std",
+            "covariance",
+            "markers_model",
+            "resultant_cov",
+            "resultant_jacobian",
+            "marker_offset",
+        ):
             value = getattr(self, name)
             if value is not None:
                 arrays[name] = value

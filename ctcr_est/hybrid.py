@@ -27,6 +27,8 @@ from solvers.inverse import (
     fit_tol_of,
     marker_linearisation,
     misfit_rejects_noise,
+    profile_resultant_jacobian,
+    resultant_jacobian,
 )
 
 from ._threads import one_blas_thread
@@ -379,8 +381,9 @@ class HybridRefiner:
         the mixture cannot represent the profile (other contact widths, overlapping loads) or
         the markers say little, the learned profile does. The MAP already holds the learned prior, so the
         two are positively correlated; the band is the conservative ``w sigma_d + (1 - w)
-        sigma_h`` (their errors fully correlated). ``loads``, ``residual`` and
-        ``resultant_cov`` stay those of the MAP mixture.
+        sigma_h`` (their errors fully correlated). ``loads`` and ``residual`` stay those of the
+        MAP mixture; ``resultant_cov`` becomes that of the fused resultant
+        (:meth:`fused_resultant_cov`).
         """
         if ddca.f_body_std is None or est.f_body_std is None:
             return {}
@@ -392,8 +395,40 @@ class HybridRefiner:
         # the difference goes to the world frame with the DDCA mixture's frames (the MAP
         # shape's differ from them by the small change of the deflection: second order)
         f_world = est.f_world + body_to_world(fit.frames, delta)
-        return {"f_body": est.f_body + delta, "f_world": f_world, "f_body_std": band,
-                "uncertainty": "fused"}  # fmt: skip
+        out: dict[str, Any] = {"f_body": est.f_body + delta, "f_world": f_world,
+                               "f_body_std": band, "uncertainty": "fused"}  # fmt: skip
+        res_cov = self.fused_resultant_cov(ddca, est, fit, w)
+        if res_cov is not None:
+            out["resultant_cov"] = res_cov
+        return out
+
+    def fused_resultant_cov(self, ddca: ForceEstimate, est: ForceEstimate, fit: MixtureFit,
+                            w: np.ndarray) -> np.ndarray | None:  # fmt: skip
+        """Covariance (3, 3) N^2 of the fused profile's resultant, or None without the MAP
+        mixture's resultant Jacobian.
+
+        The fused profile is ``(1 - w) f_h + w f_d`` point by point, so its resultant's error is
+        the MAP mixture's with the profile's part weighted by ``1 - w`` (the frames' turning
+        stays the mixture's: :func:`solvers.inverse.resultant_jacobian` with
+        ``profile_weight``), plus the learned profile's error weighted by ``w`` (its covariance
+        :meth:`prior_profile_cov`, through :func:`solvers.inverse.profile_resultant_jacobian`).
+        The two parts ``A``, ``B`` are combined as fully correlated errors, as the band's:
+        ``(A^1/2 + B^1/2)^2`` (for one component ``(sd_h + sd_d)^2``). The MAP mixture's own
+        covariance had covered the fused resultant's error far too rarely; added as
+        independent errors (``A + B``) the +-2 sigma ellipsoid covered it less often than this
+        one (validation, docs/hybrid.md, "The band").
+        """
+        if est.resultant_jacobian is None or est.covariance is None or est.loads is None:
+            return None
+        opts = self.inverse_options
+        G = est.resultant_jacobian - resultant_jacobian(
+            est.loads, ddca.s, fit.frames, opts, profile_weight=w
+        )
+        G_d = profile_resultant_jacobian(ddca.s, fit.frames, w)
+        root = _psd_sqrt(G @ est.covariance @ G.T) + _psd_sqrt(
+            G_d @ self.prior_profile_cov(ddca) @ G_d.T
+        )
+        return root @ root
 
     def fits_at_noise(self, est: ForceEstimate, y: np.ndarray) -> bool:
         """Whether ``est`` fits the markers ``y (K, 3)`` at their stated noise ``sigma``
@@ -424,6 +459,13 @@ def _conflict_limit(level: float, n_directions: int) -> float:
     from scipy.stats import chi2
 
     return float(chi2.isf(level / n_directions, 1))
+
+
+def _psd_sqrt(a: np.ndarray) -> np.ndarray:
+    """The symmetric square root of the symmetric part of ``a``, negative eigenvalues (rounding)
+    set to zero."""
+    ev, vecs = np.linalg.eigh(0.5 * (a + a.T))
+    return (vecs * np.sqrt(np.clip(ev, 0.0, None))) @ vecs.T
 
 
 def _posterior_better(a: ForceEstimate, b: ForceEstimate) -> bool:

@@ -206,3 +206,37 @@ def test_the_resultant_jacobian_includes_the_frames_turning() -> None:
     np.testing.assert_allclose(G, fd, rtol=0, atol=1e-3 * np.abs(fd).max())
     plain = resultant_jacobian(loads, grid, shape.frames(grid), opts)
     assert np.abs(plain - fd).max() > 0.02 * np.abs(fd).max()  # the frames' part matters
+
+
+def test_the_profile_resultant_jacobian_is_the_resultant_of_a_profile_change() -> None:
+    from ctcr_est.metrics import resultant_force
+    from ctcr_est.shape import body_to_world
+    from solvers.inverse import profile_resultant_jacobian
+
+    rng = np.random.default_rng(3)
+    q, _ = np.linalg.qr(rng.normal(size=(len(GRID), 3, 3)))  # any frames
+    delta = rng.normal(size=(len(GRID), 2))  # a body-frame profile change, N/m
+    weight = rng.uniform(size=(len(GRID), 2))
+    G = profile_resultant_jacobian(GRID, q, weight)
+    assert G.shape == (3, 2 * len(GRID))
+    expected = resultant_force(GRID, body_to_world(q, weight * delta))
+    np.testing.assert_allclose(G @ delta.reshape(-1), expected, rtol=1e-12, atol=1e-14)
+
+
+def test_a_profile_weight_scales_the_profile_part_of_the_resultant_jacobian() -> None:
+    from solvers.inverse import resultant_jacobian
+
+    loads = GaussianLoads((0.4, -0.2), (0.1, 0.3), (0.08, 0.17), (1000.0,) * 2)
+    frames = np.broadcast_to(np.eye(3), (len(GRID), 3, 3))
+    full = resultant_jacobian(loads, GRID, frames, OPTS)
+    ones = resultant_jacobian(loads, GRID, frames, OPTS, profile_weight=np.ones((len(GRID), 2)))
+    half = resultant_jacobian(
+        loads, GRID, frames, OPTS, profile_weight=np.full((len(GRID), 2), 0.5)
+    )
+    np.testing.assert_allclose(ones, full)
+    np.testing.assert_allclose(half, 0.5 * full)
+    # the x and y components weighted apart: each its own row
+    wy = np.column_stack([np.ones(len(GRID)), np.zeros(len(GRID))])
+    only_x = resultant_jacobian(loads, GRID, frames, OPTS, profile_weight=wy)
+    np.testing.assert_allclose(only_x[0], full[0])
+    np.testing.assert_allclose(only_x[1], 0.0, atol=1e-15)

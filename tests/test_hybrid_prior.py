@@ -158,6 +158,40 @@ def test_the_resultant_covariance_matches_the_spread_over_noise():
     assert 0.5 < ratio < 2.0, ratio
 
 
+def test_the_fused_resultant_gets_the_covariance_of_both_its_parts(shipped):
+    from ctcr_est.hybrid import _psd_sqrt
+    from solvers.inverse import profile_resultant_jacobian, resultant_jacobian
+
+    loads = ce.GaussianLoads((0.5,), (0.2,), (0.55 * S,), (1000.0,))
+    est = ce.Estimator(ROBOT, "hybrid", model=shipped.model, n_loads=1)
+    seen: dict = {}
+    fuse = est._refiner.fuse
+
+    def spy(ddca, map_est, fit):
+        seen.update(ddca=ddca, map=map_est, fit=fit)
+        return fuse(ddca, map_est, fit)
+
+    est._refiner.fuse = spy
+    r = est.estimate(_markers(loads), Q)
+    assert r.uncertainty == "fused" and r.prior == "kept"
+    m, ddca, fit = seen["map"], seen["ddca"], seen["fit"]
+    # the MAP mixture's Jacobian gives its own covariance
+    np.testing.assert_allclose(m.resultant_jacobian @ m.covariance @ m.resultant_jacobian.T,
+                               m.resultant_cov, rtol=1e-10, atol=1e-16)  # fmt: skip
+    var_d, var_h = ddca.f_body_std**2, m.f_body_std**2
+    w = var_h / (var_d + var_h)
+    opts = est._refiner.inverse_options
+    G = m.resultant_jacobian - resultant_jacobian(m.loads, ddca.s, fit.frames, opts,
+                                                  profile_weight=w)  # fmt: skip
+    G_d = profile_resultant_jacobian(ddca.s, fit.frames, w)
+    root = _psd_sqrt(G @ m.covariance @ G.T) + _psd_sqrt(
+        G_d @ est._refiner.prior_profile_cov(ddca) @ G_d.T
+    )
+    np.testing.assert_allclose(r.resultant_cov, root @ root, rtol=1e-10, atol=1e-16)
+    assert not np.allclose(r.resultant_cov, m.resultant_cov)
+    assert np.all(np.linalg.eigvalsh(r.resultant_cov) >= 0.0)
+
+
 def test_diagnostics_are_saved(shipped, tmp_path):
     import json
 
@@ -166,6 +200,7 @@ def test_diagnostics_are_saved(shipped, tmp_path):
     with np.load(r.save(tmp_path / "r.npz")) as z:
         info = json.loads(str(z["info_json"]))
         assert z["resultant_cov"].shape == (3, 3)
+        assert z["resultant_jacobian"].shape == (3, 3)  # one load: (ax, ay, mu)
     assert info["prior"] == r.prior and info["ipopt_status"] == r.ipopt_status
     assert info["prior_scale"] == r.prior_scale and info["marker_noise"] == r.marker_noise
 

@@ -29,7 +29,7 @@ from .uncertainty import (
     laplace_covariance,
     misfit_inflation,
     profile_band,
-    resultant_covariance,
+    resultant_jacobian,
 )
 
 __all__ = ["check_markers_suffice", "estimate_loads"]
@@ -386,7 +386,7 @@ def _make_estimate(prob: InverseProblem, robot: Robot, q: Configuration, best: I
     )
     R = shape.frames(s_grid)
     f_world = body_to_world(R, f_body)
-    cov = band = res_cov = None
+    cov = band = res_cov = res_jac = None
     if opts.covariance and best.success:
         try:
             cov_unsorted = laplace_covariance(prob, best)
@@ -398,7 +398,8 @@ def _make_estimate(prob: InverseProblem, robot: Robot, q: Configuration, best: I
             )
             band = profile_band(loads, cov, s_grid, opts)
             dphi = prob.frame_sensitivity(best.x, best.params)[..., perm]
-            res_cov = resultant_covariance(loads, cov, s_grid, R, opts, (shape.s, dphi))
+            res_jac = resultant_jacobian(loads, s_grid, R, opts, (shape.s, dphi))
+            res_cov = res_jac @ cov @ res_jac.T
         except (RuntimeError, ValueError, np.linalg.LinAlgError) as err:
             log.warning("inverse: Laplace covariance failed: %s", err)
     # the NLP's objective is rho = (sigma / SIGMA_REF)^2 times the true one
@@ -420,6 +421,7 @@ def _make_estimate(prob: InverseProblem, robot: Robot, q: Configuration, best: I
         ipopt_status=best.status,
         marker_noise=opts.marker_noise,
         resultant_cov=res_cov,
+        resultant_jacobian=res_jac,
         ipopt_success=bool(best.success),
         fits=bool(best.rms <= fit_tol_of(opts)),
         objective=chi2,

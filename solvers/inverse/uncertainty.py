@@ -30,6 +30,7 @@ __all__ = [
     "misfit_inflation",
     "misfit_rejects_noise",
     "profile_band",
+    "profile_resultant_jacobian",
     "resultant_covariance",
     "resultant_jacobian",
     "sampled_profile_band",
@@ -262,9 +263,12 @@ def resultant_covariance(loads: GaussianLoads, cov: np.ndarray, s: np.ndarray, f
 
 def resultant_jacobian(loads: GaussianLoads, s: np.ndarray, frames: np.ndarray,
                        opts: InverseOptions,
-                       turning: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:  # fmt: skip
+                       turning: tuple[np.ndarray, np.ndarray] | None = None,
+                       profile_weight: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
     """``G (3, P)``: the world-frame resultant's derivative with respect to the SI load
     parameters (``frames (n, 3, 3)`` of the estimate at the profile arc lengths ``s``).
+    ``profile_weight (n, 2)`` multiplies the profile's part point by point and component by
+    component (the share of the mixture's profile in a fused one), not the frames' part.
 
     The resultant ``F = int R(s) f(s) ds`` moves with the profile and with the frames: with
     ``turning = (s_points (m,), dphi (m, 3, P))`` (:meth:`InverseProblem.frame_sensitivity`:
@@ -276,6 +280,8 @@ def resultant_jacobian(loads: GaussianLoads, s: np.ndarray, frames: np.ndarray,
     from ctcr_est.metrics import resultant_force
 
     J = loads.profile_jacobian(s, opts.directions, with_c=opts.estimate_c)  # (n, 2, P)
+    if profile_weight is not None:
+        J = J * np.asarray(profile_weight, dtype=float)[:, :, None]
     dF = np.einsum("kij,kjp->pki", frames[:, :, :2], J)  # (P, n, 3): world profile per theta
     if turning is not None:
         s_pts, dphi = turning
@@ -286,6 +292,23 @@ def resultant_jacobian(loads: GaussianLoads, s: np.ndarray, frames: np.ndarray,
         turn = np.cross(np.moveaxis(d_grid, 1, 2), f_b[None, :, :])  # (P, n, 3) body frame
         dF = dF + np.einsum("kij,pkj->pki", frames, turn)
     return resultant_force(s, dF).T  # (3, P)
+
+
+def profile_resultant_jacobian(s: np.ndarray, frames: np.ndarray,
+                               weight: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
+    """``(3, 2 n)``: the world-frame resultant (N) of a body-frame profile change, per entry of
+    the flat profile ``[f_1(s_0), f_2(s_0), f_1(s_1), ...]`` (N/m) at the arc lengths ``s
+    (n,)`` with the frames ``(n, 3, 3)``, each entry scaled by ``weight (n, 2)``: ``G P G^T``
+    is the resultant's covariance of a profile error with covariance ``P``."""
+    from ctcr_est.metrics import resultant_force
+
+    n = len(s)
+    w = np.ones((n, 2)) if weight is None else np.asarray(weight, dtype=float)
+    dF = np.zeros((2 * n, n, 3))
+    k = np.arange(n)
+    for j in range(2):
+        dF[2 * k + j, k, :] = frames[:, :, j] * w[:, j, None]
+    return resultant_force(s, dF).T
 
 
 def marker_information(
