@@ -133,7 +133,7 @@ def sampled_profile_band(loads: GaussianLoads, cov: np.ndarray, s: np.ndarray,
     ``n = opts.band_samples`` load vectors are drawn from ``N(theta_hat, cov)`` restricted to
     the NLP's bounds (``|a| <= amplitude_max``, ``mu / S`` in ``mu_bounds``, ``c`` in
     ``c_bounds``, ``S = s[-1]``), by rejection (:func:`_truncated_draws`: the first ``n``
-    inside of ``4 n`` draws, else of ``64 n``). At every profile point the
+    inside of ``4 n`` draws, else of up to ``64 n``). At every profile point the
     deviations ``d = |f(theta_j) - f(theta_hat)|`` have a 68.3 % point ``q1`` and a 95.4 % point
     ``q2``; the band is ``sqrt(q1 q2 / 2)``, the sigma of the normal law that matches both in
     the log (for a normal posterior ``q1 = q2 / 2 = sigma``: the linearised band). Where the
