@@ -240,3 +240,42 @@ def test_a_profile_weight_scales_the_profile_part_of_the_resultant_jacobian() ->
     only_x = resultant_jacobian(loads, GRID, frames, OPTS, profile_weight=wy)
     np.testing.assert_allclose(only_x[0], full[0])
     np.testing.assert_allclose(only_x[1], 0.0, atol=1e-15)
+
+
+@pytest.mark.parametrize(
+    ("weight", "message"),
+    [
+        (np.ones((len(GRID) - 1, 2)), "shape"),
+        (np.full((len(GRID), 2), np.nan), "nan"),
+        (np.full((len(GRID), 2), 1e300), "1e+300"),
+        (np.full((len(GRID), 2), -0.5), "-0.5"),
+    ],
+)
+def test_a_bad_profile_weight_is_refused(weight: np.ndarray, message: str) -> None:
+    from ctcr_est.errors import CtcrError
+    from solvers.inverse import profile_resultant_jacobian, resultant_jacobian
+
+    loads = GaussianLoads((0.4,), (0.1,), (0.1,), (1000.0,))
+    frames = np.broadcast_to(np.eye(3), (len(GRID), 3, 3))
+    with pytest.raises(CtcrError, match=r"profile_weight.*" + message.replace("+", r"\+")):
+        resultant_jacobian(loads, GRID, frames, OPTS, profile_weight=weight)
+    with pytest.raises(CtcrError, match=r"profile_weight.*" + message.replace("+", r"\+")):
+        profile_resultant_jacobian(GRID, frames, weight)
+    with pytest.raises(CtcrError, match="frames"):
+        profile_resultant_jacobian(GRID, frames[:10])
+
+
+def test_truncated_draws_search_further_and_top_up_only_a_posterior_far_outside() -> None:
+    from solvers.inverse.uncertainty import _truncated_draws
+
+    loads = GaussianLoads((0.5, 0.4), (0.1, 0.0), (0.10, 0.115), (1000.0,) * 2)
+    theta, lo, hi = _theta_box(loads, GRID, OPTS)
+    corr = np.eye(6)
+    corr[0, 1] = corr[1, 0] = corr[2, 3] = corr[3, 2] = -0.99
+    for sd, n_expected in ((8.0, 256), (1e4, 32)):
+        scale = np.array([sd, sd, sd, sd, 0.01, 0.01])
+        ev, vecs = np.linalg.eigh(corr * np.outer(scale, scale))
+        kept = _truncated_draws(theta, vecs * np.sqrt(ev), lo, hi, 256)
+        # 6 % inside: 256 found among more draws; ~0 inside: 256 / 8 clipped onto the bounds
+        assert kept.shape == (n_expected, 6), (sd, kept.shape)
+        assert np.all((kept >= lo) & (kept <= hi))

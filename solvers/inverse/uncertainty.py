@@ -14,7 +14,7 @@ import numpy as np
 
 from ctcr_est._checks import check_markers
 from ctcr_est.configuration import Configuration
-from ctcr_est.errors import LoadError, MeasurementError
+from ctcr_est.errors import CtcrError, LoadError, MeasurementError
 from ctcr_est.loads import GaussianLoads
 from ctcr_est.robot import Robot
 
@@ -281,7 +281,7 @@ def resultant_jacobian(loads: GaussianLoads, s: np.ndarray, frames: np.ndarray,
 
     J = loads.profile_jacobian(s, opts.directions, with_c=opts.estimate_c)  # (n, 2, P)
     if profile_weight is not None:
-        J = J * np.asarray(profile_weight, dtype=float)[:, :, None]
+        J = J * _profile_weight(profile_weight, len(s))[:, :, None]
     dF = np.einsum("kij,kjp->pki", frames[:, :, :2], J)  # (P, n, 3): world profile per theta
     if turning is not None:
         s_pts, dphi = turning
@@ -303,12 +303,22 @@ def profile_resultant_jacobian(s: np.ndarray, frames: np.ndarray,
     from ctcr_est.metrics import resultant_force
 
     n = len(s)
-    w = np.ones((n, 2)) if weight is None else np.asarray(weight, dtype=float)
-    dF = np.zeros((2 * n, n, 3))
-    k = np.arange(n)
-    for j in range(2):
-        dF[2 * k + j, k, :] = frames[:, :, j] * w[:, j, None]
-    return resultant_force(s, dF).T
+    w = np.ones((n, 2)) if weight is None else _profile_weight(weight, n)
+    if np.shape(frames) != (n, 3, 3):
+        raise CtcrError(f"frames must have shape ({n}, 3, 3), got {np.shape(frames)}")
+    quad = resultant_force(s, np.eye(n)[:, :, None])[:, 0]  # the rule's weights (n,), m
+    return np.einsum("k,kij,kj->ikj", quad, frames[:, :, :2], w).reshape(3, 2 * n)
+
+
+def _profile_weight(weight: Any, n: int) -> np.ndarray:
+    """``weight`` as an ``(n, 2)`` float array of shares in [0, 1], or a CtcrError."""
+    w = np.asarray(weight, dtype=float)
+    if w.shape != (n, 2):
+        raise CtcrError(f"profile_weight must have shape ({n}, 2), got {w.shape}")
+    if not np.all((w >= 0.0) & (w <= 1.0)):  # NaN fails too
+        bad = w[~((w >= 0.0) & (w <= 1.0))][0]
+        raise CtcrError(f"profile_weight must be shares in [0, 1], got {float(bad)!r}")
+    return w
 
 
 def marker_information(
