@@ -127,6 +127,44 @@ class Record:
             self.statuses.append(r.status)
 
 
+COMPILE = {"mode": "wait"}
+"""``--compile`` of this run (set by ``main``)."""
+
+
+def add_compile(parser: argparse.ArgumentParser) -> None:
+    """``--compile`` (``solvers.compiled``'s mode) on ``parser``."""
+    parser.add_argument(
+        "--compile", choices=("wait", "background", "off"), default="wait",
+        help="the NLPs' derivatives compiled to C (solvers.compiled): wait (default: the "
+        "warm-ups wait for their NLPs' libraries, NLPs first met later compile in the "
+        "background, as for a user), background (the warm-ups do not wait either), off "
+        "(CasADi's virtual machine only)",
+    )  # fmt: skip
+
+
+def compile_for_warmup() -> None:
+    """Before a warm-up: the compile mode of ``--compile`` (``wait`` compiles its NLPs)."""
+    from solvers import compiled
+
+    compiled.configure(mode=COMPILE["mode"])
+
+
+def compiled_after_warmup(log: Any) -> None:
+    """After a warm-up: log how many NLPs run compiled (and how long their compiles took);
+    NLPs met later compile in the background (unless ``--compile off``)."""
+    from solvers import compiled
+    from solvers.inverse.nlp import PROBLEM_CACHE
+
+    probs = PROBLEM_CACHE.values()
+    stats = compiled.stats()
+    log(f"  compiled NLP derivatives ({compiled.compile_mode()}): "
+        f"{sum(p.compiled for p in probs)} of {len(probs)} NLPs; this process so far: "
+        f"{stats['compiled']} compiled ({stats['compile_s']:.0f} s), {stats['loaded']} from "
+        "the cache")  # fmt: skip
+    if COMPILE["mode"] == "wait":
+        compiled.configure(mode="background")
+
+
 def pct(values: list[float], q: float) -> float:
     a = np.asarray(values, dtype=float)
     a = a[np.isfinite(a)]
@@ -257,8 +295,10 @@ def run_n(
     markers = measured_markers(set_name, ds, n_peaks)
     # the warm-up builds the NLPs: the data's own markers (a ghost may be refused)
     y0, q0, s0 = ds.markers[0], ce.Configuration.from_vector(ds.q[0]), ds.s_markers[0]
+    compile_for_warmup()
     for e in (hybrid, ipopt, ddca_fit, hybrid_free):  # warm-up: builds the NLPs for this N
         e.estimate(y0, q0, s0)
+    compiled_after_warmup(log)
     q_other = ce.Configuration(alpha=tuple(a + 1e-3 for a in q0.alpha), beta=q0.beta)
     ddca_fast.estimate(y0, q_other, s0)  # warm-up at a q not in the data (keeps "new q" new)
     t_start = time.perf_counter()
@@ -587,7 +627,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", default=None, help="write the tables as markdown")
     add_marker_offset(parser)  # EstimatorOptions.marker_offset of hybrid and ipopt
     add_marker_gate(parser)  # EstimatorOptions.marker_gate of every estimator
+    add_compile(parser)
     args = parser.parse_args(argv)
+    COMPILE["mode"] = args.compile
     peaks = [int(v) for v in args.peaks.split(",")]
     sets = args.sets.split(",")
     unknown = [s for s in sets if s not in SETS]
@@ -610,7 +652,8 @@ def main(argv: list[str] | None = None) -> int:
         "'(N chosen)': N not given (hybrid: from the DDCA profile; ipopt: BIC over 1..3); "
         f"baseline on the first {args.baseline_n} samples per N of the d1 set; marker offset "
         f"marker_offset={args.marker_offset!r} (hybrid and ipopt); marker_gate="
-        f"{args.marker_gate!r} m (every estimator)",
+        f"{args.marker_gate!r} m (every estimator); NLP derivatives compiled: "
+        f"{args.compile!r}",
         "# DDCA accuracy with ddca_frames='fit' (world frames of the fitted mixture's forward "
         "solve); DDCA latency on the default ddca_frames='unloaded' path",
         "# profile err: mean over samples of |f - f_true| (world frame, N/m), mean and p95 over "

@@ -52,7 +52,15 @@ from typing import Any  # noqa: E402
 import numpy as np  # noqa: E402
 
 # the estimator-modes benchmark's summary helpers (this script's folder is on sys.path)
-from modes import fmt, mean, pct  # noqa: E402
+from modes import (  # noqa: E402
+    COMPILE,
+    add_compile,
+    compile_for_warmup,
+    compiled_after_warmup,
+    fmt,
+    mean,
+    pct,
+)
 
 import ctcr_est as ce  # noqa: E402
 from ctcr_est.cli_common import add_marker_offset  # noqa: E402
@@ -123,12 +131,14 @@ def run_n(N: int, ds: ce.Dataset, est: ce.Estimator, old: ce.Estimator | None,
                                         "full": [], "drop3": []}  # fmt: skip
     rng = np.random.default_rng(1000 + N)
     y0, q0 = ds.markers[0], ds.q[0]
+    compile_for_warmup()
     for name, e in (("hybrid", hybrid), ("ipopt", ipopt)):  # warm-up: builds the NLP for N
         if name in recs:
             try:
                 e.estimate(y0, q0)
             except ce.CtcrError as err:
                 log(f"  warm-up of {name} raised {err}")
+    compiled_after_warmup(log)
     t_start = time.perf_counter()
     for i in range(len(ds)):
         y, q = ds.markers[i], ce.Configuration.from_vector(ds.q[i])
@@ -350,7 +360,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--merge", nargs="+", default=None, help="join --json files, report")
     parser.add_argument("--out", default=None, help="write the markdown report")
     add_marker_offset(parser)  # EstimatorOptions.marker_offset of hybrid and ipopt
+    add_compile(parser)
     args = parser.parse_args(argv)
+    COMPILE["mode"] = args.compile
 
     def log(msg: str) -> None:
         print(msg, file=sys.stderr, flush=True)
@@ -366,7 +378,7 @@ def main(argv: list[str] | None = None) -> int:
         "BLAS/torch thread",
         "profile err: mean over the profile of |f - f_true| (world frame, N/m); resultant and "
         "centroid errors of the world-frame profile; hybrid and ipopt given the true N; "
-        f"marker_offset={args.marker_offset!r}",
+        f"marker_offset={args.marker_offset!r}; NLP derivatives compiled: {args.compile!r}",
     ]
     all_res: dict[int, dict[str, Any]] = {}
     if args.merge:

@@ -16,6 +16,10 @@ cache                                  entries    holds
                                                   robot (one CasADi function each, smaller)
 =====================================  =========  ============================================
 
+Beside these in-memory caches, the NLPs' derivative functions are compiled to C once and kept in
+a disk cache (:mod:`solvers.compiled`: ``~/.cache/ctcr-est/casadi``, ``$CTCR_EST_COMPILE`` and
+``$CTCR_EST_CACHE_DIR``), so that Ipopt evaluates them 4-6 times faster.
+
 This module holds the cache helper itself (it imports only the standard library, so
 ``import solvers.shooting`` stays light): every solver module may import it, and it imports none
 of them — a cache registers itself when it is made.
@@ -29,7 +33,8 @@ from collections import OrderedDict
 from collections.abc import Hashable
 from typing import Generic, TypeVar
 
-__all__ = ["LRUCache", "clear_caches", "baseline", "collocation", "inverse", "shooting"]
+__all__ = ["LRUCache", "clear_caches", "baseline", "collocation", "compiled", "inverse",
+           "shooting"]  # fmt: skip
 
 V = TypeVar("V")
 
@@ -81,6 +86,11 @@ class LRUCache(Generic[V]):
         """Forget every entry."""
         with self._lock:
             self._data.clear()
+
+    def values(self) -> list[V]:
+        """The entries, least recently used first (a snapshot; their use is not recorded)."""
+        with self._lock:
+            return list(self._data.values())
 
     def __len__(self) -> int:
         return len(self._data)

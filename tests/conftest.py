@@ -7,6 +7,9 @@ import os
 # The solves in this suite are small: multi-threaded BLAS (numpy's and CasADi's bundled
 # OpenBLAS) only adds contention on a loaded 2-core machine. Must be set before they load.
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+# Compiling the NLPs' derivatives (solvers.compiled) takes 5-30 s per NLP: the suite runs them
+# in CasADi's virtual machine (the same results), test_compiled.py compiles its own.
+os.environ.setdefault("CTCR_EST_COMPILE", "off")
 import random
 import shutil
 import sys
@@ -21,20 +24,39 @@ import pytest
 import ctcr_est as ce
 
 _HYPOTHESIS_HOME: str | None = None
+_COMPILE_CACHE: str | None = None
 
 
 def pytest_configure(config: pytest.Config) -> None:
-    """Keep hypothesis's storage (example database, constants cache) out of the working dir."""
-    global _HYPOTHESIS_HOME
+    """Keep hypothesis's storage (example database, constants cache) out of the working dir and
+    the compiled NLP libraries out of the user's cache."""
+    global _HYPOTHESIS_HOME, _COMPILE_CACHE
+    if "CTCR_EST_CACHE_DIR" not in os.environ:  # compiled libraries: not the user's cache
+        _COMPILE_CACHE = tempfile.mkdtemp(prefix="ctcr-est-compiled-")
+        os.environ["CTCR_EST_CACHE_DIR"] = _COMPILE_CACHE
     if "HYPOTHESIS_STORAGE_DIRECTORY" not in os.environ:
         _HYPOTHESIS_HOME = tempfile.mkdtemp(prefix="ctcr-est-hypothesis-")
         os.environ["HYPOTHESIS_STORAGE_DIRECTORY"] = _HYPOTHESIS_HOME
 
 
 def pytest_unconfigure(config: pytest.Config) -> None:
+    if _COMPILE_CACHE is not None:
+        os.environ.pop("CTCR_EST_CACHE_DIR", None)
+        shutil.rmtree(_COMPILE_CACHE, ignore_errors=True)
     if _HYPOTHESIS_HOME is not None:
         os.environ.pop("HYPOTHESIS_STORAGE_DIRECTORY", None)
         shutil.rmtree(_HYPOTHESIS_HOME, ignore_errors=True)
+
+
+@pytest.fixture(autouse=True)
+def _compile_settings() -> Iterator[None]:
+    """No test leaves a compile mode, cache directory or flags behind (a benchmark's ``main``
+    sets its ``--compile``); the suite's own cache is a temporary folder (pytest_configure)."""
+    from solvers import compiled
+
+    saved = dict(compiled._settings)
+    yield
+    compiled._settings.update(saved)
 
 
 @pytest.fixture(autouse=True)

@@ -9,7 +9,7 @@ def test_modes_benchmark_reports_efficiency_coverage_and_model_selection(tmp_pat
     modes = import_benchmark("modes")
     out = tmp_path / "modes.md"
     args = ["--n", "2", "--peaks", "1", "--sets", "offset", "--baseline-n", "0",
-            "--data", str(tmp_path / "data"), "--out", str(out)]  # fmt: skip
+            "--data", str(tmp_path / "data"), "--out", str(out), "--compile", "off"]  # fmt: skip
     assert modes.main(args) == 0
     text = capsys.readouterr().out
     assert "efficiency" in text and "+-1 sigma" in text and "F in 68/95 %" in text

@@ -26,6 +26,7 @@ SOLVER_EDGES = {
     ("solvers.collocation", "solvers.shooting"),  # the shooting solution as a last-resort guess
     ("solvers.baseline", "solvers.shooting"),  # the baseline fits shooting solves
     ("solvers.baseline", "solvers.inverse"),  # the same cold start and band: a fair comparison
+    ("solvers.inverse", "solvers.compiled"),  # the NLP's derivatives compiled and cached on disk
 }
 
 

@@ -24,6 +24,7 @@ from ctcr_est.errors import ConfigurationError
 from ctcr_est.loads import GaussianLoads
 from ctcr_est.robot import Robot
 from solvers import LRUCache
+from solvers.compiled import CompiledLibrary, compile_functions
 
 from ..collocation import (
     CollocationLayout,
@@ -437,6 +438,10 @@ def _variable_bounds(
     return lbx, ubx
 
 
+_DERIVATIVES = (("grad_f", "grad_f"), ("jac_g", "jac_g"), ("hess_lag", "hess_l"))
+"""(nlpsol option, ``nlp_<name>`` function) of the derivatives an Ipopt instance evaluates."""
+
+
 class InverseProblem:
     """One built NLP for a robot, segment topology, mesh, N and options; every marker layout.
 
@@ -471,6 +476,12 @@ class InverseProblem:
         self._nlp_opts, self._warm_nlp_opts = _ipopt_options(options, v.x, prm.p, f, g)
         self._solver: Any = None  # both Ipopt instances are built on first use
         self._warm_solver: Any = None
+        self._compiled: CompiledLibrary | None = None
+        self._compile_requested = False
+        self.compiled = False
+        """True once the Ipopt instances evaluate the NLP's derivatives compiled
+        (:mod:`solvers.compiled`; until then, and without a C compiler, CasADi's virtual
+        machine evaluates them, to the same iterates)."""
         self._stage_fn = ca.Function("stage_positions", [v.x, prm.p], [stage])
         self._laplace_fn = _laplace_function(g, v, prm, stage, theta_si)
         self._last_sens: tuple[tuple[bytes, bytes], tuple[np.ndarray, ...]] | None = None
@@ -604,26 +615,66 @@ class InverseProblem:
     @property
     def solver(self) -> Any:
         """The Ipopt instance for cold starts (adaptive barrier), built once on first use."""
+        self._switch_to_compiled()
         if self._solver is None:
             self._solver = self._nlpsol("ctcr_inverse", self._nlp_opts, self._warm_solver)
         return self._solver
 
     def warm_solver(self) -> Any:
         """The Ipopt instance for warm starts (monotone barrier from mu = 1e-4), built once."""
+        self._switch_to_compiled()
         if self._warm_solver is None:
             self._warm_solver = self._nlpsol("ctcr_inverse_warm", self._warm_nlp_opts,
                                              self._solver)  # fmt: skip
         return self._warm_solver
 
-    def _nlpsol(self, name: str, opts: dict[str, Any], other: Any) -> Any:
-        """An Ipopt instance of this NLP; given the ``other`` one, with its derivative functions
-        (CasADi derives them once: 0.02 s instead of 0.2 s for the second instance)."""
-        t0 = time.perf_counter()
+    def _switch_to_compiled(self) -> None:
+        """Once the compiled derivatives are there, forget the Ipopt instances built without
+        them (rebuilt on their next use with the compiled ones: 0.02 s each)."""
+        if not self.compiled and self._compiled is not None and self._compiled.ready():
+            self.compiled = True
+            self._solver = self._warm_solver = None
+            log.debug("inverse: N = %d NLP now uses its compiled derivatives", self.n)
+
+    def _derivatives(self, other: Any) -> dict[str, Any]:
+        """nlpsol options giving the derivative functions: the compiled ones once in use, else
+        those of the ``other`` Ipopt instance (CasADi derives them once: 0.02 s instead of 0.2 s
+        for the second instance), else none (nlpsol derives them)."""
+        if self.compiled and self._compiled is not None:
+            fns = self._compiled.functions()
+            if fns is not None:
+                return {key: fns[f"nlp_{fn}"] for key, fn in _DERIVATIVES}
         if other is not None:
-            opts = dict(opts, **{key: other.get_function(f"nlp_{fn}") for key, fn in
-                                 (("grad_f", "grad_f"), ("jac_g", "jac_g"),
-                                  ("hess_lag", "hess_l"))})  # fmt: skip
-        solver = ca.nlpsol(name, "ipopt", self._nlp, opts)
+            return {key: other.get_function(f"nlp_{fn}") for key, fn in _DERIVATIVES}
+        return {}
+
+    def _identity(self) -> str:
+        """What determines the NLP's derivative functions, for the compiled library's name
+        (:func:`solvers.compiled.compile_functions`): the serialised objective and constraints
+        (CasADi derives the rest from them, the same way for a given CasADi version) and a
+        Hessian given to nlpsol (Gauss-Newton). About 10 ms, where generating the C source to
+        name it would take 0.3 s."""
+        nlp = self._nlp
+        fg = ca.Function("nlp", [nlp["x"], nlp["p"]], [nlp["f"], nlp["g"]])
+        given = self._nlp_opts.get("hess_lag")
+        return fg.serialize() + ("" if given is None else "\0hess_lag\0" + given.serialize())
+
+    def _nlpsol(self, name: str, opts: dict[str, Any], other: Any) -> Any:
+        """An Ipopt instance of this NLP (see :meth:`_derivatives`). The first one built asks
+        :mod:`solvers.compiled` for its derivatives compiled (ready at once from the disk cache,
+        else compiled in the background per the compile mode)."""
+        t0 = time.perf_counter()
+        solver = ca.nlpsol(name, "ipopt", self._nlp, dict(opts, **self._derivatives(other)))
+        if not self._compile_requested:
+            self._compile_requested = True
+            self._compiled = compile_functions(
+                [solver.get_function(f"nlp_{fn}") for _, fn in _DERIVATIVES],
+                f"ctcr_inverse_n{self.n}",
+                identity=self._identity(),
+            )
+            if self._compiled is not None and self._compiled.ready():
+                self.compiled = True
+                solver = ca.nlpsol(name, "ipopt", self._nlp, dict(opts, **self._derivatives(None)))
         self.build_s += time.perf_counter() - t0
         return solver
 

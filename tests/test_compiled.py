@@ -1,0 +1,177 @@
+"""Compiled CasADi functions (solvers.compiled): the disk cache, the modes, the fall-backs, and
+the inverse problem's Ipopt on compiled derivatives giving the uncompiled solution."""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections.abc import Iterator
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+import pytest
+
+import ctcr_est as ce
+import solvers
+from ctcr_est.errors import ConfigurationError
+from solvers import compiled
+
+pytestmark = pytest.mark.skipif(compiled.compiler() is None, reason="no C compiler")
+
+
+@pytest.fixture()
+def cache(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[Path]:
+    """A private cache directory, the quick ``-O0`` and a clean state of the module."""
+    saved = dict(compiled._settings)
+    monkeypatch.setattr(compiled, "_failed", set())
+    compiled.configure(mode="wait", cache_dir=tmp_path / "cache", flags="-O0")
+    yield tmp_path / "cache"
+    compiled._settings.update(saved)
+
+
+def _functions(scale: float = 2.0) -> list[ca.Function]:
+    x = ca.SX.sym("x", 3)
+    p = ca.SX.sym("p")
+    f = ca.Function("f_test", [x, p], [scale * ca.sin(x) * p + ca.sumsqr(x)])
+    g = ca.Function("g_test", [x], [ca.jacobian(ca.exp(x) * x[0], x)])
+    return [f, g]
+
+
+def _equal_outputs(a: ca.Function, b: ca.Function) -> None:
+    args = [np.linspace(0.1, 0.7, a.size1_in(i)) for i in range(a.n_in())]
+    outs_a, outs_b = a.call([ca.DM(v) for v in args]), b.call([ca.DM(v) for v in args])
+    assert len(outs_a) == len(outs_b) == a.n_out()
+    for u, v in zip(outs_a, outs_b):
+        np.testing.assert_array_equal(u.full(), v.full())
+
+
+def test_compiled_functions_equal_the_virtual_machine_and_come_back_from_the_cache(cache):
+    fns = _functions()
+    lib = compiled.compile_functions(fns, "unit")
+    assert lib is not None and lib.ready() and not lib.from_cache and lib.compile_s > 0
+    out = lib.functions()
+    assert out is not None and set(out) == {"f_test", "g_test"}
+    assert all(out[f.name()].class_name() == "External" for f in fns)
+    for f in fns:
+        _equal_outputs(f, out[f.name()])
+    libs = sorted(cache.glob("unit-*.so"))
+    assert len(libs) == 1 and not list(cache.glob(".*.tmp"))
+    assert libs[0].with_suffix(".sha256").read_text() == compiled._digest(libs[0])
+    again = compiled.compile_functions(_functions(), "unit")
+    assert again is not None and again.from_cache and again.ready() and again.compile_s == 0
+    other = compiled.compile_functions(_functions(scale=3.0), "unit")  # another source: its own
+    assert other is not None and not other.from_cache
+    assert len(list(cache.glob("unit-*.so"))) == 2
+
+
+def test_a_truncated_library_in_the_cache_is_compiled_again(cache, tmp_path):
+    lib = compiled.compile_functions(_functions(), "unit")
+    assert lib is not None and lib.ready()
+    # the same library name in another cache, cut short, beside the whole library's digest
+    # (loading it could crash the process: its digest keeps it from being loaded)
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / lib.path.name).write_bytes(lib.path.read_bytes()[:1000])
+    digest = lib.path.with_suffix(".sha256")
+    (other / digest.name).write_text(digest.read_text())
+    compiled.configure(cache_dir=other)
+    again = compiled.compile_functions(_functions(), "unit")
+    assert again is not None and not again.from_cache and again.ready() and again.compile_s > 0
+    assert again.path == other / lib.path.name and compiled._intact(again.path)
+    _equal_outputs(_functions()[0], again.functions()["f_test"])
+
+
+def test_a_library_that_does_not_load_is_reported_and_compiled_again(cache, caplog):
+    lib = compiled.compile_functions(_functions(), "unit")
+    assert lib is not None and lib.ready()
+    compiled.configure(cache_dir=cache / "other")
+    path = cache / "other" / lib.path.name
+    path.parent.mkdir()
+    path.write_bytes(b"not a shared library")  # with its own digest: passes the digest check
+    path.with_suffix(".sha256").write_text(compiled._digest(path))
+    with caplog.at_level(logging.WARNING, logger="solvers.compiled"):
+        again = compiled.compile_functions(_functions(), "unit")
+    assert "could not be loaded" in caplog.text
+    assert again is not None and again.ready() and again.compile_s > 0
+    _equal_outputs(_functions()[1], again.functions()["g_test"])
+
+
+def test_background_mode_compiles_while_the_caller_goes_on(cache):
+    compiled.configure(mode="background")
+    lib = compiled.compile_functions(_functions(), "unit")
+    assert lib is not None
+    assert compiled.wait_pending(timeout=120) == 0
+    assert lib.ready() and not lib.failed
+
+
+def test_without_a_compiler_or_with_compiling_off_nothing_is_compiled(cache, monkeypatch):
+    monkeypatch.setenv("CC", "/nonexistent/cc")
+    assert compiled.compiler() is None and compiled.compile_mode() == "off"
+    assert compiled.compile_functions(_functions(), "unit") is None
+    monkeypatch.delenv("CC")
+    compiled.configure(mode="off")
+    assert compiled.compile_functions(_functions(), "unit") is None
+    assert not cache.exists()
+
+
+def test_a_failing_compiler_is_reported_once_and_not_tried_again(cache, monkeypatch, caplog,
+                                                                 tmp_path):  # fmt: skip
+    bad = tmp_path / "badcc"
+    bad.write_text("#!/bin/sh\necho 'bad-cc: cannot compile' >&2\nexit 1\n")
+    bad.chmod(0o755)
+    monkeypatch.setenv("CC", str(bad))
+    with caplog.at_level(logging.WARNING, logger="solvers.compiled"):
+        lib = compiled.compile_functions(_functions(), "unit")
+    assert lib is not None and lib.failed and lib.functions() is None
+    assert "bad-cc: cannot compile" in caplog.text
+    assert compiled.compile_functions(_functions(), "unit") is None
+    assert not list(cache.glob("*.so")) and not list(cache.glob(".*.tmp"))
+
+
+def test_bad_settings_are_refused_by_name(monkeypatch, caplog):
+    with pytest.raises(ConfigurationError, match="compile mode.*'fast'"):
+        compiled.configure(mode="fast")
+    monkeypatch.setattr(compiled, "_settings", dict(compiled._settings, mode=None))
+    monkeypatch.setenv("CTCR_EST_COMPILE", "sometimes")
+    with caplog.at_level(logging.WARNING, logger="solvers.compiled"):
+        assert compiled.compile_mode() == "off"
+    assert "CTCR_EST_COMPILE='sometimes'" in caplog.text
+
+
+def test_the_inverse_problem_on_compiled_derivatives_gives_the_same_solution(cache):
+    """The same single-load fit with the NLP's derivatives in the virtual machine and compiled:
+    the same iterates (the generated code does the same operations), so the same estimate."""
+    from solvers.inverse import InverseOptions, estimate_loads, get_problem
+
+    robot = ce.load_robot("paper_2tube")
+    q, loads, _ = ce.load_scenario("scenario2").replace(n_peaks=1).sample(robot, 101)
+    s_m = robot.length(q) * np.arange(1, 13) / 12
+    y = ce.solve_shape(robot, q, loads, method="shooting").position(s_m)
+    y = y + np.random.default_rng(0).normal(0.0, 1e-4, y.shape)
+    opts = InverseOptions(marker_offset="none")
+    results = {}
+    for mode in ("off", "wait"):
+        solvers.clear_caches()
+        compiled.configure(mode=mode)
+        results[mode] = estimate_loads(robot, q, y, 1, options=opts)
+        prob = get_problem(robot, q, 1, s_m, opts)[0]
+        assert prob.compiled == (mode == "wait")
+    solvers.clear_caches()  # built again: named by the NLP itself, found in the cache
+    before = compiled.stats()
+    again = estimate_loads(robot, q, y, 1, options=opts)
+    assert get_problem(robot, q, 1, s_m, opts)[0].compiled
+    after = compiled.stats()
+    assert after["loaded"] == before["loaded"] + 1 and after["compiled"] == before["compiled"]
+    np.testing.assert_array_equal(again.f_body, results["wait"].f_body)
+    solvers.clear_caches()
+    a, b = results["off"], results["wait"]
+    assert a.converged and b.converged
+    np.testing.assert_allclose(b.f_body, a.f_body, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(b.resultant, a.resultant, rtol=0, atol=1e-12)
+    assert len(list(cache.glob("ctcr_inverse_n1-*.so"))) == 1
+
+
+def test_the_suite_runs_uncompiled_unless_told():
+    # conftest sets the mode off for speed; this file's tests switch it on themselves
+    assert os.environ.get("CTCR_EST_COMPILE") == "off" or compiled._settings["mode"] is not None
