@@ -23,6 +23,7 @@ import numpy as np
 
 from solvers.inverse import (
     InverseOptions,
+    budget_clock,
     estimate_loads,
     fit_tol_of,
     marker_linearisation,
@@ -293,7 +294,8 @@ class HybridRefiner:
         overruled: the learned prior at its default weight decides.
         """
         o, opts = self.options, self.inverse_options
-        deadline = start + o.max_time_s
+        # the budget's clock does not count one-time compiles (solvers.inverse.budget_clock)
+        deadline = budget_clock() - (time.perf_counter() - start) + o.max_time_s
         weight = self.prior_weight(fit, cov1, y, q, s)
         prior = None if weight.cov is None else (mean, weight.cov)
         if weight.tau > 1.0:  # markers the model cannot explain count for less (a wider band)
@@ -305,7 +307,7 @@ class HybridRefiner:
             if p is None and prior is not None and guess is not None:  # one more Gaussian
                 m2, c2 = self.prior(guess, ddca.s, opts.directions, self.prior_profile_cov(ddca))
                 p = (m2, weight.scale * c2)
-            if time.perf_counter() > deadline:
+            if budget_clock() > deadline:
                 last = attempts.best.status if attempts.best is not None else "none"
                 raise SolverError(
                     f"the hybrid gave up after its {o.max_time_s:g} s budget (EstimatorOptions."

@@ -52,7 +52,7 @@ import casadi as ca
 from ctcr_est.errors import ConfigurationError
 
 __all__ = ["COMPILE_MODES", "CompiledLibrary", "cache_dir", "compile_functions", "compile_mode",
-           "compiler", "configure", "stats", "wait_pending"]  # fmt: skip
+           "compiler", "configure", "stats", "wait_pending", "waited_seconds"]  # fmt: skip
 
 log = logging.getLogger(__name__)
 
@@ -70,7 +70,7 @@ _queue: queue.Queue[CompiledLibrary] = queue.Queue()
 _worker: threading.Thread | None = None
 _running: dict[int, tuple[subprocess.Popen[bytes], Path, str]] = {}
 _exiting = threading.Event()
-_stats = {"compiled": 0, "compile_s": 0.0, "loaded": 0, "failed": 0}
+_stats = {"compiled": 0, "compile_s": 0.0, "loaded": 0, "failed": 0, "waited_s": 0.0}
 
 
 def configure(mode: str | None = None, cache_dir: str | os.PathLike[str] | None = None,
@@ -241,7 +241,10 @@ def compile_functions(functions: Sequence[Any], label: str,
     with _lock:
         _pending.append(lib)
     if mode == "wait":
+        t0 = time.perf_counter()
         _build(lib)
+        with _lock:
+            _stats["waited_s"] += time.perf_counter() - t0
     else:
         _start_worker()
         _queue.put(lib)
@@ -258,9 +261,18 @@ def _generate(functions: Sequence[Any], label: str) -> str:
 
 def stats() -> dict[str, float]:
     """What this process did: libraries ``compiled`` (and the ``compile_s`` seconds spent),
-    ``loaded`` from the cache, ``failed``."""
+    ``loaded`` from the cache, ``failed``, and ``waited_s``: seconds callers were blocked by
+    ``"wait"`` compiles (see :func:`waited_seconds`)."""
     with _lock:
         return dict(_stats)
+
+
+def waited_seconds() -> float:
+    """Seconds the callers of :func:`compile_functions` spent blocked by ``"wait"`` compiles
+    in this process: time budgets (``InverseOptions.max_time_s``) do not count them, as a
+    one-time compile is not the estimate's solving time."""
+    with _lock:
+        return float(_stats["waited_s"])
 
 
 def wait_pending(timeout: float | None = None) -> int:

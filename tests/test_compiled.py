@@ -97,6 +97,21 @@ def test_a_library_that_does_not_load_is_reported_and_compiled_again(cache, capl
     _equal_outputs(_functions()[1], again.functions()["g_test"])
 
 
+def test_time_budgets_do_not_count_a_wait_for_a_compile(cache):
+    """A "wait" compile (seconds) must not spend an estimate's max_time_s: the budget's clock
+    stands still while the caller waits."""
+    import time
+
+    from solvers.inverse import budget_clock
+
+    b0, t0 = budget_clock(), time.perf_counter()
+    lib = compiled.compile_functions(_functions(scale=5.0), "unit")
+    wall = time.perf_counter() - t0
+    assert lib is not None and lib.ready() and lib.compile_s > 0.05
+    assert budget_clock() - b0 < wall - 0.9 * lib.compile_s
+    assert compiled.stats()["waited_s"] >= lib.compile_s
+
+
 def test_background_mode_compiles_while_the_caller_goes_on(cache):
     compiled.configure(mode="background")
     lib = compiled.compile_functions(_functions(), "unit")

@@ -60,7 +60,7 @@ from .response import (
     linear_response_guess,
     unloaded_response,
 )
-from .solve import check_markers_suffice, estimate_loads
+from .solve import budget_clock, check_markers_suffice, estimate_loads
 from .uncertainty import (
     laplace_covariance,
     linear_profile_band,
@@ -85,6 +85,7 @@ __all__ = [
     "RESPONSE_CACHE_SIZE",
     "MARKER_OFFSET",
     "SIGMA_REF",
+    "budget_clock",
     "check_markers_suffice",
     "estimate_loads",
     "fit_tol_of",

@@ -84,7 +84,9 @@ class InverseOptions:
     max_time_s : float
         Wall-time budget (s) of one :func:`estimate_loads` call (every start and, with N free,
         every N) and Ipopt's ``max_wall_time`` of each solve. Spent, the call raises
-        :class:`SolverError` (status ``"time_budget"``) saying what was tried.
+        :class:`SolverError` (status ``"time_budget"``) saying what was tried. Waiting for the
+        one-time compile of an NLP's derivatives (``solvers.compiled``, ``"wait"`` mode) does
+        not count (``solvers.inverse.budget_clock``).
     covariance : bool
         Compute the Laplace covariance and the profile band.
     band : {"sampled", "linear"}

@@ -20,6 +20,7 @@ from ctcr_est.estimate import ForceEstimate
 from ctcr_est.loads import GaussianLoads
 from ctcr_est.robot import Robot
 from ctcr_est.shape import body_to_world
+from solvers.compiled import waited_seconds
 
 from ..collocation import CollocationSolution
 from .nlp import InverseProblem, IpoptResult, MarkerLayout, get_problem
@@ -32,7 +33,7 @@ from .uncertainty import (
     resultant_jacobian,
 )
 
-__all__ = ["check_markers_suffice", "estimate_loads"]
+__all__ = ["budget_clock", "check_markers_suffice", "estimate_loads"]
 
 log = logging.getLogger(__name__)
 
@@ -94,7 +95,7 @@ def estimate_loads(
     """
     opts = options or InverseOptions()
     start = time.perf_counter()
-    deadline = start + opts.max_time_s if _deadline is None else _deadline
+    deadline = budget_clock() + opts.max_time_s if _deadline is None else _deadline
     robot.check_configuration(q)
     S = robot.length(q)
     y, s = check_markers(markers, s_markers, S)
@@ -156,6 +157,14 @@ def _estimate_best_n(robot: Robot, q: Configuration, markers: Any, s_markers: An
     bic, n, best = min(candidates, key=lambda t: t[0])
     best.extra["bic"] = {c[1]: c[0] for c in candidates}
     return _replace_elapsed(best, time.perf_counter() - start)
+
+
+def budget_clock() -> float:
+    """The clock of the time budgets (``InverseOptions.max_time_s``, s): ``time.perf_counter()``
+    less the seconds spent waiting for a compile of an NLP's derivatives
+    (:func:`solvers.compiled.waited_seconds`, ``"wait"`` mode), which happens once per NLP and
+    is not solving. A deadline is ``budget_clock() + max_time_s``."""
+    return time.perf_counter() - waited_seconds()
 
 
 def _select_offset(robot: Robot, q: Configuration, markers: Any, n_loads: int, s_markers: Any,
@@ -284,7 +293,7 @@ def _run_starts(prob: InverseProblem, robot: Robot, q: Configuration,
     tried = 0
     for attempt in range(2):
         for g, w in starts:
-            if time.perf_counter() > deadline:
+            if budget_clock() > deadline:
                 fit = "none fitted" if best is None else f"best RMS residual {best.rms:.3g} m"
                 raise SolverError(
                     f"Ipopt gave up after its {opts.max_time_s:g} s budget (InverseOptions."
