@@ -15,7 +15,8 @@ kept:
   else ``~/.cache/ctcr-est/casadi``. Written atomically (compiled to a temporary name, then
   renamed), with the SHA-256 of its bytes next to it: a library is loaded only when that digest
   matches (loading a damaged one could crash the process), else deleted and compiled again.
-  Compiles of one library by several processes are serialised by a lock file.
+  Compiles of one library by several processes are serialised by a lock file. Beyond
+  ``$CTCR_EST_CACHE_MAX_MB`` (default 500 MB) the least recently used libraries are deleted.
 - **The mode** (:func:`configure`, or ``$CTCR_EST_COMPILE``): ``"background"`` (default) compiles
   in one background thread while the caller goes on with the virtual machine and switches to the
   compiled functions once they are there; ``"wait"`` compiles before returning (benchmarks,
@@ -61,6 +62,11 @@ COMPILE_MODES = ("background", "wait", "off")
 
 COMPILE_TIMEOUT_S = 900.0
 """A compile running longer than this is stopped and counted as failed."""
+
+CACHE_MAX_MB = 500.0
+"""Default size limit of the cache (``$CTCR_EST_CACHE_MAX_MB``): beyond it, after a compile,
+the libraries used least recently are deleted (about 1-3 MB each: one per robot, tube topology,
+N and marker-offset choice)."""
 
 _settings: dict[str, Any] = {"mode": None, "cache_dir": None, "flags": None}
 _lock = threading.Lock()
@@ -190,6 +196,10 @@ class CompiledLibrary:
             return None
         self._loaded = loaded
         self._reference = ()
+        try:  # its use, for the cache's least-recently-used pruning
+            os.utime(self.path)
+        except OSError:
+            pass
         return loaded
 
     def _finish(self, ok: bool) -> None:
@@ -321,6 +331,7 @@ def _build(lib: CompiledLibrary) -> None:
                 t0 = time.perf_counter()
                 _run_compiler(lib, path)
                 lib.compile_s = time.perf_counter() - t0
+                _prune(path.parent, keep=path)
                 with _lock:
                     _stats["compiled"] += 1
                     _stats["compile_s"] += lib.compile_s
@@ -391,6 +402,32 @@ def _intact(path: Path) -> bool:
         return _digest_path(path).read_text().strip() == _digest(path)
     except OSError:
         return False
+
+
+def _prune(folder: Path, keep: Path) -> None:
+    """Delete the least recently used libraries (and their digests and lock files) until the
+    cache holds at most ``$CTCR_EST_CACHE_MAX_MB`` (default :data:`CACHE_MAX_MB`); never
+    ``keep``. A library another process has loaded stays loaded (Linux keeps a deleted file's
+    pages until it is unmapped); that process compiles it again only if it builds the NLP anew.
+    """
+    try:
+        limit = float(os.environ.get("CTCR_EST_CACHE_MAX_MB", CACHE_MAX_MB)) * 2**20
+    except ValueError:
+        limit = CACHE_MAX_MB * 2**20
+    try:
+        libs = [(p.stat().st_mtime, p.stat().st_size, p) for p in folder.glob("*.so")]
+    except OSError:
+        return
+    total = sum(size for _, size, _ in libs)
+    for _, size, lib_path in sorted(libs, key=lambda t: t[0]):
+        if total <= limit:
+            break
+        if lib_path == keep:
+            continue
+        for p in (lib_path, _digest_path(lib_path), lib_path.with_suffix(".lock")):
+            _remove(p)
+        total -= size
+        log.debug("compiled-library cache over %.0f MB: removed %s", limit / 2**20, lib_path)
 
 
 def _lock_file(handle: Any) -> None:

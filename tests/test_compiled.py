@@ -112,6 +112,19 @@ def test_time_budgets_do_not_count_a_wait_for_a_compile(cache):
     assert compiled.stats()["waited_s"] >= lib.compile_s
 
 
+def test_the_cache_keeps_under_its_size_limit_dropping_the_least_recently_used(cache, monkeypatch):
+    libs = [compiled.compile_functions(_functions(scale=k), "unit") for k in (11.0, 12.0)]
+    assert all(lib is not None and lib.ready() for lib in libs)
+    old, recent = libs[0].path, libs[1].path
+    os.utime(old, (1e9, 1e9))  # used long ago
+    size = max(old.stat().st_size, recent.stat().st_size)
+    monkeypatch.setenv("CTCR_EST_CACHE_MAX_MB", str(2.5 * size / 2**20))
+    new = compiled.compile_functions(_functions(scale=13.0), "unit")
+    assert new is not None and new.ready()
+    assert not old.exists() and not old.with_suffix(".sha256").exists()
+    assert recent.exists() and new.path.exists()
+
+
 def test_background_mode_compiles_while_the_caller_goes_on(cache):
     compiled.configure(mode="background")
     lib = compiled.compile_functions(_functions(), "unit")
