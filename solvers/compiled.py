@@ -4,15 +4,16 @@ system's C compiler, kept in a disk cache and loaded back as CasADi externals.
 CasADi evaluates an ``SX`` function in its virtual machine. Compiled, the same function runs
 4-6 times faster: the Ipopt NLP's exact Hessian of the Lagrangian (about 94 000 operations for
 N = 2) takes 0.6 ms in the virtual machine and 0.1 ms compiled, and the warm-started inverse
-solve as a whole 9.0 -> 6.3 ms with bit-identical iterates (docs/benchmarks.md, "Compiled NLP
-derivatives"). Compiling is slow (5-30 s per NLP with ``-O1``), so it is done once per NLP and
+solve as a whole 9.0 -> 6.3 ms with bit-identical iterates (docs/benchmarks.md, "Design notes:
+solvers"). Compiling is slow (5-30 s per NLP with ``-O1``), so it is done once per NLP and
 kept:
 
 - **The cache**: one shared library per set of functions, named by the SHA-256 of what
   determines them (the caller's ``identity``, e.g. the serialised NLP its derivatives come from,
   else their generated C source), the compiler, its flags and the CasADi version (so a changed
-  model or CasADi never loads a stale library); in ``$CTCR_EST_CACHE_DIR``, else ``$XDG_CACHE_HOME/ctcr-est/casadi``,
-  else ``~/.cache/ctcr-est/casadi``. Written atomically (compiled to a temporary name, then
+  model or CasADi never loads a stale library); in ``$CTCR_EST_CACHE_DIR``, else
+  ``$XDG_CACHE_HOME/ctcr-est/casadi``, else ``~/.cache/ctcr-est/casadi`` (a folder that cannot
+  be written turns compiling off, with one warning). Written atomically (compiled to a temporary name, then
   renamed), with the SHA-256 of its bytes next to it: a library is loaded only when that digest
   matches (loading a damaged one could crash the process), else deleted and compiled again.
   Compiles of one library by several processes are serialised by a lock file. Beyond
@@ -76,6 +77,8 @@ _queue: queue.Queue[CompiledLibrary] = queue.Queue()
 _worker: threading.Thread | None = None
 _running: dict[int, tuple[subprocess.Popen[bytes], Path, str]] = {}
 _exiting = threading.Event()
+_unusable: set[str] = set()  # cache folders that could not be written
+_warned_mode: set[str] = set()
 _stats = {"compiled": 0, "compile_s": 0.0, "loaded": 0, "failed": 0, "waited_s": 0.0}
 
 
@@ -100,7 +103,12 @@ def compile_mode() -> str:
     ``"background"``; ``"off"`` when no C compiler is found."""
     mode = _settings["mode"] or os.environ.get("CTCR_EST_COMPILE", "background")
     if mode not in COMPILE_MODES:
-        log.warning("CTCR_EST_COMPILE=%r is not one of %s: compiling is off", mode, COMPILE_MODES)
+        if mode not in _warned_mode:
+            _warned_mode.add(mode)
+            log.warning("CTCR_EST_COMPILE=%r is not one of %s: compiling is off", mode,
+                        COMPILE_MODES)  # fmt: skip
+        return "off"
+    if str(cache_dir()) in _unusable:
         return "off"
     return "off" if compiler() is None else mode
 
@@ -325,7 +333,19 @@ def _build(lib: CompiledLibrary) -> None:
     path = lib.path
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        with open(path.with_suffix(".lock"), "a+") as lock_file:
+        lock_file = open(path.with_suffix(".lock"), "a+")  # closed by the with below
+    except OSError as err:  # no usable cache folder: say so once, compile nothing more
+        with _lock:
+            _stats["failed"] += 1
+            first = str(path.parent) not in _unusable
+            _unusable.add(str(path.parent))
+        if first:
+            log.warning("compiled-library cache %s is not writable (%s): the NLPs run "
+                        "uncompiled (set $CTCR_EST_CACHE_DIR)", path.parent, err)  # fmt: skip
+        lib._finish(False)
+        return
+    try:
+        with lock_file:
             _lock_file(lock_file)
             if not _intact(path):
                 t0 = time.perf_counter()

@@ -157,14 +157,33 @@ def test_a_failing_compiler_is_reported_once_and_not_tried_again(cache, monkeypa
     assert not list(cache.glob("*.so")) and not list(cache.glob(".*.tmp"))
 
 
+def test_a_cache_folder_that_cannot_be_written_turns_compiling_off_with_one_warning(
+    cache, tmp_path, caplog, monkeypatch
+):
+    monkeypatch.setattr(compiled, "_unusable", set())
+    blocked = tmp_path / "a_file"
+    blocked.write_text("not a folder")
+    compiled.configure(cache_dir=blocked / "cache")
+    with caplog.at_level(logging.WARNING, logger="solvers.compiled"):
+        lib = compiled.compile_functions(_functions(), "unit")
+        assert lib is not None and lib.failed and lib.functions() is None
+        assert compiled.compile_mode() == "off"
+        assert compiled.compile_functions(_functions(scale=7.0), "unit") is None
+    assert caplog.text.count("is not writable") == 1
+    compiled.configure(cache_dir=cache)  # another folder: compiling again
+    assert compiled.compile_mode() == "wait"
+
+
 def test_bad_settings_are_refused_by_name(monkeypatch, caplog):
     with pytest.raises(ConfigurationError, match="compile mode.*'fast'"):
         compiled.configure(mode="fast")
     monkeypatch.setattr(compiled, "_settings", dict(compiled._settings, mode=None))
     monkeypatch.setenv("CTCR_EST_COMPILE", "sometimes")
+    monkeypatch.setattr(compiled, "_warned_mode", set())
     with caplog.at_level(logging.WARNING, logger="solvers.compiled"):
         assert compiled.compile_mode() == "off"
-    assert "CTCR_EST_COMPILE='sometimes'" in caplog.text
+        assert compiled.compile_mode() == "off"
+    assert caplog.text.count("CTCR_EST_COMPILE='sometimes'") == 1
 
 
 def test_the_inverse_problem_on_compiled_derivatives_gives_the_same_solution(cache):
