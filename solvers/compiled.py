@@ -465,6 +465,26 @@ def _remove(path: Path) -> None:
         pass
 
 
+def _after_fork_in_child() -> None:
+    """A forked process (e.g. a Dask worker) has none of its parent's threads: fresh locks and
+    queue, no compiles of its own to stop, and the libraries the parent was still compiling
+    given up here (their NLPs run uncompiled in this process; new ones compile as usual)."""
+    global _lock, _queue, _worker
+    _lock = threading.Lock()
+    _queue = queue.Queue()
+    _worker = None
+    _running.clear()
+    for lib in _pending:
+        lib._ok = False
+        lib._done = threading.Event()
+        lib._done.set()
+    _pending.clear()
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_after_fork_in_child)
+
+
 @atexit.register
 def _stop_compiles() -> None:
     """At exit, stop compiles still running (their partial outputs are removed)."""

@@ -133,6 +133,35 @@ def test_background_mode_compiles_while_the_caller_goes_on(cache):
     assert lib.ready() and not lib.failed
 
 
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="no fork")
+def test_a_forked_child_gives_up_its_parents_pending_compiles_and_compiles_its_own(cache):
+    """A forked worker has none of the parent's threads: what the parent was compiling stays
+    uncompiled there (nothing waits forever), and the child compiles what it needs itself."""
+    compiled.configure(mode="background")
+    import threading
+
+    gate = threading.Event()
+    real = compiled._run_compiler
+    compiled._run_compiler = lambda lib, path: (gate.wait(30), real(lib, path))[1]
+    try:
+        lib = compiled.compile_functions(_functions(scale=21.0), "unit")
+        assert lib is not None and not lib.ready()
+        pid = os.fork()
+        if pid == 0:  # the child: report through the exit status
+            ok = lib.failed and compiled.wait_pending(timeout=5) == 0
+            compiled._run_compiler = real
+            own = compiled.compile_functions(_functions(scale=22.0), "unit")
+            ok = ok and own is not None and own.wait(60) and not compiled._running
+            os._exit(0 if ok else 1)
+        _, status = os.waitpid(pid, 0)
+        gate.set()
+        assert os.waitstatus_to_exitcode(status) == 0
+        assert lib.wait(60) and compiled.wait_pending(timeout=60) == 0
+    finally:
+        compiled._run_compiler = real
+        gate.set()
+
+
 def test_without_a_compiler_or_with_compiling_off_nothing_is_compiled(cache, monkeypatch):
     monkeypatch.setenv("CC", "/nonexistent/cc")
     assert compiled.compiler() is None and compiled.compile_mode() == "off"
