@@ -496,6 +496,10 @@ def _dispatch(args: argparse.Namespace) -> int:
     outputs = getattr(args, "outputs", None)
     for option, path, kind in outputs(args) if outputs is not None else ():
         check_output(option, path, kind)
+    if getattr(args, "compile", None) is not None:  # estimate, track: --compile
+        from solvers import compiled
+
+        compiled.configure(mode=args.compile)
     return int(args.func(args))
 
 

@@ -10,7 +10,7 @@ from typing import Any
 from .errors import ConfigurationError
 from .estimator_options import MARKER_OFFSET_CHOICES
 
-__all__ = ["add_marker_gate", "add_marker_offset", "format_table", "parse_floats"]
+__all__ = ["add_compile", "add_marker_gate", "add_marker_offset", "format_table", "parse_floats"]
 
 
 def add_marker_offset(p: Any) -> None:
@@ -22,6 +22,19 @@ def add_marker_offset(p: Any) -> None:
         help="hybrid/ipopt: fit one translation of every marker with the loads (a registration "
         "error of the tracker's frame): always (estimate), by BIC (select), never (none); auto "
         "(default): estimate for hybrid, select for ipopt",
+    )
+
+
+def add_compile(p: Any) -> None:
+    """``--compile`` (the mode of ``solvers.compiled``, else ``$CTCR_EST_COMPILE``) on ``p``."""
+    p.add_argument(
+        "--compile",
+        choices=("background", "wait", "off"),
+        default=None,
+        help="hybrid/ipopt: the Ipopt NLP's derivatives compiled to C once and kept in "
+        "~/.cache/ctcr-est (about 30%% faster solves, the same results): background (default, "
+        "or $CTCR_EST_COMPILE) while the first frames run uncompiled; wait: before the first "
+        "solve (5-30 s once per robot, topology and N; later runs find them); off",
     )
 
 

@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .cli_common import add_marker_gate, add_marker_offset, format_table, parse_floats
+from .cli_common import add_compile, add_marker_gate, add_marker_offset, format_table, parse_floats
 from .errors import ConfigurationError, DataFileError
 
 if TYPE_CHECKING:
@@ -225,6 +225,7 @@ def add_estimate(sub: argparse._SubParsersAction) -> None:
     )
     add_marker_offset(p)
     add_marker_gate(p)
+    add_compile(p)
     p.add_argument("--out", default=None, metavar="FILE.npz", help="write the full result")
     p.set_defaults(func=_run_estimate, outputs=lambda args: [("--out", args.out, "file")])
 

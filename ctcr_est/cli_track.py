@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from .cli_common import add_marker_gate, add_marker_offset, format_table, parse_floats
+from .cli_common import add_compile, add_marker_gate, add_marker_offset, format_table, parse_floats
 from .errors import ConfigurationError, MeasurementError
 
 __all__ = ["add_bench", "add_demo", "add_track"]
@@ -49,6 +49,7 @@ def add_track(sub: Any) -> None:
     p.add_argument("--mode", default="ddca", choices=["ddca", "hybrid"], help="per-frame estimator")
     add_marker_offset(p)
     add_marker_gate(p)
+    add_compile(p)
     p.add_argument("--alpha", help="tube rotations A1,A2,... (rad), constant over the recording")
     p.add_argument(
         "--beta", help="tube translations B1,B2,... (m, <= 0), constant over the recording"

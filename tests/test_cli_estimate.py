@@ -228,3 +228,32 @@ def test_worker_estimators_take_the_marker_options() -> None:
     est = EstimatorSpec(mode="ddca", marker_offset="none", marker_gate=None).build()
     assert est.options.marker_gate is None and est.options.marker_offset == "none"
     assert EstimatorSpec(mode="ddca").build().options.marker_gate == 0.01
+
+
+@pytest.mark.skipif(
+    __import__("solvers.compiled").compiled.compiler() is None, reason="no C compiler"
+)
+def test_compile_wait_compiles_the_nlp_once_and_gives_the_same_estimate(
+    tmp_path, capsys, markers, monkeypatch
+):
+    """``--compile wait``: the NLP's derivatives compiled into the cache before the first
+    solve (``-O0`` here, for speed), the printed estimate that of ``--compile off``."""
+    import solvers
+    from solvers import compiled
+
+    monkeypatch.setenv("CTCR_EST_CFLAGS", "-O0")
+    monkeypatch.setattr(compiled, "_settings", dict(compiled._settings, cache_dir=tmp_path / "c"))
+    path = tmp_path / "m.npz"
+    np.savez(path, markers=markers)
+    argv = ["estimate", "--robot", "paper_2tube", "--markers", str(path), *ARGS, "--mode",
+            "ipopt", "--n-loads", "1", "--marker-offset", "none"]  # fmt: skip
+    texts = {}
+    for mode in ("off", "wait"):
+        solvers.clear_caches()
+        assert main([*argv, "--compile", mode]) == 0
+        texts[mode] = capsys.readouterr().out
+    solvers.clear_caches()
+    libs = list((tmp_path / "c").glob("ctcr_inverse_n1-*.so"))
+    assert len(libs) == 1
+    keep = ("load 1", "resultant (N)", "residual (mm)")
+    assert [value(texts["wait"], k) for k in keep] == [value(texts["off"], k) for k in keep]
