@@ -27,6 +27,7 @@ from typing import Any
 
 from ._parallel import child_processes, stop_child_processes
 from .cli_common import format_table, parse_floats
+from .cli_compile import add_compile_command
 from .cli_estimate import add_estimate
 from .cli_learn import add_adapt, add_evaluate, add_train
 from .cli_track import add_bench, add_demo, add_track
@@ -366,6 +367,7 @@ _COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
     add_evaluate,
     add_adapt,
     add_bench,
+    add_compile_command,
 ]
 
 
