@@ -391,7 +391,7 @@ def _run_compiler(lib: CompiledLibrary, path: Path) -> None:
         _running[id(lib)] = (proc, out, tmp)
         try:
             _, err = proc.communicate(timeout=COMPILE_TIMEOUT_S)
-        except subprocess.TimeoutExpired:
+        except BaseException:  # too long, or Ctrl-C in a "wait" compile: stop the compiler too
             _kill(proc)
             proc.communicate()
             _remove(out)
