@@ -37,7 +37,9 @@ def add_compile_command(sub: Any) -> None:
         default="workspace",
         help="scenario whose configuration ranges are sampled (default workspace)",
     )
-    p.add_argument("--samples", type=int, default=300, help="configurations sampled (default 300)")
+    p.add_argument(
+        "--samples", type=int, default=1000, help="configurations sampled (default 1000)"
+    )
     p.add_argument("--n-loads", default="1,2,3", help="numbers of loads N (default 1,2,3)")
     p.add_argument(
         "--modes",
