@@ -64,6 +64,7 @@ from typing import Any  # noqa: E402
 import numpy as np  # noqa: E402
 
 import ctcr_est as ce  # noqa: E402
+from ctcr_est.cli_common import add_compile as cli_add_compile  # noqa: E402
 from ctcr_est.cli_common import add_marker_gate, add_marker_offset  # noqa: E402
 from ctcr_est.metrics import force_centroid, profile_error, resultant_force  # noqa: E402
 
@@ -132,10 +133,10 @@ COMPILE = {"mode": "wait"}
 
 
 def add_compile(parser: argparse.ArgumentParser) -> None:
-    """``--compile`` (``solvers.compiled``'s mode) on ``parser``."""
-    parser.add_argument(
-        "--compile", choices=("wait", "background", "off"), default="wait",
-        help="the NLPs' derivatives compiled to C (solvers.compiled): wait (default: the "
+    """``--compile`` (``ctcr_est.cli_common.add_compile``) with the benchmarks' default."""
+    cli_add_compile(
+        parser, default="wait",
+        help_text="the NLPs' derivatives compiled to C (solvers.compiled): wait (default: the "
         "warm-ups wait for their NLPs' libraries, NLPs first met later compile in the "
         "background, as for a user), background (the warm-ups do not wait either), off "
         "(CasADi's virtual machine only)",

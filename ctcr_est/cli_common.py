@@ -25,13 +25,15 @@ def add_marker_offset(p: Any) -> None:
     )
 
 
-def add_compile(p: Any) -> None:
-    """``--compile`` (the mode of ``solvers.compiled``, else ``$CTCR_EST_COMPILE``) on ``p``."""
+def add_compile(p: Any, default: str | None = None, help_text: str | None = None) -> None:
+    """``--compile`` (the mode of ``solvers.compiled``; ``default`` None: ``$CTCR_EST_COMPILE``,
+    else background) on ``p``; ``help_text`` replaces the help (the benchmarks' own meaning)."""
     p.add_argument(
         "--compile",
         choices=("background", "wait", "off"),
-        default=None,
-        help="hybrid/ipopt: the Ipopt NLP's derivatives compiled to C once and kept in "
+        default=default,
+        help=help_text
+        or "hybrid/ipopt: the Ipopt NLP's derivatives compiled to C once and kept in "
         "~/.cache/ctcr-est (about 30%% faster solves, the same results): background (default, "
         "or $CTCR_EST_COMPILE) while the first frames run uncompiled; wait: before the first "
         "solve (5-30 s once per robot, topology and N; later runs find them); off",

@@ -10,7 +10,6 @@ estimators' options and compiles the ones not in the cache yet (5-30 s each, one
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import logging
 import sys
 import time
@@ -62,7 +61,7 @@ def run_compile(args: argparse.Namespace) -> int:
 
     import ctcr_est as ce
     from solvers import compiled
-    from solvers.inverse import get_problem
+    from solvers.inverse import get_problem, nlp_option_variants
 
     from .estimator_state import default_inverse_options
 
@@ -71,7 +70,7 @@ def run_compile(args: argparse.Namespace) -> int:
     if bad or not modes:
         raise ConfigurationError(f"--modes must list hybrid and/or ipopt, got {args.modes!r}")
     values = parse_floats(args.n_loads, "--n-loads")
-    if not values or any(v != int(v) or not 1 <= v <= 7 for v in values):
+    if not values or any(not (1 <= v <= 7 and v == int(v)) for v in values):  # NaN fails too
         raise ConfigurationError(f"--n-loads must be integers in 1..7, got {args.n_loads!r}")
     counts = [int(v) for v in values]
     if args.samples < 1:
@@ -85,16 +84,12 @@ def run_compile(args: argparse.Namespace) -> int:
     print(f"compiling into {compiled.cache_dir()} ({len(qs)} configurations of "
           f"{args.scenario!r}, robot {robot.name!r})", flush=True)  # fmt: skip
     for n in counts:
-        variants = []
-        for mode in modes:
-            opts = default_inverse_options(
-                ce.EstimatorOptions(n_loads=n, marker_offset=args.marker_offset), mode
-            )
-            variants += (
-                [dataclasses.replace(opts, marker_offset=m) for m in ("estimate", "none")]
-                if opts.marker_offset == "select"
-                else [opts]
-            )
+        variants = [
+            v
+            for mode in modes
+            for v in nlp_option_variants(default_inverse_options(
+                ce.EstimatorOptions(n_loads=n, marker_offset=args.marker_offset), mode))
+        ]  # fmt: skip
         before = compiled.stats()
         t0 = time.perf_counter()
         built: set[int] = set()

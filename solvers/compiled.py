@@ -23,7 +23,7 @@ kept:
   compiled functions once they are there; ``"wait"`` compiles before returning (benchmarks,
   batch jobs); ``"off"`` never compiles. Without a C compiler (``$CC``, else ``cc`` or ``gcc``
   on the ``PATH``) everything runs in the virtual machine, as before; a failed compile is logged
-  once as a warning and that library is not tried again in the process.
+  once as a warning and compiling is off for the rest of the process.
 
 Results are the same either way (the generated code performs the virtual machine's operations in
 the same order). Flags: ``$CTCR_EST_CFLAGS`` (default ``-O1``; ``-O0`` compiles 2.4x faster and
@@ -35,6 +35,7 @@ from __future__ import annotations
 import atexit
 import hashlib
 import logging
+import math
 import os
 import queue
 import shlex
@@ -78,7 +79,8 @@ _worker: threading.Thread | None = None
 _running: dict[int, tuple[subprocess.Popen[bytes], Path, str]] = {}
 _exiting = threading.Event()
 _unusable: set[str] = set()  # cache folders that could not be written
-_warned_mode: set[str] = set()
+_broken: set[str] = set()  # libraries whose compile failed: compiling off for the process
+_warned_mode: set[str] = set()  # bad environment values, each warned once
 _stats = {"compiled": 0, "compile_s": 0.0, "loaded": 0, "failed": 0, "waited_s": 0.0}
 
 
@@ -108,7 +110,7 @@ def compile_mode() -> str:
             log.warning("CTCR_EST_COMPILE=%r is not one of %s: compiling is off", mode,
                         COMPILE_MODES)  # fmt: skip
         return "off"
-    if str(cache_dir()) in _unusable:
+    if _broken or str(cache_dir()) in _unusable:
         return "off"
     return "off" if compiler() is None else mode
 
@@ -157,6 +159,7 @@ class CompiledLibrary:
         """Seconds this process spent compiling the library (0 when it came from the cache)."""
         self.from_cache = False
         """True when the library was found in the cache."""
+        self._checked = False  # its digest checked just before loading (compile_functions)
 
     @property
     def failed(self) -> bool:
@@ -181,7 +184,7 @@ class CompiledLibrary:
         try:
             # dlopen of a damaged library can crash the process: load only what _run_compiler
             # wrote whole (its digest, written after it)
-            if not _intact(self.path):
+            if not (self._checked or _intact(self.path)):
                 raise RuntimeError("missing, damaged or incomplete (its digest does not match)")
             loaded = {name: ca.external(name, str(self.path)) for name in self.names}
             for name, ref in zip(self.names, self._reference):
@@ -248,7 +251,7 @@ def compile_functions(functions: Sequence[Any], label: str,
         return None
     lib = CompiledLibrary(label, functions, source, path)
     if _intact(path):  # else missing, or damaged, or being written: _build decides, locked
-        lib.from_cache = True
+        lib.from_cache = lib._checked = True
         lib._finish(True)
         if lib.ready():
             log.debug("compiled %s loaded from %s", label, path)
@@ -318,13 +321,8 @@ def _start_worker() -> None:
 
 
 def _work() -> None:
-    while True:
-        lib = _queue.get()
-        try:
-            _build(lib)
-        except Exception as err:  # pragma: no cover - the worker must not die
-            log.warning("compiling %s failed: %s", lib.label, err)
-            lib._finish(False)
+    while True:  # _build ends every library, failed or not: the worker never dies of one
+        _build(_queue.get())
 
 
 def _build(lib: CompiledLibrary) -> None:
@@ -356,17 +354,21 @@ def _build(lib: CompiledLibrary) -> None:
                     _stats["compiled"] += 1
                     _stats["compile_s"] += lib.compile_s
                 log.debug("compiled %s in %.1f s -> %s", lib.label, lib.compile_s, path)
-    except (OSError, subprocess.SubprocessError) as err:
+    except Exception as err:  # the compiler, its flags, the code generator: the NLP uncompiled
         if _exiting.is_set():  # stopped at exit: nothing to tell
             lib._finish(False)
             return
         stderr = getattr(err, "stderr", None)
         text = stderr.decode(errors="replace") if isinstance(stderr, bytes) else str(err)
-        log.warning("compiling %s failed, running uncompiled: %s", lib.label,
-                    text.strip().splitlines()[-1] if text.strip() else err)  # fmt: skip
         with _lock:
             _failed.add(path.name)
             _stats["failed"] += 1
+            first = not _broken
+            _broken.add(path.name)
+        if first:  # one warning: a broken compiler or bad flags fail every library alike
+            log.warning("compiling %s failed, so compiling is off for this process (the NLPs "
+                        "run uncompiled): %s", lib.label,
+                        text.strip().splitlines()[-1] if text.strip() else err)  # fmt: skip
         lib._finish(False)
         return
     lib._finish(True)
@@ -430,14 +432,23 @@ def _prune(folder: Path, keep: Path) -> None:
     ``keep``. A library another process has loaded stays loaded (Linux keeps a deleted file's
     pages until it is unmapped); that process compiles it again only if it builds the NLP anew.
     """
+    text = os.environ.get("CTCR_EST_CACHE_MAX_MB", str(CACHE_MAX_MB))
     try:
-        limit = float(os.environ.get("CTCR_EST_CACHE_MAX_MB", CACHE_MAX_MB)) * 2**20
+        limit_mb = float(text)
     except ValueError:
-        limit = CACHE_MAX_MB * 2**20
+        limit_mb = float("nan")
+    if not (math.isfinite(limit_mb) and limit_mb >= 0):
+        if text not in _warned_mode:
+            _warned_mode.add(text)
+            log.warning("CTCR_EST_CACHE_MAX_MB=%r is not a size >= 0 in MB: %g MB is kept",
+                        text, CACHE_MAX_MB)  # fmt: skip
+        limit_mb = CACHE_MAX_MB
+    limit = limit_mb * 2**20
     try:
-        libs = [(p.stat().st_mtime, p.stat().st_size, p) for p in folder.glob("*.so")]
+        stats = [(p.stat(), p) for p in folder.glob("*.so")]
     except OSError:
         return
+    libs = [(st.st_mtime, st.st_size, p) for st, p in stats]
     total = sum(size for _, size, _ in libs)
     for _, size, lib_path in sorted(libs, key=lambda t: t[0]):
         if total <= limit:
@@ -453,7 +464,7 @@ def _prune(folder: Path, keep: Path) -> None:
 def _lock_file(handle: Any) -> None:
     try:
         import fcntl
-    except ImportError:  # pragma: no cover - Windows: no cross-process lock
+    except ImportError:  # Windows: no lock between processes (their renames stay atomic)
         return
     fcntl.flock(handle.fileno(), fcntl.LOCK_EX)
 
@@ -501,5 +512,6 @@ def _kill(proc: subprocess.Popen[bytes]) -> None:
     """Stop a compiler and its children (its process group)."""
     try:
         os.killpg(proc.pid, signal.SIGKILL)
-    except (OSError, AttributeError):  # pragma: no cover - no process groups (Windows)
-        proc.kill()
+    except (OSError, AttributeError):  # the group is gone already, or none (Windows)
+        if proc.poll() is None:
+            proc.kill()

@@ -31,6 +31,8 @@ def test_compile_fills_the_cache_once(tmp_path, capsys, monkeypatch):
     "extra, message",
     [
         (["--n-loads", "1.5"], "--n-loads must be integers in 1..7, got '1.5'"),
+        (["--n-loads", "nan"], "--n-loads must be integers in 1..7, got 'nan'"),
+        (["--n-loads", "1e300"], "--n-loads must be integers in 1..7, got '1e300'"),
         (["--modes", "ddca"], "--modes must list hybrid and/or ipopt, got 'ddca'"),
         (["--samples", "0"], "--samples must be >= 1, got 0"),
     ],

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import logging
 import os
+import sys
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -24,7 +25,8 @@ pytestmark = pytest.mark.skipif(compiled.compiler() is None, reason="no C compil
 def cache(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[Path]:
     """A private cache directory, the quick ``-O0`` and a clean state of the module."""
     saved = dict(compiled._settings)
-    monkeypatch.setattr(compiled, "_failed", set())
+    for name in ("_failed", "_broken", "_unusable", "_warned_mode"):
+        monkeypatch.setattr(compiled, name, set())
     compiled.configure(mode="wait", cache_dir=tmp_path / "cache", flags="-O0")
     yield tmp_path / "cache"
     compiled._settings.update(saved)
@@ -184,6 +186,55 @@ def test_a_failing_compiler_is_reported_once_and_not_tried_again(cache, monkeypa
     assert "bad-cc: cannot compile" in caplog.text
     assert compiled.compile_functions(_functions(), "unit") is None
     assert not list(cache.glob("*.so")) and not list(cache.glob(".*.tmp"))
+    # bad flags or a broken compiler fail every library alike: compiling is off, said once
+    assert compiled.compile_mode() == "off"
+    assert compiled.compile_functions(_functions(scale=9.0), "unit") is None
+    assert caplog.text.count("bad-cc: cannot compile") == 1
+
+
+def test_a_code_generator_failure_in_the_background_leaves_the_nlp_uncompiled(
+    cache, monkeypatch, caplog
+):
+    """Whatever fails in a compile (here CasADi's code generator, a RuntimeError) ends that
+    library as failed with one warning; the worker thread lives on."""
+    compiled.configure(mode="background")
+
+    def broken(functions, label):
+        raise RuntimeError("codegen: not supported")
+
+    monkeypatch.setattr(compiled, "_generate", broken)
+    with caplog.at_level(logging.WARNING, logger="solvers.compiled"):
+        lib = compiled.compile_functions(_functions(), "unit", identity="x")
+        assert lib is not None and compiled.wait_pending(timeout=60) == 0
+    assert lib.failed and lib.functions() is None
+    assert "codegen: not supported" in caplog.text
+    assert compiled._worker is not None and compiled._worker.is_alive()
+
+
+def test_compiling_works_without_a_cross_process_lock(cache, monkeypatch):
+    monkeypatch.setitem(sys.modules, "fcntl", None)  # as on Windows: import fcntl fails
+    lib = compiled.compile_functions(_functions(scale=31.0), "unit")
+    assert lib is not None and lib.ready()
+
+
+def test_stopping_a_compiler_that_has_ended_is_harmless():
+    import subprocess
+
+    proc = subprocess.Popen(["true"], start_new_session=True)
+    proc.wait()
+    compiled._kill(proc)  # its process group is gone: no error
+    assert proc.returncode == 0
+
+
+def test_a_bad_cache_size_limit_is_warned_once_and_the_default_kept(cache, monkeypatch, caplog):
+    lib = compiled.compile_functions(_functions(scale=41.0), "unit")
+    assert lib is not None and lib.ready()
+    monkeypatch.setenv("CTCR_EST_CACHE_MAX_MB", "-3")
+    with caplog.at_level(logging.WARNING, logger="solvers.compiled"):
+        for k in (42.0, 43.0):
+            assert compiled.compile_functions(_functions(scale=k), "unit") is not None
+    assert caplog.text.count("CTCR_EST_CACHE_MAX_MB='-3'") == 1
+    assert lib.path.exists() and len(list(cache.glob("unit-*.so"))) == 3  # nothing pruned
 
 
 def test_a_cache_folder_that_cannot_be_written_turns_compiling_off_with_one_warning(

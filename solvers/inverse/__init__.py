@@ -60,7 +60,7 @@ from .response import (
     linear_response_guess,
     unloaded_response,
 )
-from .solve import budget_clock, check_markers_suffice, estimate_loads
+from .solve import budget_clock, check_markers_suffice, estimate_loads, nlp_option_variants
 from .uncertainty import (
     laplace_covariance,
     linear_profile_band,
@@ -98,6 +98,7 @@ __all__ = [
     "marker_linearisation",
     "misfit_inflation",
     "misfit_rejects_noise",
+    "nlp_option_variants",
     "profile_band",
     "profile_grid",
     "profile_resultant_jacobian",

@@ -24,7 +24,7 @@ from ctcr_est.errors import ConfigurationError
 from ctcr_est.loads import GaussianLoads
 from ctcr_est.robot import Robot
 from solvers import LRUCache
-from solvers.compiled import CompiledLibrary, compile_functions
+from solvers.compiled import CompiledLibrary, compile_functions, compile_mode
 
 from ..collocation import (
     CollocationLayout,
@@ -665,7 +665,8 @@ class InverseProblem:
         else compiled in the background per the compile mode)."""
         t0 = time.perf_counter()
         solver = ca.nlpsol(name, "ipopt", self._nlp, dict(opts, **self._derivatives(other)))
-        if not self._compile_requested:
+        # asked once; not at all when compiling is off (the identity alone costs 10 ms)
+        if not self._compile_requested and compile_mode() != "off":
             self._compile_requested = True
             self._compiled = compile_functions(
                 [solver.get_function(f"nlp_{fn}") for _, fn in _DERIVATIVES],

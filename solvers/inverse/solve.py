@@ -33,7 +33,7 @@ from .uncertainty import (
     resultant_jacobian,
 )
 
-__all__ = ["budget_clock", "check_markers_suffice", "estimate_loads"]
+__all__ = ["budget_clock", "check_markers_suffice", "estimate_loads", "nlp_option_variants"]
 
 log = logging.getLogger(__name__)
 
@@ -159,6 +159,15 @@ def _estimate_best_n(robot: Robot, q: Configuration, markers: Any, s_markers: An
     return _replace_elapsed(best, time.perf_counter() - start)
 
 
+def nlp_option_variants(opts: InverseOptions) -> list[InverseOptions]:
+    """The options of the NLPs that ``estimate_loads`` builds for ``opts``: with
+    ``marker_offset="select"`` the fit with the offset and the one without it (in that order,
+    as :func:`_select_offset` runs them), else ``opts`` itself."""
+    if opts.marker_offset != "select":
+        return [opts]
+    return [dataclasses.replace(opts, marker_offset=m) for m in ("estimate", "none")]
+
+
 def budget_clock() -> float:
     """The clock of the time budgets (``InverseOptions.max_time_s``, s): ``time.perf_counter()``
     less the seconds spent waiting for a compile of an NLP's derivatives
@@ -179,8 +188,7 @@ def _select_offset(robot: Robot, q: Configuration, markers: Any, n_loads: int, s
     trades with a load near the base. Too few markers for the offset, or no fit with it: the fit
     without it."""
     kw: dict[str, Any] = {"s_markers": s_markers, "prior": prior, "_deadline": deadline}
-    shifted_opts = dataclasses.replace(opts, marker_offset="estimate")
-    plain_opts = dataclasses.replace(opts, marker_offset="none")
+    shifted_opts, plain_opts = nlp_option_variants(opts)
     try:
         shifted = estimate_loads(robot, q, markers, n_loads, guess=guess, warm=warm,
                                  options=shifted_opts, multistart=multistart, **kw)  # fmt: skip
