@@ -50,6 +50,7 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")  # one BLAS thread, before numpy is imported
 
 import argparse  # noqa: E402
+import dataclasses  # noqa: E402
 import math  # noqa: E402
 import platform  # noqa: E402
 import sys  # noqa: E402
@@ -140,6 +141,15 @@ def add_compile(parser: argparse.ArgumentParser) -> None:
         "warm-ups wait for their NLPs' libraries, NLPs first met later compile in the "
         "background, as for a user), background (the warm-ups do not wait either), off "
         "(CasADi's virtual machine only)",
+    )  # fmt: skip
+
+
+def add_band_width(parser: argparse.ArgumentParser) -> None:
+    """``--band-width-std``: ``EstimatorOptions.band_width_std`` of hybrid and ipopt."""
+    parser.add_argument(
+        "--band-width-std", type=float, default=0.0,
+        help="EstimatorOptions.band_width_std of hybrid and ipopt: sd of log c, the contact "
+        "width as a nuisance parameter of the band (default 0: c exact)",
     )  # fmt: skip
 
 
@@ -269,9 +279,10 @@ def run_n(
     log: Callable[[str], None],
     marker_offset: str = "auto",
     marker_gate: float | None = 0.01,
+    band_width_std: float = 0.0,
 ) -> dict[str, Record]:
     """Every mode on every sample of ``ds``; returns one :class:`Record` per row of the table
-    (``marker_offset``: ``EstimatorOptions.marker_offset`` of the optimisations;
+    (``marker_offset``, ``band_width_std``: ``EstimatorOptions`` fields of the optimisations;
     ``marker_gate``: ``EstimatorOptions.marker_gate`` of every estimator)."""
     ddca_fast = ce.Estimator(est.robot, "ddca", model=est.model,
                              options=ce.EstimatorOptions(marker_gate=marker_gate))  # fmt: skip
@@ -281,9 +292,9 @@ def run_n(
         model=est.model,
         options=ce.EstimatorOptions(ddca_frames="fit", n_loads=n_peaks, marker_gate=marker_gate),
     )
-    opt = ce.EstimatorOptions(marker_offset=marker_offset, marker_gate=marker_gate)
-    opt_n = ce.EstimatorOptions(marker_offset=marker_offset, n_loads=n_peaks,
-                                marker_gate=marker_gate)  # fmt: skip
+    opt = ce.EstimatorOptions(marker_offset=marker_offset, marker_gate=marker_gate,
+                              band_width_std=band_width_std)  # fmt: skip
+    opt_n = dataclasses.replace(opt, n_loads=n_peaks)
     hybrid = ce.Estimator(est.robot, "hybrid", model=est.model, options=opt_n)
     ipopt = ce.Estimator(est.robot, "ipopt", options=opt_n)
     hybrid_free = ce.Estimator(est.robot, "hybrid", model=est.model, options=opt)  # N from DDCA
@@ -628,6 +639,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", default=None, help="write the tables as markdown")
     add_marker_offset(parser)  # EstimatorOptions.marker_offset of hybrid and ipopt
     add_marker_gate(parser)  # EstimatorOptions.marker_gate of every estimator
+    add_band_width(parser)
     add_compile(parser)
     args = parser.parse_args(argv)
     COMPILE["mode"] = args.compile
@@ -654,7 +666,7 @@ def main(argv: list[str] | None = None) -> int:
         f"baseline on the first {args.baseline_n} samples per N of the d1 set; marker offset "
         f"marker_offset={args.marker_offset!r} (hybrid and ipopt); marker_gate="
         f"{args.marker_gate!r} m (every estimator); NLP derivatives compiled: "
-        f"{args.compile!r}",
+        f"{args.compile!r}; band_width_std={args.band_width_std:g} (hybrid and ipopt)",
         "# DDCA accuracy with ddca_frames='fit' (world frames of the fitted mixture's forward "
         "solve); DDCA latency on the default ddca_frames='unloaded' path",
         "# profile err: mean over samples of |f - f_true| (world frame, N/m), mean and p95 over "
@@ -678,7 +690,15 @@ def main(argv: list[str] | None = None) -> int:
                 log(f"{name} N = {N}: {len(ds)} samples ready in {time.perf_counter() - t0:.1f} s")
                 base_n = args.baseline_n if name == "d1" else 0
                 recs = all_recs[(name, N)] = run_n(
-                    name, N, ds, est, base_n, log, args.marker_offset, args.marker_gate
+                    name,
+                    N,
+                    ds,
+                    est,
+                    base_n,
+                    log,
+                    args.marker_offset,
+                    args.marker_gate,
+                    args.band_width_std,
                 )
                 rows = table_rows(recs)
                 why = failure_summary(recs)

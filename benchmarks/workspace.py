@@ -54,6 +54,7 @@ import numpy as np  # noqa: E402
 # the estimator-modes benchmark's summary helpers (this script's folder is on sys.path)
 from modes import (  # noqa: E402
     COMPILE,
+    add_band_width,
     add_compile,
     compile_for_warmup,
     compiled_after_warmup,
@@ -113,16 +114,18 @@ def dataset(N: int, n: int, seed: int, folder: Path | None, workers: int) -> ce.
 
 
 def run_n(N: int, ds: ce.Dataset, est: ce.Estimator, old: ce.Estimator | None,
-          methods: tuple[str, ...], log: Any, marker_offset: str = "auto") -> dict[str, Any]:  # fmt: skip
-    """Every method on every sample of ``ds`` (``marker_offset``: ``EstimatorOptions.
-    marker_offset`` of hybrid and ipopt)."""
+          methods: tuple[str, ...], log: Any, marker_offset: str = "auto",
+          band_width_std: float = 0.0) -> dict[str, Any]:  # fmt: skip
+    """Every method on every sample of ``ds`` (``marker_offset``, ``band_width_std``:
+    ``EstimatorOptions`` fields of hybrid and ipopt)."""
     from ctcr_est.kinematics import UnloadedKinematics
 
     robot = est.robot
     recs = {m: new_record() for m in methods}
     ddca_fit = ce.Estimator(robot, "ddca", model=est.model,
                             options=ce.EstimatorOptions(ddca_frames="fit", n_loads=N))  # fmt: skip
-    opt = ce.EstimatorOptions(n_loads=N, marker_offset=marker_offset)
+    opt = ce.EstimatorOptions(n_loads=N, marker_offset=marker_offset,
+                              band_width_std=band_width_std)  # fmt: skip
     hybrid = ce.Estimator(robot, "hybrid", model=est.model, options=opt)
     ipopt = ce.Estimator(robot, "ipopt", options=opt)
     kin = UnloadedKinematics(robot, cache_size=4)
@@ -360,6 +363,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--merge", nargs="+", default=None, help="join --json files, report")
     parser.add_argument("--out", default=None, help="write the markdown report")
     add_marker_offset(parser)  # EstimatorOptions.marker_offset of hybrid and ipopt
+    add_band_width(parser)
     add_compile(parser)
     args = parser.parse_args(argv)
     COMPILE["mode"] = args.compile
@@ -378,7 +382,8 @@ def main(argv: list[str] | None = None) -> int:
         "BLAS/torch thread",
         "profile err: mean over the profile of |f - f_true| (world frame, N/m); resultant and "
         "centroid errors of the world-frame profile; hybrid and ipopt given the true N; "
-        f"marker_offset={args.marker_offset!r}; NLP derivatives compiled: {args.compile!r}",
+        f"marker_offset={args.marker_offset!r}; NLP derivatives compiled: {args.compile!r}; "
+        f"band_width_std={args.band_width_std:g}",
     ]
     all_res: dict[int, dict[str, Any]] = {}
     if args.merge:
@@ -407,7 +412,8 @@ def main(argv: list[str] | None = None) -> int:
             ds = dataset(N, args.n, args.seed + N, Path(args.data) if args.data else None,
                          args.workers)  # fmt: skip
             log(f"N = {N}: {len(ds)} samples ready in {time.perf_counter() - t0:.1f} s")
-            all_res[N] = run_n(N, ds, est, old, methods, log, args.marker_offset)
+            all_res[N] = run_n(N, ds, est, old, methods, log, args.marker_offset,
+                               args.band_width_std)  # fmt: skip
         if args.json:
             Path(args.json).write_text(json.dumps({"header": header, "results": all_res}))
     text = report(all_res, header)

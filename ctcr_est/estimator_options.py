@@ -93,6 +93,12 @@ class EstimatorOptions:
         Wall-time budget (s) of one optimisation estimate (``"ipopt"``: every start and N;
         ``"hybrid"``: every Ipopt solve of the refinement). Spent, :meth:`Estimator.estimate`
         raises :class:`SolverError` (status ``"time_budget"``) saying what was tried.
+    band_width_std : float
+        How well the contact width ``c`` is known, as the standard deviation of ``log c``:
+        ``"ipopt"`` and ``"hybrid"`` bands and ``resultant_cov`` then hold the contact width as
+        a nuisance parameter (``InverseOptions.band_width_std``; the estimate is unchanged).
+        0 (default): ``c`` taken as exact. About 0.5 for contacts whose width is known only
+        within a factor of 2-3 (``docs/hybrid.md``, "The contact width").
     """
 
     n_loads: int | None = None
@@ -114,6 +120,7 @@ class EstimatorOptions:
     marker_offset: str = "auto"
     max_time_s: float = 20.0
     marker_gate: float | None = 0.01
+    band_width_std: float = 0.0
 
     def __post_init__(self) -> None:
         if self.n_loads is not None and (not isinstance(self.n_loads, int) or self.n_loads < 1):
@@ -128,6 +135,13 @@ class EstimatorOptions:
             raise ConfigurationError(
                 f"cascade must be an index, 'deepest' or 'best_fit', got {self.cascade!r}"
             )
+        bw = self.band_width_std
+        if (
+            isinstance(bw, bool)
+            or not isinstance(bw, (int, float))
+            or not (math.isfinite(bw) and 0 <= bw <= 3)
+        ):
+            raise ConfigurationError(f"band_width_std must be in [0, 3] (sd of log c), got {bw!r}")
         for name in ("marker_noise", "c", "prior_amplitude_std", "prior_mu_std",
                      "prior_drop_scale", "max_time_s"):  # fmt: skip
             v = getattr(self, name)

@@ -129,6 +129,7 @@ def default_inverse_options(opts: EstimatorOptions, mode: str) -> Any:
         max_iter=50 if mode == "hybrid" else 200,
         max_time_s=opts.max_time_s,
         marker_offset=opts.marker_offset_for(mode),
+        band_width_std=opts.band_width_std,
     )
 
 

@@ -23,6 +23,7 @@ import numpy as np
 
 from solvers.inverse import (
     InverseOptions,
+    band_options,
     budget_clock,
     estimate_loads,
     fit_tol_of,
@@ -422,7 +423,7 @@ class HybridRefiner:
         """
         if est.resultant_jacobian is None or est.covariance is None or est.loads is None:
             return None
-        opts = self.inverse_options
+        opts = band_options(self.inverse_options)  # the covariance's layout (+ widths)
         G = est.resultant_jacobian - resultant_jacobian(
             est.loads, ddca.s, fit.frames, opts, profile_weight=w
         )

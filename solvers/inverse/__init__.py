@@ -62,6 +62,7 @@ from .response import (
 )
 from .solve import budget_clock, check_markers_suffice, estimate_loads, nlp_option_variants
 from .uncertainty import (
+    band_options,
     laplace_covariance,
     linear_profile_band,
     marker_information,
@@ -85,6 +86,7 @@ __all__ = [
     "RESPONSE_CACHE_SIZE",
     "MARKER_OFFSET",
     "SIGMA_REF",
+    "band_options",
     "budget_clock",
     "check_markers_suffice",
     "estimate_loads",

@@ -392,7 +392,10 @@ def _laplace_function(g: Any, v: _Variables, prm: _Parameters, stage: Any,
     """``(x, p) -> (dP / d theta, d theta_si / d theta, d(w, P) / d theta)``: the Jacobian of
     every interval point's position (m, the columns of :func:`_stage_positions` stacked) with
     respect to ``theta``, the states following through the model, and that of the states
-    themselves (the frames' sensitivity, :meth:`InverseProblem.frame_sensitivity`).
+    themselves (the frames' sensitivity, :meth:`InverseProblem.frame_sensitivity`). With the
+    contact widths fixed (not estimated), ``theta`` is followed by the ``n`` widths ``c``
+    (1/m^2, parameters of the NLP): the columns the band's marginal over an unknown width
+    needs (:attr:`InverseProblem.n_width`).
 
     The states (w, P) are implicit functions of theta, so ``dP/dtheta = P_t - P_x G_x^-1
     G_t``; the sparse solve runs inside CasADi (QR with the symbolic analysis done here, once).
@@ -401,11 +404,17 @@ def _laplace_function(g: Any, v: _Variables, prm: _Parameters, stage: Any,
     """
     xs = ca.vertcat(v.w, ca.reshape(v.P, -1, 1))
     pos = ca.reshape(stage, -1, 1)
+    # the fixed contact widths (c, SI) as columns after theta's: the band's nuisance
+    # parameters (InverseProblem.n_width); none when c is estimated (then inside theta)
+    cols = v.theta if v.cv is not None else ca.vertcat(v.theta, prm.c_fixed)
+    scale = ca.diag(ca.jacobian(theta_si, v.theta))
+    if v.cv is None:
+        scale = ca.vertcat(scale, ca.SX.ones(prm.c_fixed.numel()))
     sens = ca.Function(
         "sens",
         [v.x, prm.p],
-        [ca.jacobian(g, xs), ca.jacobian(g, v.theta), ca.jacobian(pos, xs),
-         ca.jacobian(pos, v.theta), ca.diag(ca.jacobian(theta_si, v.theta))],
+        [ca.jacobian(g, xs), ca.jacobian(g, cols), ca.jacobian(pos, xs),
+         ca.jacobian(pos, cols), scale],
     )  # fmt: skip
     x_mx, p_mx = ca.MX.sym("x", v.x.sparsity()), ca.MX.sym("p", prm.p.sparsity())
     Gx, Gt, Rx, Rt, Tt = sens(x_mx, p_mx)
@@ -485,6 +494,9 @@ class InverseProblem:
         self._stage_fn = ca.Function("stage_positions", [v.x, prm.p], [stage])
         self._laplace_fn = _laplace_function(g, v, prm, stage, theta_si)
         self._last_sens: tuple[tuple[bytes, bytes], tuple[np.ndarray, ...]] | None = None
+        self.n_width = 0 if options.estimate_c else n
+        """Columns after theta's in the Laplace Jacobians: the fixed contact widths ``c``
+        (``residual_jacobian(..., widths=True)``, ``frame_sensitivity(..., widths=True)``)."""
         self.n_offset = 3 if options.estimate_offset else 0
         self.theta_offset = self.nw + self.nP + self.n_offset
         self.n_free = self.n_theta + self.n_offset
@@ -712,11 +724,14 @@ class InverseProblem:
         )
 
     def residual_jacobian(self, x: np.ndarray, p: np.ndarray, layout: MarkerLayout,
-                          mask: np.ndarray) -> np.ndarray:  # fmt: skip
+                          mask: np.ndarray, widths: bool = False) -> np.ndarray:  # fmt: skip
         """Jacobian of the weighted marker residuals ``sqrt(mask) (y_model - y) / sigma`` (3 K
         rows, marker by marker) with respect to the SI load parameters (ax, [ay], mu, [c]), the
-        states following the loads through the model equations (implicit function theorem)."""
+        states following the loads through the model equations (implicit function theorem).
+        ``widths``: the fixed contact widths ``c`` (1/m^2) as :attr:`n_width` more columns."""
         dP, dtheta_si, _ = self._sensitivities(x, p)
+        if not widths:
+            dP, dtheta_si = dP[:, : self.n_theta], dtheta_si[: self.n_theta]
         dP = dP.reshape(dP.shape[0] // 3, 3, -1)  # (points, 3, n_theta): the (3, cols) stacked
         idx = layout.points(self.model.layout.degree)  # (K, d+1)
         J = np.einsum("rk,krct->kct", layout.weights, dP[idx])  # (K, 3, n_theta)
@@ -735,12 +750,16 @@ class InverseProblem:
             self._last_sens = last
         return last[1]
 
-    def frame_sensitivity(self, x: np.ndarray, p: np.ndarray) -> np.ndarray:
+    def frame_sensitivity(self, x: np.ndarray, p: np.ndarray,
+                          widths: bool = False) -> np.ndarray:  # fmt: skip
         """How every point's frame turns with the SI load parameters at ``x``: ``dphi
         (n_points, 3, n_theta)``, ``dphi[j, :, t]`` the body-frame rotation vector of point
         ``j``'s frame per unit of parameter ``t`` (``R_j (I + [dphi]x)``; zero at the base,
-        whose frame is fixed), the states following the loads through the model."""
+        whose frame is fixed), the states following the loads through the model.
+        ``widths``: the fixed contact widths ``c`` as :attr:`n_width` more parameters."""
         _, dtheta_si, dX = self._sensitivities(x, p)
+        if not widths:
+            dX, dtheta_si = dX[:, : self.n_theta], dtheta_si[: self.n_theta]
         dX = dX / dtheta_si.ravel()[None, :]  # per SI parameter
         lay = self.model.layout
         idx = lay.state_index[:, lay.slices["quat"]]  # (n_points, 4), -1 where fixed

@@ -98,6 +98,13 @@ class InverseOptions:
         scaled by ``chi^2 / dof`` (``solvers.inverse.misfit_inflation``); 0 switches it off.
     band_samples : int
         Draws of the sampled band (64-65536; 256: 0.3-0.6 ms for N = 1-3).
+    band_width_std : float
+        How well the fixed contact width ``c`` is known, as the standard deviation of ``log c``
+        (with ``estimate_c`` off): the Laplace covariance, the band and ``resultant_cov`` treat
+        every load's ``c`` as a nuisance parameter with the prior ``log c ~ N(log c,
+        band_width_std^2)`` (``solvers.inverse.laplace_covariance``), so a contact wider or
+        narrower than the fit's does not fall outside the band in the tails of its load. The
+        estimate itself is unchanged. 0: the width taken as exact. Default 0.
     hessian : {"exact", "gauss-newton"}
         Ipopt's Hessian: the exact Hessian of the Lagrangian (default), or the objective's own
         (Gauss-Newton: positive semidefinite, exact only at a zero-residual fit, so with noisy
@@ -131,6 +138,7 @@ class InverseOptions:
     covariance: bool = True
     band: str = "sampled"
     band_samples: int = 256
+    band_width_std: float = 0.0
     misfit_level: float = 0.01
     hessian: str = "exact"
     fit_factor: float = 3.0
@@ -157,6 +165,15 @@ class InverseOptions:
             raise ConfigurationError(
                 f"InverseOptions.marker_offset must be one of {MARKER_OFFSET}, "
                 f"got {self.marker_offset!r}"
+            )
+        bw = self.band_width_std
+        if (
+            isinstance(bw, bool)
+            or not isinstance(bw, (int, float))
+            or not (math.isfinite(bw) and 0 <= bw <= 3)
+        ):
+            raise ConfigurationError(
+                f"InverseOptions.band_width_std must be in [0, 3] (sd of log c), got {bw!r}"
             )
         if not (math.isfinite(self.tikhonov) and self.tikhonov >= 0):
             raise ConfigurationError(f"InverseOptions.tikhonov must be >= 0, got {self.tikhonov!r}")

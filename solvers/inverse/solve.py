@@ -27,6 +27,7 @@ from .nlp import InverseProblem, IpoptResult, MarkerLayout, get_problem
 from .options import InverseOptions, fit_tol_of, profile_grid
 from .response import linear_response_guess
 from .uncertainty import (
+    band_options,
     laplace_covariance,
     misfit_inflation,
     profile_band,
@@ -406,16 +407,19 @@ def _make_estimate(prob: InverseProblem, robot: Robot, q: Configuration, best: I
     cov = band = res_cov = res_jac = None
     if opts.covariance and best.success:
         try:
-            cov_unsorted = laplace_covariance(prob, best)
+            # with band_width_std the fixed widths join as nuisance parameters (band_options)
+            cov_unsorted = laplace_covariance(prob, best, opts.band_width_std)
+            widths = cov_unsorted.shape[0] > prob.n_theta
+            b_opts = band_options(opts)
             order = np.argsort(best.loads.mu, kind="stable")
-            n_blocks = prob.n_theta // prob.n
+            n_blocks = cov_unsorted.shape[0] // prob.n
             perm = np.concatenate([b * prob.n + order for b in range(n_blocks)])
             cov = cov_unsorted[np.ix_(perm, perm)] * misfit_inflation(
                 best.rms, n_seen, prob.n_free, opts
             )
-            band = profile_band(loads, cov, s_grid, opts)
-            dphi = prob.frame_sensitivity(best.x, best.params)[..., perm]
-            res_jac = resultant_jacobian(loads, s_grid, R, opts, (shape.s, dphi))
+            band = profile_band(loads, cov, s_grid, b_opts)
+            dphi = prob.frame_sensitivity(best.x, best.params, widths)[..., perm]
+            res_jac = resultant_jacobian(loads, s_grid, R, b_opts, (shape.s, dphi))
             res_cov = res_jac @ cov @ res_jac.T
         except (RuntimeError, ValueError, np.linalg.LinAlgError) as err:
             log.warning("inverse: Laplace covariance failed: %s", err)

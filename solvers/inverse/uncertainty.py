@@ -37,14 +37,25 @@ __all__ = [
 ]
 
 
-def laplace_covariance(prob: InverseProblem, solved: IpoptResult) -> np.ndarray:
+def laplace_covariance(prob: InverseProblem, solved: IpoptResult,
+                       width_std: float = 0.0) -> np.ndarray:  # fmt: skip
     """Gauss-Newton covariance of the SI load parameters (ax, [ay], mu, [c]) at a solution of
     ``prob``: ``(J^T J + Sigma_0^-1 + lambda I_amplitudes)^-1`` (a pseudo-inverse when
     singular), ``J`` from :meth:`InverseProblem.residual_jacobian` with an estimated marker
     offset profiled out (:meth:`InverseProblem.profile_offset`: the loads' block of the joint
-    covariance)."""
+    covariance).
+
+    ``width_std > 0`` (and the widths fixed, ``prob.n_width`` of them): the fit took every
+    contact width ``c`` as known, the contact does not. The widths join as nuisance
+    parameters with the prior ``log c ~ N(log c_fit, width_std^2)`` (SI: ``sd(c) = c
+    width_std``, linearised), and the covariance returned is the joint one of ``(ax, [ay], mu,
+    c)``, ``(P + n, P + n)``: its load block is the loads' marginal, wider where the markers
+    cannot tell a load's width from its amplitude and position (docs/hybrid.md, "The band").
+    """
+    widths = width_std > 0 and prob.n_width > 0
     J_si = prob.profile_offset(
-        prob.residual_jacobian(solved.x, solved.params, solved.layout, solved.mask), solved.mask
+        prob.residual_jacobian(solved.x, solved.params, solved.layout, solved.mask, widths),
+        solved.mask,
     )
     p = solved.params
     prec0 = prob.param_block(p, "prec0").reshape(prob.n_theta, prob.n_theta, order="F")
@@ -52,12 +63,27 @@ def laplace_covariance(prob: InverseProblem, solved: IpoptResult) -> np.ndarray:
         prob.param_block(p, "tikhonov")[0]
     )  # the penalty and prior are in units of the true sigma
     n_amp = prob.n * (2 if prob.options.directions == "d1d2" else 1)
-    H = J_si.T @ J_si + prec0
+    H = J_si.T @ J_si
+    H[: prob.n_theta, : prob.n_theta] += prec0
     H[np.arange(n_amp), np.arange(n_amp)] += lam
+    if widths:
+        c = np.asarray(prob.param_block(p, "c_fixed"), dtype=float).ravel()
+        k = np.arange(prob.n_theta, prob.n_theta + prob.n_width)
+        H[k, k] += 1.0 / (c * width_std) ** 2
     try:
         return np.linalg.inv(H)
     except np.linalg.LinAlgError:
         return np.linalg.pinv(H)
+
+
+def band_options(opts: InverseOptions) -> InverseOptions:
+    """The options whose parameter layout matches the Laplace covariance of a fit with
+    ``opts``: with ``band_width_std > 0`` and the widths fixed, ``(ax, [ay], mu, c)`` (the
+    widths as nuisance parameters: ``estimate_c`` set for the band, the resultant's Jacobian
+    and the draws), else ``opts``."""
+    if opts.band_width_std > 0 and not opts.estimate_c:
+        return replace(opts, estimate_c=True)
+    return opts
 
 
 def misfit_rejects_noise(rms: float, n_seen: int, n_free: int, sigma: float,
