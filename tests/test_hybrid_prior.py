@@ -163,7 +163,10 @@ def test_the_fused_resultant_gets_the_covariance_of_both_its_parts(shipped):
     from solvers.inverse import profile_resultant_jacobian, resultant_jacobian
 
     loads = ce.GaussianLoads((0.5,), (0.2,), (0.55 * S,), (1000.0,))
-    est = ce.Estimator(ROBOT, "hybrid", model=shipped.model, n_loads=1)
+    plain = ce.Estimator(ROBOT, "hybrid", model=shipped.model, n_loads=1)
+    # the MAP's own resultant_cov linearised, so that its Jacobian reproduces it exactly
+    linear = dataclasses.replace(plain.inverse_options, resultant_cov="linear")
+    est = ce.Estimator(ROBOT, "hybrid", model=shipped.model, n_loads=1, inverse_options=linear)
     seen: dict = {}
     fuse = est._refiner.fuse
 

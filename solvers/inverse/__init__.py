@@ -74,6 +74,7 @@ from .uncertainty import (
     resultant_covariance,
     resultant_jacobian,
     sampled_profile_band,
+    sampled_uncertainty,
 )
 
 __all__ = [
@@ -107,5 +108,6 @@ __all__ = [
     "resultant_covariance",
     "resultant_jacobian",
     "sampled_profile_band",
+    "sampled_uncertainty",
     "unloaded_response",
 ]

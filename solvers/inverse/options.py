@@ -98,6 +98,11 @@ class InverseOptions:
         scaled by ``chi^2 / dof`` (``solvers.inverse.misfit_inflation``); 0 switches it off.
     band_samples : int
         Draws of the sampled band (64-65536; 256: 0.3-0.6 ms for N = 1-3).
+    resultant_cov : {"sampled", "linear"}
+        How the Laplace covariance becomes ``ForceEstimate.resultant_cov``: the second moment
+        of the band's draws' resultants (``solvers.inverse.sampled_uncertainty``, the default),
+        or linearised (``G cov G^T``: nearly singular along the backbone at a load, where the
+        errors are larger than it says).
     band_width_std : float
         How well the fixed contact width ``c`` is known, as the standard deviation of ``log c``
         (with ``estimate_c`` off): the Laplace covariance, the band and ``resultant_cov`` treat
@@ -138,6 +143,7 @@ class InverseOptions:
     covariance: bool = True
     band: str = "sampled"
     band_samples: int = 256
+    resultant_cov: str = "sampled"
     band_width_std: float = 0.0
     misfit_level: float = 0.01
     hessian: str = "exact"
@@ -204,6 +210,11 @@ class InverseOptions:
         if self.band not in ("sampled", "linear"):
             raise ConfigurationError(
                 f"InverseOptions.band must be 'sampled' or 'linear', got {self.band!r}"
+            )
+        if self.resultant_cov not in ("sampled", "linear"):
+            raise ConfigurationError(
+                f"InverseOptions.resultant_cov must be 'sampled' or 'linear', got "
+                f"{self.resultant_cov!r}"
             )
         if (
             isinstance(self.band_samples, bool)

@@ -32,6 +32,7 @@ from .uncertainty import (
     misfit_inflation,
     profile_band,
     resultant_jacobian,
+    sampled_uncertainty,
 )
 
 __all__ = ["budget_clock", "check_markers_suffice", "estimate_loads", "nlp_option_variants"]
@@ -417,10 +418,16 @@ def _make_estimate(prob: InverseProblem, robot: Robot, q: Configuration, best: I
             cov = cov_unsorted[np.ix_(perm, perm)] * misfit_inflation(
                 best.rms, n_seen, prob.n_free, opts
             )
-            band = profile_band(loads, cov, s_grid, b_opts)
             dphi = prob.frame_sensitivity(best.x, best.params, widths)[..., perm]
-            res_jac = resultant_jacobian(loads, s_grid, R, b_opts, (shape.s, dphi))
-            res_cov = res_jac @ cov @ res_jac.T
+            turning = (shape.s, dphi)
+            res_jac = resultant_jacobian(loads, s_grid, R, b_opts, turning)
+            if opts.band == "sampled" and opts.resultant_cov == "sampled":
+                # one set of posterior draws for both (InverseOptions.resultant_cov)
+                band, res_cov = sampled_uncertainty(loads, cov, s_grid, R, b_opts, turning)
+            else:
+                band = profile_band(loads, cov, s_grid, b_opts)
+                res_cov = (res_jac @ cov @ res_jac.T if opts.resultant_cov == "linear"
+                           else sampled_uncertainty(loads, cov, s_grid, R, b_opts, turning)[1])  # fmt: skip
         except (RuntimeError, ValueError, np.linalg.LinAlgError) as err:
             log.warning("inverse: Laplace covariance failed: %s", err)
     # the NLP's objective is rho = (sigma / SIGMA_REF)^2 times the true one

@@ -34,6 +34,7 @@ __all__ = [
     "resultant_covariance",
     "resultant_jacobian",
     "sampled_profile_band",
+    "sampled_uncertainty",
 ]
 
 
@@ -167,6 +168,46 @@ def sampled_profile_band(loads: GaussianLoads, cov: np.ndarray, s: np.ndarray,
     uncertain, an amplitude the markers barely see), the deviations are skewed and heavy-tailed
     and the linearised band misses the truth there (docs/hybrid.md, "The band").
     """
+    kept, prof = _posterior_profiles(loads, cov, s, opts)
+    return _band_of(prof, loads.profile(s))
+
+
+def sampled_uncertainty(loads: GaussianLoads, cov: np.ndarray, s: np.ndarray,
+                        frames: np.ndarray, opts: InverseOptions,
+                        turning: tuple[np.ndarray, np.ndarray] | None = None,
+                        ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """The sampled band (:func:`sampled_profile_band`) and, from the same draws, the
+    covariance (3, 3) N^2 of the world-frame resultant: ``(band (n, 2), resultant_cov)``.
+
+    Each draw's resultant is ``int R (I + [dphi (theta_j - theta_hat)]x) f(theta_j) ds``: the
+    frames ``R (n, 3, 3)`` of the estimate, turned linearly with the parameters (``turning =
+    (s_points, dphi)``, :meth:`InverseProblem.frame_sensitivity`; without it the frames stay),
+    the profile not linearised. The covariance is their second moment about the estimate's
+    resultant. The linearised ``G cov G^T`` (:func:`resultant_covariance`) is nearly singular
+    along the backbone's tangent at a load, where the resultant has only the curvature's
+    second-order part, and the errors there are larger than it says: on validation cold Ipopt
+    N = 1 estimates fell inside its 68.3 % ellipsoid in 39-67 % of the samples, inside this
+    one's in 57-77 % (docs/hybrid.md, "The resultant's covariance, sampled")."""
+    from ctcr_est.metrics import resultant_force
+
+    kept, prof = _posterior_profiles(loads, cov, s, opts)
+    f_hat = loads.profile(s)
+    theta_hat = _theta_box(loads, s, opts)[0]
+    f_b = np.zeros(prof.shape[:2] + (3,))
+    f_b[:, :, :2] = prof
+    if turning is not None:
+        rot = np.einsum("mp,pcn->mnc", kept - theta_hat, _turning_on(s, turning))
+        f_b = f_b + np.cross(rot, f_b)
+    F = resultant_force(s, np.einsum("kij,mkj->mki", frames, f_b))  # (m, 3)
+    F_hat = resultant_force(s, np.einsum("kij,kj->ki", frames[:, :, :2], f_hat))
+    D = F - F_hat[None]
+    return _band_of(prof, f_hat), D.T @ D / D.shape[0]
+
+
+def _posterior_profiles(loads: GaussianLoads, cov: np.ndarray, s: np.ndarray,
+                        opts: InverseOptions) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """The band's draws ``(m, P)`` of the Laplace posterior inside the NLP's bounds and their
+    body-frame profiles ``(m, n, 2)``."""
     theta_hat, lo, hi = _theta_box(loads, s, opts)
     p = theta_hat.size
     cov = 0.5 * (np.asarray(cov, dtype=float) + np.asarray(cov, dtype=float).T)
@@ -174,11 +215,14 @@ def sampled_profile_band(loads: GaussianLoads, cov: np.ndarray, s: np.ndarray,
         raise ValueError(f"covariance of shape {cov.shape} for {p} load parameters")
     ev, vecs = np.linalg.eigh(cov)
     factor = vecs * np.sqrt(np.clip(ev, 0.0, None))  # cov = factor factor^T
-    n = int(opts.band_samples)
-    kept = _truncated_draws(theta_hat, factor, lo, hi, n)
-    f_hat = loads.profile(s)
-    dev = np.abs(_mixture_profiles(kept, loads, s, opts) - f_hat[None])  # (m, len(s), 2)
-    q1, q2 = _quantiles(dev.reshape(kept.shape[0], -1), (0.683, 0.954))
+    kept = _truncated_draws(theta_hat, factor, lo, hi, int(opts.band_samples))
+    return kept, _mixture_profiles(kept, loads, s, opts)
+
+
+def _band_of(prof: np.ndarray, f_hat: np.ndarray) -> np.ndarray:
+    """``sqrt(q1 q2 / 2)`` of the deviations ``|f(theta_j) - f_hat|`` at every point."""
+    dev = np.abs(prof - f_hat[None])
+    q1, q2 = _quantiles(dev.reshape(prof.shape[0], -1), (0.683, 0.954))
     return np.sqrt(q1 * 0.5 * q2).reshape(f_hat.shape)
 
 
@@ -310,14 +354,20 @@ def resultant_jacobian(loads: GaussianLoads, s: np.ndarray, frames: np.ndarray,
         J = J * _profile_weight(profile_weight, len(s))[:, :, None]
     dF = np.einsum("kij,kjp->pki", frames[:, :, :2], J)  # (P, n, 3): world profile per theta
     if turning is not None:
-        s_pts, dphi = turning
         f_b = np.zeros((len(s), 3))
         f_b[:, :2] = loads.profile(s)
-        d_grid = np.stack([[np.interp(s, s_pts, dphi[:, c, t]) for c in range(3)]
-                           for t in range(dphi.shape[2])])  # (P, 3, n)  # fmt: skip
+        d_grid = _turning_on(s, turning)  # (P, 3, n)
         turn = np.cross(np.moveaxis(d_grid, 1, 2), f_b[None, :, :])  # (P, n, 3) body frame
         dF = dF + np.einsum("kij,pkj->pki", frames, turn)
     return resultant_force(s, dF).T  # (3, P)
+
+
+def _turning_on(s: np.ndarray, turning: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """``(P, 3, n)``: each frame's body-frame rotation per parameter (``turning = (s_points
+    (m,), dphi (m, 3, P))``) interpolated linearly to the arc lengths ``s (n,)``."""
+    s_pts, dphi = turning
+    return np.stack([[np.interp(s, s_pts, dphi[:, c, t]) for c in range(3)]
+                     for t in range(dphi.shape[2])])  # fmt: skip
 
 
 def profile_resultant_jacobian(s: np.ndarray, frames: np.ndarray,
