@@ -53,7 +53,9 @@ class ForceEstimate:
     f_body_std : ndarray, shape (50, 2), optional
         One-sigma band of ``f_body`` (N/m) from the Laplace covariance, when available.
     covariance : ndarray, shape (P, P), optional
-        Covariance of the packed load parameters ``loads.to_vector(include_c=False)``.
+        Covariance of the packed load parameters ``loads.to_vector(include_c=False)``; with
+        ``InverseOptions.band_width_std > 0`` of ``loads.to_vector(include_c=True)`` (the
+        contact widths as nuisance parameters, ``P`` larger by the number of loads).
     markers_model : ndarray, shape (K, 3), optional
         Model-predicted marker positions (m).
     outside_domain : tuple of str
@@ -79,13 +81,15 @@ class ForceEstimate:
     ipopt_status : str
         Ipopt's return status of the optimisation (ipopt, hybrid, also after a fallback).
     resultant_cov : ndarray, shape (3, 3), optional
-        Laplace covariance of ``resultant`` (N^2), when the optimisation computed one (hybrid
-        with the learned profile fused in: of the fused resultant, see
-        ``ctcr_est.hybrid.HybridRefiner.fuse``).
+        Laplace covariance of ``resultant`` (N^2), when the optimisation computed one: from
+        the band's posterior draws (``InverseOptions.resultant_cov = "sampled"``, the default;
+        ``solvers.inverse.sampled_uncertainty``); hybrid with the learned profile fused in: of
+        the fused resultant, see ``ctcr_est.hybrid.HybridRefiner.fuse``.
     resultant_jacobian : ndarray, shape (3, P), optional
         Derivative of the load mixture's world-frame resultant (N) with respect to the load
-        parameters of ``covariance`` (SI units), the frames' turning included: the MAP
-        mixture's ``resultant_cov`` is ``G covariance G^T`` (ipopt, hybrid; None otherwise).
+        parameters of ``covariance`` (SI units; with ``band_width_std > 0`` the contact widths
+        too), the frames' turning included: ``G covariance G^T`` is the linearised
+        ``resultant_cov`` (ipopt, hybrid; None otherwise).
     ddca_residual : float
         RMS marker residual (m) of the forward solve of the mixture fitted to the learned
         profile (hybrid, and ddca with ``ddca_frames="fit"``); NaN when not computed.

@@ -174,23 +174,14 @@ def test_estimate_with_a_registration_offset_gets_the_inflated_band() -> None:
 def test_the_resultant_jacobian_includes_the_frames_turning() -> None:
     """``G = dF / d theta`` against central differences of forward solves: the frames turn
     with the loads, and across the loads' plane that is all the resultant's change there is."""
-    import ctcr_est as ce
-    from ctcr_est.metrics import resultant_force
-    from solvers.inverse import get_problem, resultant_jacobian
+    from inverse_setup import loaded_problem
 
-    robot = ce.load_robot("paper_2tube")
-    q, _, _ = ce.load_scenario("scenario2").sample(robot, 41)
-    S_q = robot.length(q)
-    s_m = S_q * np.arange(1, 13) / 12
-    loads = GaussianLoads((0.8,), (-0.5,), (0.6 * S_q,), (1000.0,))
+    from ctcr_est.metrics import resultant_force
+    from solvers.inverse import resultant_jacobian
+
     opts = InverseOptions(marker_offset="none")
-    prob, layout, params0 = get_problem(robot, q, 1, s_m, opts)
-    sol = prob.model.solve(q, loads)
-    x = prob.initial_x(sol.w, sol.params, prob.theta_from_loads(loads, S_q))
-    y = prob.model.positions(sol, s_m)
-    p = prob.pack(params0, y, np.ones(12), layout, None, opts.c, 0.0, opts.marker_noise)
-    shape = prob.model.to_shape(sol)
-    grid = profile_grid(S_q)
+    lp = loaded_problem(opts)
+    prob, q, S_q, loads, grid = lp.prob, lp.q, lp.S, lp.loads, lp.grid
 
     def resultant(theta: np.ndarray) -> np.ndarray:
         g = GaussianLoads((theta[0],), (theta[1],), (theta[2],), (1000.0,))
@@ -201,10 +192,9 @@ def test_the_resultant_jacobian_includes_the_frames_turning() -> None:
     h = np.array([1e-4, 1e-4, 1e-6])
     fd = np.column_stack([(resultant(theta0 + h[k] * e) - resultant(theta0 - h[k] * e)) / (2 * h[k])
                           for k, e in enumerate(np.eye(3))])  # fmt: skip
-    turning = (shape.s, prob.frame_sensitivity(x, p))
-    G = resultant_jacobian(loads, grid, shape.frames(grid), opts, turning)
+    G = resultant_jacobian(loads, grid, lp.frames(), opts, lp.turning())
     np.testing.assert_allclose(G, fd, rtol=0, atol=1e-3 * np.abs(fd).max())
-    plain = resultant_jacobian(loads, grid, shape.frames(grid), opts)
+    plain = resultant_jacobian(loads, grid, lp.frames(), opts)
     assert np.abs(plain - fd).max() > 0.02 * np.abs(fd).max()  # the frames' part matters
 
 

@@ -8,47 +8,27 @@ import dataclasses
 
 import numpy as np
 import pytest
+from inverse_setup import loaded_problem
 
 import ctcr_est as ce
 from ctcr_est.errors import ConfigurationError
 from ctcr_est.loads import GaussianLoads
 from ctcr_est.metrics import resultant_force
-from solvers.inverse import (
-    InverseOptions,
-    band_options,
-    estimate_loads,
-    get_problem,
-    profile_grid,
-    resultant_jacobian,
-)
+from solvers.inverse import InverseOptions, band_options, estimate_loads, resultant_jacobian
 
 C = 1000.0
-
-
-def _problem() -> tuple[object, ...]:
-    robot = ce.load_robot("paper_2tube")
-    q, _, _ = ce.load_scenario("scenario2").sample(robot, 41)
-    S_q = robot.length(q)
-    s_m = S_q * np.arange(1, 13) / 12
-    loads = GaussianLoads((0.8,), (-0.5,), (0.6 * S_q,), (C,))
-    opts = InverseOptions(marker_offset="none", band_width_std=0.5)
-    prob, layout, params0 = get_problem(robot, q, 1, s_m, opts)
-    sol = prob.model.solve(q, loads)
-    x = prob.initial_x(sol.w, sol.params, prob.theta_from_loads(loads, S_q))
-    y = prob.model.positions(sol, s_m)
-    p = prob.pack(params0, y, np.ones(12), layout, None, opts.c, 0.0, opts.marker_noise)
-    return robot, q, S_q, s_m, loads, opts, prob, layout, sol, x, p
 
 
 def test_the_width_columns_are_the_markers_and_resultants_change_with_c() -> None:
     """``d markers / d c`` and ``d F / d c`` (frames turning included) against central
     differences of forward solves with the width changed."""
-    _, q, S_q, s_m, loads, opts, prob, layout, sol, x, p = _problem()
+    lp = loaded_problem(InverseOptions(marker_offset="none", band_width_std=0.5))
+    prob, q, s_m, loads, opts, grid = lp.prob, lp.q, lp.s_markers, lp.loads, lp.options, lp.grid
+    x, p, layout = lp.x, lp.p, lp.layout
     assert prob.n_width == 1
     J = prob.residual_jacobian(x, p, layout, np.ones(12), widths=True)
     assert J.shape == (36, 4)
     np.testing.assert_array_equal(J[:, :3], prob.residual_jacobian(x, p, layout, np.ones(12)))
-    grid = profile_grid(S_q)
 
     def at_width(c: float) -> tuple[np.ndarray, np.ndarray]:
         g = GaussianLoads(loads.ax, loads.ay, loads.mu, (c,))
@@ -61,9 +41,7 @@ def test_the_width_columns_are_the_markers_and_resultants_change_with_c() -> Non
     (m_hi, F_hi), (m_lo, F_lo) = at_width(C + h), at_width(C - h)
     fd = (m_hi - m_lo) / (2 * h) / opts.marker_noise
     np.testing.assert_allclose(J[:, 3], fd, rtol=0, atol=2e-3 * np.abs(fd).max())
-    shape = prob.model.to_shape(sol)
-    turning = (shape.s, prob.frame_sensitivity(x, p, widths=True))
-    G = resultant_jacobian(loads, grid, shape.frames(grid), band_options(opts), turning)
+    G = resultant_jacobian(loads, grid, lp.frames(), band_options(opts), lp.turning(widths=True))
     assert G.shape == (3, 4)
     fd_F = (F_hi - F_lo) / (2 * h)
     np.testing.assert_allclose(G[:, 3], fd_F, rtol=0, atol=2e-3 * np.abs(fd_F).max())

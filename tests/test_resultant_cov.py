@@ -8,6 +8,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+from inverse_setup import loaded_problem
 
 import ctcr_est as ce
 from ctcr_est.errors import ConfigurationError
@@ -15,8 +16,6 @@ from ctcr_est.loads import GaussianLoads
 from solvers.inverse import (
     InverseOptions,
     estimate_loads,
-    get_problem,
-    profile_grid,
     resultant_jacobian,
     sampled_profile_band,
     sampled_uncertainty,
@@ -24,20 +23,8 @@ from solvers.inverse import (
 
 
 def _frames_and_turning() -> tuple[GaussianLoads, np.ndarray, np.ndarray, tuple, InverseOptions]:
-    robot = ce.load_robot("paper_2tube")
-    q, _, _ = ce.load_scenario("scenario2").sample(robot, 41)
-    S_q = robot.length(q)
-    s_m = S_q * np.arange(1, 13) / 12
-    loads = GaussianLoads((0.8,), (-0.5,), (0.6 * S_q,), (1000.0,))
-    opts = InverseOptions(marker_offset="none", band_samples=16384)
-    prob, layout, params0 = get_problem(robot, q, 1, s_m, opts)
-    sol = prob.model.solve(q, loads)
-    x = prob.initial_x(sol.w, sol.params, prob.theta_from_loads(loads, S_q))
-    y = prob.model.positions(sol, s_m)
-    p = prob.pack(params0, y, np.ones(12), layout, None, opts.c, 0.0, opts.marker_noise)
-    shape = prob.model.to_shape(sol)
-    grid = profile_grid(S_q)
-    return loads, grid, shape.frames(grid), (shape.s, prob.frame_sensitivity(x, p)), opts
+    lp = loaded_problem(InverseOptions(marker_offset="none", band_samples=16384))
+    return lp.loads, lp.grid, lp.frames(), lp.turning(), lp.options
 
 
 def test_a_small_posterior_gives_the_linearised_covariance() -> None:
