@@ -28,7 +28,8 @@ def test_the_width_columns_are_the_markers_and_resultants_change_with_c() -> Non
     assert prob.n_width == 1
     J = prob.residual_jacobian(x, p, layout, np.ones(12), widths=True)
     assert J.shape == (36, 4)
-    np.testing.assert_array_equal(J[:, :3], prob.residual_jacobian(x, p, layout, np.ones(12)))
+    np.testing.assert_allclose(J[:, :3], prob.residual_jacobian(x, p, layout, np.ones(12)),
+                               rtol=1e-9, atol=1e-9 * np.abs(J).max())  # fmt: skip
 
     def at_width(c: float) -> tuple[np.ndarray, np.ndarray]:
         g = GaussianLoads(loads.ax, loads.ay, loads.mu, (c,))

@@ -388,14 +388,14 @@ def _ipopt_options(
 
 
 def _laplace_function(g: Any, v: _Variables, prm: _Parameters, stage: Any,
-                      theta_si: Any) -> Any:  # fmt: skip
+                      theta_si: Any, widths: bool = False) -> Any:  # fmt: skip
     """``(x, p) -> (dP / d theta, d theta_si / d theta, d(w, P) / d theta)``: the Jacobian of
     every interval point's position (m, the columns of :func:`_stage_positions` stacked) with
     respect to ``theta``, the states following through the model, and that of the states
-    themselves (the frames' sensitivity, :meth:`InverseProblem.frame_sensitivity`). With the
-    contact widths fixed (not estimated), ``theta`` is followed by the ``n`` widths ``c``
-    (1/m^2, parameters of the NLP): the columns the band's marginal over an unknown width
-    needs (:attr:`InverseProblem.n_width`).
+    themselves (the frames' sensitivity, :meth:`InverseProblem.frame_sensitivity`). With
+    ``widths`` and the contact widths fixed (not estimated), ``theta`` is followed by the ``n``
+    widths ``c`` (1/m^2, parameters of the NLP): the columns the band's marginal over an
+    unknown width needs (:attr:`InverseProblem.n_width`).
 
     The states (w, P) are implicit functions of theta, so ``dP/dtheta = P_t - P_x G_x^-1
     G_t``; the sparse solve runs inside CasADi (QR with the symbolic analysis done here, once).
@@ -406,9 +406,10 @@ def _laplace_function(g: Any, v: _Variables, prm: _Parameters, stage: Any,
     pos = ca.reshape(stage, -1, 1)
     # the fixed contact widths (c, SI) as columns after theta's: the band's nuisance
     # parameters (InverseProblem.n_width); none when c is estimated (then inside theta)
-    cols = v.theta if v.cv is not None else ca.vertcat(v.theta, prm.c_fixed)
+    widths = widths and v.cv is None
+    cols = ca.vertcat(v.theta, prm.c_fixed) if widths else v.theta
     scale = ca.diag(ca.jacobian(theta_si, v.theta))
-    if v.cv is None:
+    if widths:
         scale = ca.vertcat(scale, ca.SX.ones(prm.c_fixed.numel()))
     sens = ca.Function(
         "sens",
@@ -493,7 +494,10 @@ class InverseProblem:
         machine evaluates them, to the same iterates)."""
         self._stage_fn = ca.Function("stage_positions", [v.x, prm.p], [stage])
         self._laplace_fn = _laplace_function(g, v, prm, stage, theta_si)
-        self._last_sens: tuple[tuple[bytes, bytes], tuple[np.ndarray, ...]] | None = None
+        # with the widths' columns: built on first use (InverseOptions.band_width_std > 0)
+        self._laplace_parts = (g, v, prm, stage, theta_si)
+        self._laplace_widths_fn: Any = None
+        self._last_sens: tuple[tuple[bytes, bytes, bool], tuple[np.ndarray, ...]] | None = None
         self.n_width = 0 if options.estimate_c else n
         """Columns after theta's in the Laplace Jacobians: the fixed contact widths ``c``
         (``residual_jacobian(..., widths=True)``, ``frame_sensitivity(..., widths=True)``)."""
@@ -729,9 +733,7 @@ class InverseProblem:
         rows, marker by marker) with respect to the SI load parameters (ax, [ay], mu, [c]), the
         states following the loads through the model equations (implicit function theorem).
         ``widths``: the fixed contact widths ``c`` (1/m^2) as :attr:`n_width` more columns."""
-        dP, dtheta_si, _ = self._sensitivities(x, p)
-        if not widths:
-            dP, dtheta_si = dP[:, : self.n_theta], dtheta_si[: self.n_theta]
+        dP, dtheta_si, _ = self._sensitivities(x, p, widths)
         dP = dP.reshape(dP.shape[0] // 3, 3, -1)  # (points, 3, n_theta): the (3, cols) stacked
         idx = layout.points(self.model.layout.degree)  # (K, d+1)
         J = np.einsum("rk,krct->kct", layout.weights, dP[idx])  # (K, 3, n_theta)
@@ -739,14 +741,22 @@ class InverseProblem:
         J = J * (np.sqrt(np.asarray(mask, dtype=float))[:, None, None] / sigma)
         return J.reshape(3 * len(layout.intervals), -1) / dtheta_si.ravel()[None, :]
 
-    def _sensitivities(self, x: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, ...]:
-        """The Laplace function's outputs at ``(x, p)`` (:func:`_laplace_function`); the last
-        call's kept, since the covariance and the frames' sensitivity of one estimate share
-        them."""
-        key = (np.asarray(x, dtype=float).tobytes(), np.asarray(p, dtype=float).tobytes())
+    def _sensitivities(self, x: np.ndarray, p: np.ndarray,
+                       widths: bool = False) -> tuple[np.ndarray, ...]:  # fmt: skip
+        """The Laplace function's outputs at ``(x, p)`` (:func:`_laplace_function`; ``widths``:
+        with the fixed widths' columns); the last call's kept, since the covariance and the
+        frames' sensitivity of one estimate share them."""
+        widths = widths and self.n_width > 0
+        key = (np.asarray(x, dtype=float).tobytes(), np.asarray(p, dtype=float).tobytes(),
+               widths)  # fmt: skip
         last = self._last_sens  # one read: another thread may replace it meanwhile
         if last is None or last[0] != key:
-            last = (key, tuple(np.asarray(v) for v in self._laplace_fn(x, p)))
+            fn = self._laplace_fn
+            if widths:
+                if self._laplace_widths_fn is None:
+                    self._laplace_widths_fn = _laplace_function(*self._laplace_parts, widths=True)
+                fn = self._laplace_widths_fn
+            last = (key, tuple(np.asarray(v) for v in fn(x, p)))
             self._last_sens = last
         return last[1]
 
@@ -757,9 +767,7 @@ class InverseProblem:
         ``j``'s frame per unit of parameter ``t`` (``R_j (I + [dphi]x)``; zero at the base,
         whose frame is fixed), the states following the loads through the model.
         ``widths``: the fixed contact widths ``c`` as :attr:`n_width` more parameters."""
-        _, dtheta_si, dX = self._sensitivities(x, p)
-        if not widths:
-            dX, dtheta_si = dX[:, : self.n_theta], dtheta_si[: self.n_theta]
+        _, dtheta_si, dX = self._sensitivities(x, p, widths)
         dX = dX / dtheta_si.ravel()[None, :]  # per SI parameter
         lay = self.model.layout
         idx = lay.state_index[:, lay.slices["quat"]]  # (n_points, 4), -1 where fixed

@@ -188,20 +188,41 @@ def sampled_uncertainty(loads: GaussianLoads, cov: np.ndarray, s: np.ndarray,
     second-order part, and the errors there are larger than it says: on validation cold Ipopt
     N = 1 estimates fell inside its 68.3 % ellipsoid in 39-67 % of the samples, inside this
     one's in 57-77 % (docs/hybrid.md, "The resultant's covariance, sampled")."""
-    from ctcr_est.metrics import resultant_force
-
     kept, prof = _posterior_profiles(loads, cov, s, opts)
     f_hat = loads.profile(s)
     theta_hat = _theta_box(loads, s, opts)[0]
-    f_b = np.zeros(prof.shape[:2] + (3,))
+    f_b = np.zeros((prof.shape[0], prof.shape[1], 3))  # the profile has no tangential part
     f_b[:, :, :2] = prof
-    if turning is not None:
+    if turning is not None:  # + rot x f, rot = dphi (theta_j - theta_hat), f = (f1, f2, 0)
         rot = np.einsum("mp,pcn->mnc", kept - theta_hat, _turning_on(s, turning))
-        f_b = f_b + np.cross(rot, f_b)
-    F = resultant_force(s, np.einsum("kij,mkj->mki", frames, f_b))  # (m, 3)
-    F_hat = resultant_force(s, np.einsum("kij,kj->ki", frames[:, :, :2], f_hat))
+        f1, f2 = prof[:, :, 0], prof[:, :, 1]
+        f_b[:, :, 0] -= rot[:, :, 2] * f2
+        f_b[:, :, 1] += rot[:, :, 2] * f1
+        f_b[:, :, 2] = rot[:, :, 0] * f2 - rot[:, :, 1] * f1
+    # F = int R f ds as one product: Simpson's weights (the rule of metrics.resultant_force)
+    # times the frames, (n, 3 body, 3 world)
+    A = (_simpson_weights(s)[:, None, None] * np.swapaxes(frames, 1, 2)).reshape(-1, 3)
+    F = f_b.reshape(prof.shape[0], -1) @ A  # (m, 3)
+    F_hat = f_hat.ravel() @ A.reshape(len(s), 3, 3)[:, :2, :].reshape(-1, 3)
     D = F - F_hat[None]
     return _band_of(prof, f_hat), D.T @ D / D.shape[0]
+
+
+def _simpson_weights(s: np.ndarray) -> np.ndarray:
+    """``w (n,)`` with ``sum_k w_k f(s_k)`` = ``scipy.integrate.simpson(f, x=s)`` (the rule is
+    linear in ``f``: the integrals of the unit vectors); cached per grid."""
+    s = np.ascontiguousarray(s, dtype=float)
+    return _simpson_weights_of(s.tobytes())
+
+
+@functools.lru_cache(maxsize=64)
+def _simpson_weights_of(s_bytes: bytes) -> np.ndarray:
+    from scipy.integrate import simpson
+
+    s = np.frombuffer(s_bytes, dtype=float)
+    w = np.asarray(simpson(np.eye(len(s)), x=s, axis=0))
+    w.flags.writeable = False
+    return w
 
 
 def _posterior_profiles(loads: GaussianLoads, cov: np.ndarray, s: np.ndarray,
