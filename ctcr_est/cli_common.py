@@ -10,7 +10,14 @@ from typing import Any
 from .errors import ConfigurationError
 from .estimator_options import MARKER_OFFSET_CHOICES
 
-__all__ = ["add_compile", "add_marker_gate", "add_marker_offset", "format_table", "parse_floats"]
+__all__ = [
+    "add_band_width",
+    "add_compile",
+    "add_marker_gate",
+    "add_marker_offset",
+    "format_table",
+    "parse_floats",
+]
 
 
 def add_marker_offset(p: Any) -> None:
@@ -22,6 +29,30 @@ def add_marker_offset(p: Any) -> None:
         help="hybrid/ipopt: fit one translation of every marker with the loads (a registration "
         "error of the tracker's frame): always (estimate), by BIC (select), never (none); auto "
         "(default): estimate for hybrid, select for ipopt",
+    )
+
+
+def _band_width(text: str) -> float:
+    """``--band-width-std``: the sd of log c, in [0, 3]."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and 0 <= value <= 3):
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 3], got {text!r}")
+    return value
+
+
+def add_band_width(p: Any) -> None:
+    """``--band-width-std`` (``EstimatorOptions.band_width_std``) on the parser ``p``."""
+    p.add_argument(
+        "--band-width-std",
+        type=_band_width,
+        default=0.0,
+        metavar="SD",
+        help="hybrid/ipopt: how well the contact width is known, as the sd of log c; the band "
+        "and the resultant's covariance then allow for a contact wider or narrower than the "
+        "fit's (about 0.5 when unknown within a factor of 2-3); default 0: taken as exact",
     )
 
 

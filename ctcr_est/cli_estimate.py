@@ -26,7 +26,14 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .cli_common import add_compile, add_marker_gate, add_marker_offset, format_table, parse_floats
+from .cli_common import (
+    add_band_width,
+    add_compile,
+    add_marker_gate,
+    add_marker_offset,
+    format_table,
+    parse_floats,
+)
 from .errors import ConfigurationError, DataFileError
 
 if TYPE_CHECKING:
@@ -225,6 +232,7 @@ def add_estimate(sub: argparse._SubParsersAction) -> None:
     )
     add_marker_offset(p)
     add_marker_gate(p)
+    add_band_width(p)
     add_compile(p)
     p.add_argument("--out", default=None, metavar="FILE.npz", help="write the full result")
     p.set_defaults(func=_run_estimate, outputs=lambda args: [("--out", args.out, "file")])
@@ -235,7 +243,8 @@ def _estimator(args: argparse.Namespace) -> Estimator:
 
     robot = ce.load_robot(args.robot) if args.robot else None
     opts = ce.EstimatorOptions(n_loads=args.n_loads, ddca_frames="fit",
-                               marker_offset=args.marker_offset, marker_gate=args.marker_gate)  # fmt: skip
+                               marker_offset=args.marker_offset, marker_gate=args.marker_gate,
+                               band_width_std=args.band_width_std)  # fmt: skip
     if args.checkpoint:
         return ce.Estimator.load(args.checkpoint, robot=robot, mode=args.mode, options=opts)
     if args.pretrained:

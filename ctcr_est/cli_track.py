@@ -12,7 +12,14 @@ from typing import Any
 
 import numpy as np
 
-from .cli_common import add_compile, add_marker_gate, add_marker_offset, format_table, parse_floats
+from .cli_common import (
+    add_band_width,
+    add_compile,
+    add_marker_gate,
+    add_marker_offset,
+    format_table,
+    parse_floats,
+)
 from .errors import ConfigurationError, MeasurementError
 
 __all__ = ["add_bench", "add_demo", "add_track"]
@@ -48,6 +55,7 @@ def add_track(sub: Any) -> None:
     )
     p.add_argument("--mode", default="ddca", choices=["ddca", "hybrid"], help="per-frame estimator")
     add_marker_offset(p)
+    add_band_width(p)
     add_marker_gate(p)
     add_compile(p)
     p.add_argument("--alpha", help="tube rotations A1,A2,... (rad), constant over the recording")
@@ -563,7 +571,8 @@ def _live_columns(labels: tuple[str, ...], wanted: list[str] | None, K: int | No
 def _estimator(args: argparse.Namespace) -> Any:
     import ctcr_est as ce
 
-    opts = ce.EstimatorOptions(marker_offset=args.marker_offset, marker_gate=args.marker_gate)
+    opts = ce.EstimatorOptions(marker_offset=args.marker_offset, marker_gate=args.marker_gate,
+                               band_width_std=args.band_width_std)  # fmt: skip
     if args.checkpoint:
         return ce.Estimator.load(args.checkpoint, mode=args.mode, options=opts)
     return ce.Estimator.pretrained(args.pretrained, mode=args.mode, options=opts)
@@ -692,6 +701,7 @@ def _parallel_estimates(args: argparse.Namespace, traj: Any, q: Any) -> Any:
         args.mode,
         marker_offset=args.marker_offset,
         marker_gate=args.marker_gate,
+        band_width_std=args.band_width_std,
     )
     q_rows = (
         np.asarray(q)

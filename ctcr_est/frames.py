@@ -36,21 +36,23 @@ _WORKER: dict[str, Any] = {}
 @dataclass(frozen=True)
 class EstimatorSpec:
     """How a worker builds the estimator: a checkpoint path, or a shipped model's name, the
-    mode (``"ddca"`` or ``"hybrid"``) and the ``EstimatorOptions`` fields ``marker_offset`` and
-    ``marker_gate`` (m; None keeps every marker)."""
+    mode (``"ddca"`` or ``"hybrid"``) and the ``EstimatorOptions`` fields ``marker_offset``,
+    ``marker_gate`` (m; None keeps every marker) and ``band_width_std``."""
 
     checkpoint: str | None = None
     pretrained: str = "paper_2tube"
     mode: str = "hybrid"
     marker_offset: str = "auto"
     marker_gate: float | None = 0.01
+    band_width_std: float = 0.0
 
     def build(self) -> Any:
         """The :class:`ctcr_est.Estimator` this spec names."""
         from .estimator import Estimator
         from .estimator_options import EstimatorOptions
 
-        opts = EstimatorOptions(marker_offset=self.marker_offset, marker_gate=self.marker_gate)
+        opts = EstimatorOptions(marker_offset=self.marker_offset, marker_gate=self.marker_gate,
+                                band_width_std=self.band_width_std)  # fmt: skip
         if self.checkpoint:
             return Estimator.load(self.checkpoint, mode=self.mode, options=opts)
         return Estimator.pretrained(self.pretrained, mode=self.mode, options=opts)

@@ -257,3 +257,27 @@ def test_compile_wait_compiles_the_nlp_once_and_gives_the_same_estimate(
     assert len(libs) == 1
     keep = ("load 1", "resultant (N)", "residual (mm)")
     assert [value(texts["wait"], k) for k in keep] == [value(texts["off"], k) for k in keep]
+
+
+def test_an_unknown_contact_width_widens_the_saved_band(tmp_path, capsys, markers) -> None:
+    path = tmp_path / "m.npz"
+    np.savez(path, markers=markers)
+    argv = ["estimate", "--pretrained", "paper_2tube", "--markers", str(path), *ARGS,
+            "--mode", "ipopt", "--n-loads", "1", "--marker-offset", "none"]  # fmt: skip
+    assert main([*argv, "--out", str(tmp_path / "a.npz")]) == 0
+    assert main([*argv, "--band-width-std", "0.5", "--out", str(tmp_path / "b.npz")]) == 0
+    with np.load(tmp_path / "a.npz") as a, np.load(tmp_path / "b.npz") as b:
+        np.testing.assert_array_equal(a["f_body"], b["f_body"])
+        assert a["covariance"].shape == (3, 3) and b["covariance"].shape == (4, 4)
+        assert np.mean(b["f_body_std"]) > np.mean(a["f_body_std"])
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exit_info:
+        main([*argv, "--band-width-std", "nan"])
+    assert exit_info.value.code == 2
+    assert "--band-width-std" in capsys.readouterr().err
+
+
+def test_worker_estimators_take_the_band_width() -> None:
+    from ctcr_est.frames import EstimatorSpec
+
+    assert EstimatorSpec(mode="ddca", band_width_std=0.5).build().options.band_width_std == 0.5

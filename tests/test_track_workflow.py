@@ -380,13 +380,15 @@ def test_frames_estimated_on_workers_are_identical_and_resume(recording, tmp_pat
 def test_track_with_workers_on_the_command_line(recording, tmp_path, capsys):
     rec = _write(tmp_path / "take.npz", recording.times, recording.positions)
     out = tmp_path / "t.npz"
+    # --band-width-std reaches the workers' estimators and the serial one alike (a DDCA
+    # tracker: it does not use it, the results stay identical)
     code = main(["track", rec, "--alpha", "0.3,0.9", "--beta", "-0.01,0", "--workers", "2",
-                 "--out", str(out)])  # fmt: skip
+                 "--band-width-std", "0.5", "--out", str(out)])  # fmt: skip
     assert code == 0, capsys.readouterr().err
     assert (tmp_path / "t.frames").is_dir() and list((tmp_path / "t.frames").glob("chunk_*"))
     serial = tmp_path / "s.npz"
     assert main(["track", rec, "--alpha", "0.3,0.9", "--beta", "-0.01,0", "--out",
-                 str(serial)]) == 0  # fmt: skip
+                 str(serial), "--band-width-std", "0.5"]) == 0  # fmt: skip
     np.testing.assert_allclose(ce.TrackedProfile.load(out).mean,
                                ce.TrackedProfile.load(serial).mean, atol=1e-12)  # fmt: skip
 
