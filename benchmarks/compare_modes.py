@@ -19,13 +19,18 @@ ROW = re.compile(r"^(ddca|hybrid|ipopt|baseline|truth|markers)")
 
 
 def parse(path: str) -> dict[tuple[str, str], list[str]]:
-    """``{(section, row name): cells}`` of every estimator row of a modes.py output."""
+    """``{(section, row name): cells}`` of every estimator row of a modes.py output: its text
+    tables (stdout) or its markdown (``--out``)."""
     rows: dict[tuple[str, str], list[str]] = {}
     section = ""
     with open(path, encoding="utf-8") as fh:
         for line in fh:
             if line.startswith("## "):
                 section = line[3:].strip()
+            elif section and line.startswith("|"):  # a markdown table row
+                cells = [c.strip() for c in line.strip().strip("|").split("|")]
+                if ROW.match(cells[0]):
+                    rows[(section, cells[0])] = cells
             elif section and ROW.match(line):
                 cells = re.split(r"\s{2,}", line.strip())
                 rows[(section, cells[0])] = cells

@@ -50,3 +50,17 @@ def test_compare_modes_finds_changed_accuracy_and_reports_latency_ratios(tmp_pat
     new.write_text(head + row.format(err="0.0467", lat="20.0", p95="40.0"))
     compare_modes.main([str(old), str(new)])
     assert "1 with other columns differing" in capsys.readouterr().out
+
+
+def test_compare_modes_reads_the_markdown_tables_too(tmp_path, capsys):
+    compare_modes = import_benchmark("compare_modes")
+    head = "## d1, N = 1\n\n| mode | n | a | b | c | d | e | f | g | h | median | p95 | x |\n"
+    row = (
+        "| hybrid | 70 | {err} | 0.1 | 0.1 | 0.01 | 0.01 | 0.6 | 11 | 0.16 | {lat} | 40 | 78 % |\n"
+    )
+    old, new = tmp_path / "old.md", tmp_path / "new.md"
+    old.write_text(head + row.format(err="0.0466", lat="20.0"))
+    new.write_text(head + row.format(err="0.0467", lat="25.0"))
+    assert compare_modes.main([str(old), str(new)]) == 0
+    text = capsys.readouterr().out
+    assert "(1.25x)" in text and "1 rows, 1 with other columns differing" in text
