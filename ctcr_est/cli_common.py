@@ -13,6 +13,7 @@ from .estimator_options import MARKER_OFFSET_CHOICES
 __all__ = [
     "add_band_width",
     "add_compile",
+    "add_estimator_options",
     "add_marker_gate",
     "add_marker_offset",
     "format_table",
@@ -54,6 +55,15 @@ def add_band_width(p: Any) -> None:
         "and the resultant's covariance then allow for a contact wider or narrower than the "
         "fit's (about 0.5 when unknown within a factor of 2-3); default 0: taken as exact",
     )
+
+
+def add_estimator_options(p: Any) -> None:
+    """The estimator's options of ``ctcr-est estimate`` and ``track`` on ``p``:
+    ``--marker-offset``, ``--marker-gate``, ``--band-width-std`` and ``--compile``."""
+    add_marker_offset(p)
+    add_marker_gate(p)
+    add_band_width(p)
+    add_compile(p)
 
 
 def add_compile(p: Any, default: str | None = None, help_text: str | None = None) -> None:

@@ -26,14 +26,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .cli_common import (
-    add_band_width,
-    add_compile,
-    add_marker_gate,
-    add_marker_offset,
-    format_table,
-    parse_floats,
-)
+from .cli_common import add_estimator_options, format_table, parse_floats
 from .errors import ConfigurationError, DataFileError
 
 if TYPE_CHECKING:
@@ -230,10 +223,7 @@ def add_estimate(sub: argparse._SubParsersAction) -> None:
         default=None,
         help="number of Gaussian loads (default: from the DDCA peaks / by BIC)",
     )
-    add_marker_offset(p)
-    add_marker_gate(p)
-    add_band_width(p)
-    add_compile(p)
+    add_estimator_options(p)  # --marker-offset, --marker-gate, --band-width-std, --compile
     p.add_argument("--out", default=None, metavar="FILE.npz", help="write the full result")
     p.set_defaults(func=_run_estimate, outputs=lambda args: [("--out", args.out, "file")])
 

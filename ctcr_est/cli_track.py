@@ -12,14 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from .cli_common import (
-    add_band_width,
-    add_compile,
-    add_marker_gate,
-    add_marker_offset,
-    format_table,
-    parse_floats,
-)
+from .cli_common import add_estimator_options, format_table, parse_floats
 from .errors import ConfigurationError, MeasurementError
 
 __all__ = ["add_bench", "add_demo", "add_track"]
@@ -54,10 +47,7 @@ def add_track(sub: Any) -> None:
         "--pretrained", default="paper_2tube", help="shipped model (default paper_2tube)"
     )
     p.add_argument("--mode", default="ddca", choices=["ddca", "hybrid"], help="per-frame estimator")
-    add_marker_offset(p)
-    add_band_width(p)
-    add_marker_gate(p)
-    add_compile(p)
+    add_estimator_options(p)  # --marker-offset, --marker-gate, --band-width-std, --compile
     p.add_argument("--alpha", help="tube rotations A1,A2,... (rad), constant over the recording")
     p.add_argument(
         "--beta", help="tube translations B1,B2,... (m, <= 0), constant over the recording"
