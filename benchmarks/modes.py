@@ -65,8 +65,8 @@ from typing import Any  # noqa: E402
 import numpy as np  # noqa: E402
 
 import ctcr_est as ce  # noqa: E402
+from ctcr_est.cli_common import add_band_width, add_marker_gate, add_marker_offset  # noqa: E402
 from ctcr_est.cli_common import add_compile as cli_add_compile  # noqa: E402
-from ctcr_est.cli_common import add_marker_gate, add_marker_offset  # noqa: E402
 from ctcr_est.metrics import force_centroid, profile_error, resultant_force  # noqa: E402
 
 NOISE = 1e-4  # m
@@ -141,15 +141,6 @@ def add_compile(parser: argparse.ArgumentParser) -> None:
         "warm-ups wait for their NLPs' libraries, NLPs first met later compile in the "
         "background, as for a user), background (the warm-ups do not wait either), off "
         "(CasADi's virtual machine only)",
-    )  # fmt: skip
-
-
-def add_band_width(parser: argparse.ArgumentParser) -> None:
-    """``--band-width-std``: ``EstimatorOptions.band_width_std`` of hybrid and ipopt."""
-    parser.add_argument(
-        "--band-width-std", type=float, default=0.0,
-        help="EstimatorOptions.band_width_std of hybrid and ipopt: sd of log c, the contact "
-        "width as a nuisance parameter of the band (default 0: c exact)",
     )  # fmt: skip
 
 

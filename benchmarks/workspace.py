@@ -54,7 +54,6 @@ import numpy as np  # noqa: E402
 # the estimator-modes benchmark's summary helpers (this script's folder is on sys.path)
 from modes import (  # noqa: E402
     COMPILE,
-    add_band_width,
     add_compile,
     compile_for_warmup,
     compiled_after_warmup,
@@ -64,7 +63,7 @@ from modes import (  # noqa: E402
 )
 
 import ctcr_est as ce  # noqa: E402
-from ctcr_est.cli_common import add_marker_offset  # noqa: E402
+from ctcr_est.cli_common import add_band_width, add_marker_offset  # noqa: E402
 from ctcr_est.metrics import force_centroid, profile_error, resultant_force  # noqa: E402
 
 NOISE = 1e-4  # m

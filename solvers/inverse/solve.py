@@ -29,8 +29,8 @@ from .response import linear_response_guess
 from .uncertainty import (
     band_options,
     laplace_covariance,
+    linear_profile_band,
     misfit_inflation,
-    profile_band,
     resultant_jacobian,
     sampled_uncertainty,
 )
@@ -421,13 +421,13 @@ def _make_estimate(prob: InverseProblem, robot: Robot, q: Configuration, best: I
             dphi = prob.frame_sensitivity(best.x, best.params, widths)[..., perm]
             turning = (shape.s, dphi)
             res_jac = resultant_jacobian(loads, s_grid, R, b_opts, turning)
-            if opts.band == "sampled" and opts.resultant_cov == "sampled":
-                # one set of posterior draws for both (InverseOptions.resultant_cov)
+            # one set of posterior draws for the band and the resultant's covariance
+            if "sampled" in (opts.band, opts.resultant_cov):
                 band, res_cov = sampled_uncertainty(loads, cov, s_grid, R, b_opts, turning)
-            else:
-                band = profile_band(loads, cov, s_grid, b_opts)
-                res_cov = (res_jac @ cov @ res_jac.T if opts.resultant_cov == "linear"
-                           else sampled_uncertainty(loads, cov, s_grid, R, b_opts, turning)[1])  # fmt: skip
+            if opts.band == "linear":
+                band = linear_profile_band(loads, cov, s_grid, b_opts)
+            if opts.resultant_cov == "linear":
+                res_cov = res_jac @ cov @ res_jac.T
         except (RuntimeError, ValueError, np.linalg.LinAlgError) as err:
             log.warning("inverse: Laplace covariance failed: %s", err)
     # the NLP's objective is rho = (sigma / SIGMA_REF)^2 times the true one

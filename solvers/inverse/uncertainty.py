@@ -168,7 +168,7 @@ def sampled_profile_band(loads: GaussianLoads, cov: np.ndarray, s: np.ndarray,
     uncertain, an amplitude the markers barely see), the deviations are skewed and heavy-tailed
     and the linearised band misses the truth there (docs/hybrid.md, "The band").
     """
-    kept, prof = _posterior_profiles(loads, cov, s, opts)
+    _, prof = _posterior_profiles(loads, cov, s, opts)
     return _band_of(prof, loads.profile(s))
 
 
