@@ -131,6 +131,8 @@ class Estimator:
         # the DDCA mixture's forward solve uses the inverse problem's mesh, so its states are
         # the hybrid refinement's warm start as they are (no second forward solve)
         self._mesh = dataclasses.asdict(self.inverse_options.collocation)
+        # one direct Newton solve, no continuation or shooting fallback (_solve_mixture)
+        self._direct_mesh = dict(self._mesh, continuation="never", shooting_fallback=False)
         self._predictor = model.predictor() if model is not None else None
         from learn.features import ALLOWS_MISSING
 
@@ -796,20 +798,24 @@ class Estimator:
 
     def _solve_mixture(self, q: Configuration, mix: GaussianLoads) -> Any:
         """The forward solve of ``mix`` at ``q`` on the inverse mesh, Newton from the unloaded
-        shape at ``q`` (no continuation from the aligned robot): the one on this mesh when it
-        is cached, else the learned model's (its features solved it; interpolated from its own
-        mesh), which saves the unloaded solve on this mesh at each new q. Raises CtcrError."""
+        shape at ``q``: the one on this mesh when it is cached, else the learned model's (its
+        features solved it; interpolated from its own mesh). At a q with neither (a learned
+        model that reads its kinematics from a table), first one direct Newton solve from the
+        aligned robot with the loads (no continuation), which saves the unloaded solve on this
+        mesh; when that fails, the unloaded shape is solved and Newton starts from it. Raises
+        CtcrError."""
         from .forward import solve_shape
 
         if q.alpha + q.beta not in self._unloaded_cache:
             kin = getattr(self.model, "kinematics", None)  # None for the ipopt mode's None model
             nearby = kin.cached(q) if kin is not None else None
-            if nearby is not None:
-                try:
+            try:
+                if nearby is not None:
                     return solve_shape(self.robot, q, mix, warm=nearby, **self._mesh)
-                except CtcrError as err:
-                    log.debug("ddca: mixture solve from the model's unloaded shape failed "
-                              "(%s); again from the unloaded shape on the inverse mesh", err)  # fmt: skip
+                return solve_shape(self.robot, q, mix, **self._direct_mesh)
+            except CtcrError as err:
+                log.debug("ddca: mixture solve without the unloaded shape on the inverse mesh "
+                          "failed (%s); again from that shape", err)  # fmt: skip
         return solve_shape(self.robot, q, mix, warm=self._unloaded(q), **self._mesh)
 
     def _forward_fit(self, f_body: np.ndarray, q: Configuration, s_grid: np.ndarray,

@@ -37,6 +37,23 @@ def test_a_small_posterior_gives_the_linearised_covariance() -> None:
     np.testing.assert_array_equal(band, sampled_profile_band(loads, cov, grid, opts))
 
 
+def test_the_turning_is_the_frames_sensitivity_interpolated_linearly() -> None:
+    from ctcr_est.metrics import resultant_force
+    from solvers.inverse.uncertainty import _turning_on
+
+    loads, grid, frames, turning, opts = _frames_and_turning()
+    s_pts, dphi = turning
+    for s in (grid, np.linspace(-0.01, s_pts[-1] + 0.01, 37)):  # outside: the end values held
+        ref = np.stack([[np.interp(s, s_pts, dphi[:, c, t]) for c in range(3)]
+                        for t in range(dphi.shape[2])])  # fmt: skip
+        np.testing.assert_allclose(_turning_on(s, turning), ref, rtol=0, atol=1e-12)
+    # the Jacobian's rule is Simpson's (metrics.resultant_force) of its world profile change
+    J = loads.profile_jacobian(grid, opts.directions)  # (n, 2, P)
+    dF = np.einsum("kij,kjp->pki", frames[:, :, :2], J)
+    G = resultant_jacobian(loads, grid, frames, opts)
+    np.testing.assert_allclose(G, resultant_force(grid, dF).T, rtol=1e-12, atol=1e-15)
+
+
 def test_without_turning_the_frames_stay() -> None:
     loads, grid, frames, turning, opts = _frames_and_turning()
     cov = np.diag([1e-6, 1e-6, 1e-9])

@@ -148,3 +148,19 @@ def test_the_deprecated_clear_cache_clears_every_cache() -> None:
     with pytest.warns(DeprecationWarning, match="clear_caches"):
         clear_cache()
     assert len(MODEL_CACHE) == len(PROBLEM_CACHE) == 0
+
+
+def test_get_problem_asked_again_gives_the_same_nlp_and_its_own_parameters() -> None:
+    opts = InverseOptions()
+    prob, layout, params = get_problem(ROBOT, Q, 1, S_MARKERS, opts)
+    params[:] = np.nan  # the caller's copy
+    again, layout2, params2 = get_problem(ROBOT, Q, 1, S_MARKERS, opts)
+    assert again is prob and np.all(np.isfinite(params2))
+    assert np.array_equal(layout2.intervals, layout.intervals)
+    other_q = ce.Configuration(alpha=(0.0, 0.9), beta=(0.0, 0.0))
+    _, _, params3 = get_problem(ROBOT, other_q, 1, S_MARKERS, opts)
+    assert not np.array_equal(params3, params2)  # another q: its own parameters
+    moved = get_problem(ROBOT, Q, 1, S_MARKERS * 0.9, opts)[1]
+    assert not np.array_equal(moved.weights, layout.weights)  # other markers: their layout
+    clear_caches()
+    assert get_problem(ROBOT, Q, 1, S_MARKERS, opts)[0] is not prob  # built again

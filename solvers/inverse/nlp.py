@@ -844,11 +844,31 @@ def marker_layout(
     return MarkerLayout(k.astype(int), lagrange_weights(lay.tau, xloc).T)
 
 
+_LAST_PROBLEM: list[Any] = [None]
+"""The last :func:`get_problem` call: ``(key, (problem, layout, params))`` (the hybrid asks
+twice per estimate with the same arguments: the prior's linearisation and the fit)."""
+
+
 def get_problem(
     robot: Robot, q: Configuration, n_loads: int, s_markers: np.ndarray, options: InverseOptions
 ) -> tuple[InverseProblem, MarkerLayout, np.ndarray]:
     """The cached NLP for ``q``'s topology; also the markers' layout on its mesh and the
-    collocation parameter vector of ``q`` (zero loads)."""
+    collocation parameter vector of ``q`` (zero loads; a copy the caller may change)."""
+    s_arr = np.asarray(s_markers, dtype=float)
+    key = (robot.hash, q.alpha, q.beta, n_loads, s_arr.tobytes(), options)
+    last = _LAST_PROBLEM[0]  # one read: another thread may replace it meanwhile
+    # the NLP must still be the cached one (clear_caches, an eviction: built again)
+    if last is not None and last[0] == key and last[1][0] is PROBLEM_CACHE.get(last[2]):
+        prob, layout, params = last[1]
+        return prob, layout, params.copy()
+    prob, layout, params = _get_problem(robot, q, n_loads, s_arr, options)
+    _LAST_PROBLEM[0] = (key, (prob, layout, params.copy()), (prob.model.key, options.build_key))
+    return prob, layout, params
+
+
+def _get_problem(
+    robot: Robot, q: Configuration, n_loads: int, s_markers: np.ndarray, options: InverseOptions
+) -> tuple[InverseProblem, MarkerLayout, np.ndarray]:
     model = get_model(robot, q, n_loads, options.collocation, tip_load=True)
     zero = GaussianLoads((0.0,) * n_loads, (0.0,) * n_loads, (0.5 * robot.length(q),) * n_loads,
                          (options.c,) * n_loads)  # fmt: skip

@@ -368,8 +368,6 @@ def resultant_jacobian(loads: GaussianLoads, s: np.ndarray, frames: np.ndarray,
     across the loads' plane, where the frames' part is all there is (the profile has no
     tangential component).
     """
-    from ctcr_est.metrics import resultant_force
-
     J = loads.profile_jacobian(s, opts.directions, with_c=opts.estimate_c)  # (n, 2, P)
     if profile_weight is not None:
         J = J * _profile_weight(profile_weight, len(s))[:, :, None]
@@ -380,15 +378,22 @@ def resultant_jacobian(loads: GaussianLoads, s: np.ndarray, frames: np.ndarray,
         d_grid = _turning_on(s, turning)  # (P, 3, n)
         turn = np.cross(np.moveaxis(d_grid, 1, 2), f_b[None, :, :])  # (P, n, 3) body frame
         dF = dF + np.einsum("kij,pkj->pki", frames, turn)
-    return resultant_force(s, dF).T  # (3, P)
+    # Simpson's rule (metrics.resultant_force) as its weights: the integral is linear in dF
+    return np.einsum("k,pki->ip", _simpson_weights(s), dF)  # (3, P)
 
 
 def _turning_on(s: np.ndarray, turning: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
     """``(P, 3, n)``: each frame's body-frame rotation per parameter (``turning = (s_points
-    (m,), dphi (m, 3, P))``) interpolated linearly to the arc lengths ``s (n,)``."""
+    (m,), dphi (m, 3, P))``) interpolated linearly to the arc lengths ``s (n,)`` (``np.interp``'s
+    rule, the end values held outside ``s_points``), every column at once."""
     s_pts, dphi = turning
-    return np.stack([[np.interp(s, s_pts, dphi[:, c, t]) for c in range(3)]
-                     for t in range(dphi.shape[2])])  # fmt: skip
+    s_pts = np.asarray(s_pts, dtype=float)
+    x = np.clip(np.asarray(s, dtype=float), s_pts[0], s_pts[-1])
+    j = np.clip(np.searchsorted(s_pts, x, side="right") - 1, 0, len(s_pts) - 2)
+    h = s_pts[j + 1] - s_pts[j]
+    t = np.divide(x - s_pts[j], h, out=np.zeros_like(x), where=h > 0)
+    lo, hi = dphi[j], dphi[j + 1]  # (n, 3, P)
+    return np.transpose(lo + t[:, None, None] * (hi - lo), (2, 1, 0))
 
 
 def profile_resultant_jacobian(s: np.ndarray, frames: np.ndarray,
@@ -397,13 +402,11 @@ def profile_resultant_jacobian(s: np.ndarray, frames: np.ndarray,
     the flat profile ``[f_1(s_0), f_2(s_0), f_1(s_1), ...]`` (N/m) at the arc lengths ``s
     (n,)`` with the frames ``(n, 3, 3)``, each entry scaled by ``weight (n, 2)``: ``G P G^T``
     is the resultant's covariance of a profile error with covariance ``P``."""
-    from ctcr_est.metrics import resultant_force
-
     n = len(s)
     w = np.ones((n, 2)) if weight is None else _profile_weight(weight, n)
     if np.shape(frames) != (n, 3, 3):
         raise CtcrError(f"frames must have shape ({n}, 3, 3), got {np.shape(frames)}")
-    quad = resultant_force(s, np.eye(n)[:, :, None])[:, 0]  # the rule's weights (n,), m
+    quad = _simpson_weights(s)  # the rule's weights (n,), m
     return np.einsum("k,kij,kj->ikj", quad, frames[:, :, :2], w).reshape(3, 2 * n)
 
 
