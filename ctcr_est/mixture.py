@@ -74,10 +74,10 @@ def fit_mixture(
     s_f = np.linspace(s[0], s[-1], 8 * len(s))
     f_f = np.column_stack([np.interp(s_f, s, f[:, k]) for k in range(2)])
     mag_f = np.linalg.norm(f_f, axis=1)
-    peaks = [
-        i for i in range(1, len(mag_f) - 1) if mag_f[i] >= mag_f[i - 1] and mag_f[i] > mag_f[i + 1]
-    ]
-    peaks.sort(key=lambda i: -mag_f[i])
+    # local maxima (a plateau's last point), strongest first (ties in arc-length order)
+    inner = mag_f[1:-1]
+    idx = np.flatnonzero((inner >= mag_f[:-2]) & (inner > mag_f[2:])) + 1
+    peaks = [int(i) for i in idx[np.argsort(-mag_f[idx], kind="stable")]]
     top = float(mag_f.max()) if mag_f.size else 0.0
 
     def fit(n: int) -> tuple[GaussianLoads, float]:

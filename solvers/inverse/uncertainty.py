@@ -194,7 +194,10 @@ def sampled_uncertainty(loads: GaussianLoads, cov: np.ndarray, s: np.ndarray,
     f_b = np.zeros((prof.shape[0], prof.shape[1], 3))  # the profile has no tangential part
     f_b[:, :, :2] = prof
     if turning is not None:  # + rot x f, rot = dphi (theta_j - theta_hat), f = (f1, f2, 0)
-        rot = np.einsum("mp,pcn->mnc", kept - theta_hat, _turning_on(s, turning))
+        T = _turning_on(s, turning)  # (P, 3, n)
+        # rot[j, k, :] = sum_p (theta_j - theta_hat)_p T[p, :, k], as one matrix product
+        rot = ((kept - theta_hat) @ T.reshape(T.shape[0], -1)).reshape(-1, 3, len(s))
+        rot = rot.transpose(0, 2, 1)  # (m, n, 3)
         f1, f2 = prof[:, :, 0], prof[:, :, 1]
         f_b[:, :, 0] -= rot[:, :, 2] * f2
         f_b[:, :, 1] += rot[:, :, 2] * f1
