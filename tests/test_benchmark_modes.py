@@ -64,3 +64,27 @@ def test_compare_modes_reads_the_markdown_tables_too(tmp_path, capsys):
     assert compare_modes.main([str(old), str(new)]) == 0
     text = capsys.readouterr().out
     assert "(1.25x)" in text and "1 rows, 1 with other columns differing" in text
+
+
+def test_the_paired_latency_benchmark_compares_two_checkouts(tmp_path, capsys):
+    """benchmarks/hybrid_latency_ab.py against this same checkout: every sample's estimate
+    agrees (no sample differing), and the table has both medians."""
+    from pathlib import Path
+
+    ab = import_benchmark("hybrid_latency_ab")
+    here = Path(ab.__file__).resolve().parents[1]
+    args = ["--baseline-tree", str(here), "--sets", "d1", "--peaks", "1", "--n", "2",
+            "--reps", "1", "--data", str(tmp_path / "data"), "--compile", "off"]  # fmt: skip
+    assert ab.main(args) == 0
+    lines = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("| d1 |")]
+    assert len(lines) == 1
+    cells = [c.strip() for c in lines[0].strip("|").split("|")]
+    assert float(cells[1]) > 0 and float(cells[2]) > 0 and cells[5] == "0"
+
+
+def test_the_paired_latency_benchmark_refuses_a_folder_that_is_no_checkout(tmp_path):
+    import pytest
+
+    ab = import_benchmark("hybrid_latency_ab")
+    with pytest.raises(SystemExit):
+        ab.main(["--baseline-tree", str(tmp_path)])

@@ -242,7 +242,13 @@ def test_fusion_combines_the_map_and_the_learned_profile_by_precision(shipped):
     lo = np.minimum(plain.f_body_std, learned.f_body_std)
     hi = np.maximum(plain.f_body_std, learned.f_body_std)
     assert np.all(fused.f_body_std >= lo - 1e-15) and np.all(fused.f_body_std <= hi + 1e-15)
-    assert fused.loads == plain.loads and fused.residual == plain.residual
+    # the fusion leaves the MAP mixture alone. Two estimates of one frame agree to the solvers'
+    # tolerance, not bit for bit: CasADi's KINSOL carries state from one forward solve to the
+    # next (the same solve, repeated, alternates between two answers 1e-12 apart)
+    for name in ("ax", "ay", "mu", "c"):
+        np.testing.assert_allclose(getattr(fused.loads, name), getattr(plain.loads, name),
+                                   rtol=1e-9, atol=1e-12, err_msg=name)  # fmt: skip
+    assert fused.residual == pytest.approx(plain.residual, rel=1e-9)
     # the world profile carries the same change, rotated into the robot's frames
     np.testing.assert_allclose(np.linalg.norm(fused.f_world, axis=1),
                                np.linalg.norm(fused.f_body, axis=1), rtol=1e-3, atol=1e-6)  # fmt: skip
