@@ -132,7 +132,9 @@ class Estimator:
         # the hybrid refinement's warm start as they are (no second forward solve)
         self._mesh = dataclasses.asdict(self.inverse_options.collocation)
         # one direct Newton solve, no continuation or shooting fallback (_solve_mixture)
-        self._direct_mesh = dict(self._mesh, continuation="never", shooting_fallback=False)
+        self._direct_mesh: dict[str, Any] = dict(
+            self._mesh, continuation="never", shooting_fallback=False
+        )
         self._predictor = model.predictor() if model is not None else None
         from learn.features import ALLOWS_MISSING
 
