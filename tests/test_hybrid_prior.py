@@ -384,3 +384,40 @@ def test_with_n_free_two_loads_the_markers_see_are_kept(shipped):
     refiner = ce.Estimator(ROBOT, "hybrid", model=shipped.model)._refiner
     one = estimate_loads(ROBOT, Q, y, 1, s_markers=S_MARKERS, options=refiner.inverse_options)
     assert refiner.marker_bic(r, y) < refiner.marker_bic(one, y)
+
+
+def test_the_ddca_mixture_is_solved_directly_and_from_the_unloaded_shape_when_that_fails(
+    shipped, monkeypatch
+):
+    """At a q the kinematics table serves, the DDCA mixture's forward solve is one direct
+    Newton solve (no unloaded solve on the inverse mesh first); when that fails, the unloaded
+    shape is solved and Newton starts from it, with the same answer to the solver's tolerance."""
+    import ctcr_est.forward as forward
+
+    q = ce.Configuration((0.52, 1.31), (0.0, 0.0))
+    assert shipped.model.kinematics_table.covers(q) and shipped.model.kinematics.cached(q) is None
+    loads = ce.GaussianLoads((0.5,), (0.1,), (0.55 * ROBOT.length(q),), (1000.0,))
+    y = ce.solve_shape(ROBOT, q, loads).position(S_MARKERS)
+    y = y + np.random.default_rng(3).normal(0.0, 1e-4, y.shape)
+    real = forward.solve_shape
+    calls: list[tuple[bool, str]] = []
+
+    def spy(robot, q_, loads_=None, *args, **kw):
+        calls.append((loads_ is None, kw.get("continuation", "auto")))
+        return real(robot, q_, loads_, *args, **kw)
+
+    monkeypatch.setattr(forward, "solve_shape", spy)
+    direct = ce.Estimator(ROBOT, "hybrid", model=shipped.model, n_loads=1).estimate(y, q)
+    assert calls == [(False, "never")]  # the mixture only, directly
+
+    def failing(robot, q_, loads_=None, *args, **kw):
+        if kw.get("continuation") == "never":
+            raise ce.SolverError("no convergence (test)", status="failed")
+        return spy(robot, q_, loads_, *args, **kw)
+
+    calls.clear()
+    monkeypatch.setattr(forward, "solve_shape", failing)
+    fallback = ce.Estimator(ROBOT, "hybrid", model=shipped.model, n_loads=1).estimate(y, q)
+    assert calls == [(True, "auto"), (False, "auto")]  # the unloaded shape, then from it
+    assert direct.converged and fallback.converged
+    np.testing.assert_allclose(fallback.f_body, direct.f_body, rtol=0, atol=1e-6)
