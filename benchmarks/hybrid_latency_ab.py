@@ -128,7 +128,14 @@ def main(argv: list[str] | None = None) -> int:
     unknown = [s for s in sets if s not in ("d1", "offset", "d1d2", "workspace")]
     if unknown:
         parser.error(f"unknown set(s) {unknown}")
-    peaks = [int(v) for v in args.peaks.split(",")]
+    try:
+        peaks = [int(v) for v in args.peaks.split(",")]
+    except ValueError:
+        parser.error(f"--peaks must be comma-separated integers, got {args.peaks!r}")
+    if not all(1 <= N <= 3 for N in peaks):
+        parser.error(f"--peaks must be in 1..3, got {args.peaks!r}")
+    if args.n < 1 or args.reps < 1:
+        parser.error(f"--n and --reps must be >= 1, got {args.n} and {args.reps}")
     with tempfile.TemporaryDirectory(prefix="ctcr-ab-") as tmp:
         folder = Path(args.data).resolve() if args.data else Path(tmp)
         script = Path(tmp) / "worker.py"

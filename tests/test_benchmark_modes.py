@@ -83,8 +83,14 @@ def test_the_paired_latency_benchmark_compares_two_checkouts(tmp_path, capsys):
 
 
 def test_the_paired_latency_benchmark_refuses_a_folder_that_is_no_checkout(tmp_path):
+    from pathlib import Path
+
     import pytest
 
     ab = import_benchmark("hybrid_latency_ab")
     with pytest.raises(SystemExit):
         ab.main(["--baseline-tree", str(tmp_path)])
+    here = str(Path(ab.__file__).resolve().parents[1])
+    for bad in (["--n", "0"], ["--reps", "0"], ["--peaks", "1,x"], ["--peaks", "4"]):
+        with pytest.raises(SystemExit):
+            ab.main(["--baseline-tree", here, *bad])

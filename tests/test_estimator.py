@@ -141,6 +141,14 @@ def test_estimate_batch(ddca):
         ddca.estimate_batch(y, q)
 
 
+def test_fit_mixture_starts_from_the_strongest_peaks():
+    # the weaker peak comes first along the backbone: one component goes to the stronger one
+    s = np.linspace(0.0, 0.2, 100)
+    two = ce.GaussianLoads((0.3, 0.9), (0.0, 0.0), (0.05, 0.15), (4000.0, 4000.0))
+    one = ce.fit_mixture(s, two.profile(s), 1, c=4000.0)
+    assert abs(one.mu[0] - 0.15) < 0.01 and one.ax[0] > 0.6
+
+
 def test_fit_mixture_recovers_a_clean_mixture():
     s = np.linspace(0, 0.185, 50)
     truth = ce.GaussianLoads(ax=(0.5, -0.3), ay=(0.1, 0.0), mu=(0.05, 0.13), c=(1000.0, 1000.0))
